@@ -1,0 +1,13 @@
+"""mmpt_jax: a JAX-vectorised batch planner for multi-mobile-manipulator payload transport.
+
+Implements the hierarchical planner of Tallamraju et al. (IEEE CASE 2019) as
+pure, jit-compiled functions written for one environment and batched with
+``jax.vmap``: DVB target and repulsive fields (:mod:`mmpt_jax.fields`), the
+deformable virtual bounding box MPC (:mod:`mmpt_jax.dvb`), the payload roll
+(:mod:`mmpt_jax.payload`), regional constraints and the decentralised
+formation MPC (:mod:`mmpt_jax.formation`), and the arms' kinematics
+(:mod:`mmpt_jax.kinematics`), composed in :func:`mmpt_jax.planner.plan_step`.
+The QPs are solved by our own OSQP-style ADMM (:mod:`mmpt_jax.qp`).
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,62 @@
+"""The ``mmpt`` command line.
+
+Every sub-command turns bad input into one clear line on stderr and exit
+status 2; no traceback reaches the user for a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+class UsageError(Exception):
+    """A problem with the user's input: printed as one line, exit status 2."""
+
+
+def _bench(args: argparse.Namespace, rest: list[str]) -> int:
+    if args.what == "qp":
+        from mmpt_jax import bench_qp
+
+        return bench_qp.main(rest)
+    if args.what == "step":
+        from mmpt_jax import bench_step
+
+        return bench_step.main(rest)
+    raise UsageError(f"unknown benchmark {args.what!r} (choose qp or step)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mmpt",
+        description="Batch planner for multi-mobile-manipulator payload transport "
+        "(Tallamraju et al., CASE 2019), in JAX.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    b = sub.add_parser(
+        "bench",
+        help="benchmarks: 'qp' (ADMM vs OSQP) or 'step' (planning step); "
+        "run 'mmpt bench qp --help' for options",
+        add_help=False,
+    )
+    b.add_argument("what", choices=["qp", "step"])
+    b.set_defaults(func=_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    try:
+        return int(args.func(args, rest) or 0)
+    except UsageError as e:
+        print(f"mmpt: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mmpt: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
