@@ -53,11 +53,16 @@ def _p(default: float, doc: str):
     return field(default=default, metadata={"doc": doc})
 
 
-@jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Params:
-    """Every traced parameter, SPEC §4 defaults. All leaves are scalars."""
+    """Every traced parameter, SPEC §4 defaults. All leaves are scalars.
 
+    ``dims`` rides along as a static (non-leaf) field, so that one object
+    carries the whole configuration into ``plan_step``; two ``Params`` with
+    different ``dims`` are different programs.
+    """
+
+    dims: Dims = field(default_factory=Dims, metadata={"doc": "static dimensions"})
     dt: float = _p(0.1, "time step (s)")
     # DVB MPC (§2.4)
     dvb_w_u: float = _p(0.5, "DVB MPC control weight Omega_u")
@@ -105,7 +110,7 @@ class Params:
 
     @classmethod
     def names(cls) -> list[str]:
-        return [f.name for f in fields(cls)]
+        return [f.name for f in fields(cls) if f.name != "dims"]
 
     @classmethod
     def doc(cls, name: str) -> str:
@@ -117,6 +122,15 @@ class Params:
             raise KeyError(f"unknown planner parameter(s): {', '.join(unknown)}")
         return dataclasses.replace(self, **overrides)
 
+    def with_dims(self, **dims) -> Params:
+        """A copy with some static dimensions changed (a new program)."""
+        return dataclasses.replace(self, dims=dataclasses.replace(self.dims, **dims))
+
     def as_arrays(self, dtype=jnp.float32) -> Params:
         """The same parameters as scalar arrays (what the jitted code sees)."""
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), self)
+
+
+jax.tree_util.register_dataclass(
+    Params, data_fields=Params.names(), meta_fields=["dims"]
+)

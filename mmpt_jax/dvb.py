@@ -1,0 +1,187 @@
+"""The deformable virtual bounding box (paper §IV-A, SPEC §2.1–2.4).
+
+Legend: ``x_T`` target; ``x_Bd`` the DVB's desired centroid at distance
+``d_des`` from the target (§2.1, D1); ``f(n)`` the smoothed, clamped
+repulsive field at horizon step n (§2.2, a velocity, D5); ``w_B(n)`` and
+``r_B(n)`` the DVB width and half-diagonal over the horizon (§2.3); the MPC's
+decision ``u_B(0..H)`` and states ``x_B(1..H+1)`` (§2.4).
+
+Data flow of one step: the previous plan (shifted) gives the positions at
+which the fields are evaluated; a scan over the horizon computes the fields
+and the deformation together (r_B(n) enters f(n), f(n) enters w_B(n+1));
+the condensed QP (``mmpt_jax.mpc``) gives ``u_B``; a P-controller executes
+the first step, and the yaw is predicted over the horizon by the same
+controller so that the later layers know the DVB's pose at every step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mmpt_jax import fields, mpc, qp, safe
+from mmpt_jax.params import Dims, Params
+from mmpt_jax.system import System, half_diagonal
+from mmpt_jax.types import Env, QPWarm, State
+
+Array = Any
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class DVBPlan:
+    """One step's DVB plan.
+
+    | field   | shape    | meaning                                        |
+    |---------|----------|------------------------------------------------|
+    | x_Bd    | (2,)     | desired centroid                               |
+    | psi_TB  | ()       | bearing DVB → target                           |
+    | x       | (H+2, 2) | x_B(0..H+1): now, then the QP's states         |
+    | u       | (H+1, 2) | u_B(0..H)                                      |
+    | f       | (H+1, 2) | smoothed clamped field f(0..H)                 |
+    | f_dyn, f_sta, f_ang | (H+1, 2) | the field's parts (before smoothing) |
+    | f_e     | (H+1,)   | expansion field                                |
+    | w       | (H+2,)   | w_B(0..H+1)                                    |
+    | r       | (H+2,)   | r_B(0..H+1)                                    |
+    | psi     | (H+2,)   | predicted yaw psi_B(0..H+1)                    |
+    | info    | qp.Info  | the DVB QP's solver info                       |
+    """
+
+    x_Bd: Array
+    psi_TB: Array
+    x: Array
+    u: Array
+    f: Array
+    f_dyn: Array
+    f_sta: Array
+    f_ang: Array
+    f_e: Array
+    w: Array
+    r: Array
+    psi: Array
+    info: Any
+
+
+def target_point(x_B, x_T, d_des):
+    """§2.1: bearing DVB → target and the desired centroid x_Bd (D1)."""
+    d = x_T - x_B
+    psi_TB = safe.atan2(d[1], d[0])
+    x_Bd = x_T - d_des * jnp.stack([jnp.cos(psi_TB), jnp.sin(psi_TB)])
+    return x_Bd, psi_TB
+
+
+def _static_with_target(env: Env, params: Params):
+    """Static obstacles plus the target as one more (radius r_T), §2.2."""
+    c = jnp.concatenate([env.static_c, env.target[None]], axis=0)
+    r = jnp.concatenate([env.static_r, params.target_radius[None]], axis=0)
+    m = jnp.concatenate([env.static_mask, jnp.ones((1,), bool)], axis=0)
+    return c, r, m
+
+
+def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H: int):
+    """Fields and deformation over the horizon (§2.2–2.3), one scan over n.
+
+    ``x_plan`` (H+1, 2) are the positions x_B(0..H) from the shifted previous
+    plan; ``f_prev`` (H+1, 2) the previous step's clamped field, shifted.
+    Returns the per-step fields and w_B(0..H+1).
+    """
+    sc, sr, sm = _static_with_target(env, params)
+    times = jnp.arange(H + 1, dtype=w0.dtype) * params.dt
+
+    def body(w, inputs):
+        x_n, fp_n, t_n = inputs
+        r_n = half_diagonal(sys.l_B, w)
+        dyn_c = env.dyn_p + t_n * env.dyn_v  # constant-velocity forecast
+        f_dyn = fields.obstacle_field(
+            x_n, dyn_c, env.dyn_r, env.dyn_mask, r_n, params.delta, params.F_max
+        )
+        f_sta = fields.obstacle_field(x_n, sc, sr, sm, r_n, params.delta, params.F_max)
+        f_ang = fields.approach_angle_field(
+            x_n, env.target, env.static_c, env.static_r, env.static_mask, r_n,
+            params.delta_ang, params.k_ang, params.F_max,
+        )
+        f_rep = fields.total_field(f_dyn, f_sta, f_ang, params.F_max)
+        f = fields.smooth(f_rep, fp_n, params.kappa, params.F_max)
+        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, params.F_max)
+        w_next = w - params.k_s * safe.norm(f) + params.k_e * f_e
+        w_next = jnp.clip(w_next, sys.w_min, sys.w_max)
+        return w_next, (f, f_dyn, f_sta, f_ang, f_e, w_next)
+
+    _, (f, f_dyn, f_sta, f_ang, f_e, w_next) = jax.lax.scan(
+        body, w0, (x_plan, f_prev, times)
+    )
+    w = jnp.concatenate([w0[None], w_next])
+    return f, f_dyn, f_sta, f_ang, f_e, w
+
+
+def predict_yaw(params: Params, psi0, x, x_T):
+    """Yaw over the horizon by the executed yaw controller (§2.4).
+
+    psi(n+1) = psi(n) + clip(gain·wrap(psi_TB(n) − psi(n)), ±rate·dt), with
+    psi_TB(n) the bearing from the planned x_B(n) to the (current) target.
+    """
+
+    def body(psi, x_n):
+        d = x_T - x_n
+        psi_TB = safe.atan2(d[1], d[0])
+        step = yaw_step(params, psi, psi_TB)
+        return psi + step, psi + step
+
+    _, psi_next = jax.lax.scan(body, psi0, x[:-1])
+    return jnp.concatenate([psi0[None], psi_next])
+
+
+def yaw_step(params: Params, psi, psi_TB):
+    """One P-controlled, rate-limited yaw increment."""
+    lim = params.yaw_rate_max * params.dt
+    return jnp.clip(params.yaw_gain * safe.wrap(psi_TB - psi), -lim, lim)
+
+
+def dvb_qp(params: Params, H: int, x0, x_Bd, f) -> qp.QP:
+    """§2.4: the condensed DVB MPC for controls u_B(0..H)."""
+    n = H + 1
+    m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
+    ref = jnp.broadcast_to(x_Bd, (n, 2))
+    ws = params.workspace
+    return mpc.mpc_qp(m, x0, ref, f, -params.dvb_u_max, params.dvb_u_max, -ws, ws)
+
+
+def solve_dvb(params: Params, dims: Dims, x0, x_Bd, f, warm: QPWarm, settings: qp.Settings):
+    """Solve the DVB QP; on infeasibility keep the clamped least-violation u."""
+    H = dims.horizon
+    problem = dvb_qp(params, H, x0, x_Bd, f)
+    sol = qp.solve(problem, settings, warm_start=_warm(warm))
+    u = jnp.clip(sol.x.reshape(H + 1, 2), -params.dvb_u_max, params.dvb_u_max)
+    m = mpc.condensed_mpc(H + 1, params.dt, params.dvb_w_u, params.dvb_w_x)
+    x = mpc.mpc_states(m, x0, u, f)
+    return u, x, sol
+
+
+def _warm(w: QPWarm):
+    return qp.Solution(x=w.x, z=w.z, y=w.y, info=None)
+
+
+def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, settings):
+    """The whole DVB layer for one step (§2.1–2.4)."""
+    H = dims.horizon
+    x_Bd, psi_TB = target_point(state.x_B, env.target, sys.d_des)
+    x_plan = state.plan_x_B.at[0].set(state.x_B)
+    f, f_dyn, f_sta, f_ang, f_e, w = horizon_fields(
+        params, sys, env, x_plan, state.f_prev, state.w_B, H
+    )
+    u, x_next, sol = solve_dvb(params, dims, state.x_B, x_Bd, f, state.dvb_warm, settings)
+    x = jnp.concatenate([state.x_B[None], x_next])
+    psi = predict_yaw(params, state.psi_B, x, env.target)
+    r = half_diagonal(sys.l_B, w)
+    plan = DVBPlan(x_Bd, psi_TB, x, u, f, f_dyn, f_sta, f_ang, f_e, w, r, psi, sol.info)
+    return plan, QPWarm(sol.x, sol.z, sol.y)
+
+
+def execute_dvb(params: Params, state: State, plan: DVBPlan):
+    """Executed motion: P-controller to x_B*(1), yaw towards psi_TB (§2.4)."""
+    x_B = state.x_B + params.position_gain * (plan.x[1] - state.x_B)
+    psi_B = safe.wrap(state.psi_B + yaw_step(params, state.psi_B, plan.psi_TB))
+    return x_B, psi_B, plan.w[1]

@@ -1,0 +1,157 @@
+"""Regional constraints and the decentralised formation MPC (paper §IV-C,
+SPEC §2.6–2.8).
+
+Legend: at each formation-horizon step n the DVB rectangle DVB(n) (centre
+``x_B(n)``, yaw ``psi_B(n)``, size ``l_B × w_B(n)``) is split into cells, one
+per robot. Robot k's region ``Reg_k(n) x ≤ b_k(n)`` is its cell shrunk by the
+base radius plus a margin, intersected with a box inside the arm's horizontal
+reach around its grasp point ``g_k(n)`` and kept outboard of the grasp point
+where the cell leaves room (away from the shoulder singularity). Regions are
+axis-aligned boxes in the DVB frame, i.e. four half-planes in the world, given
+to the QP as two two-sided rows ``lo ≤ e_i(n)·x ≤ hi`` with ``e_1, e_2`` the
+DVB's axes. ``x_ref,k(n)`` is the region's centre. The formation MPC of robot
+k (§2.8) tracks it under ``x_k(n+1) = x_k(n) + dt (u_k(n) + f_k)`` with the
+elbow repulsion ``f_k`` (§2.7) held constant; its control box is halved while
+``f_k`` is non-zero. Everything is written for one robot and vmapped over k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mmpt_jax import fields, mpc, qp, safe
+from mmpt_jax.params import Params
+from mmpt_jax.system import System, cell_centre_local, rot2
+from mmpt_jax.types import QPWarm
+
+Array = Any
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Regions:
+    """Robot k's regions over the formation horizon (n = 1..Hr+1).
+
+    | field    | shape      | meaning                                          |
+    |----------|------------|--------------------------------------------------|
+    | lo, hi   | (Hr+1, 2)  | region box in the DVB frame (local x, y)         |
+    | cell_lo, cell_hi | (Hr+1, 2) | the shrunk cell alone                     |
+    | grasp    | (Hr+1, 3)  | grasp point in the world                         |
+    | x_ref    | (Hr+1, 2)  | region centre in the world                       |
+    | ok       | (Hr+1,)    | the reach box fits in the cell (else: cell only) |
+    """
+
+    lo: Array
+    hi: Array
+    cell_lo: Array
+    cell_hi: Array
+    grasp: Array
+    x_ref: Array
+    ok: Array
+
+
+def grasp_local(sys: System, k, phi, h_P):
+    """Grasp point k in the DVB frame (x, y) and its height, under roll phi."""
+    g = sys.grasp[k]
+    y = g[1] * jnp.cos(phi) - g[2] * jnp.sin(phi)
+    z = h_P + g[1] * jnp.sin(phi) + g[2] * jnp.cos(phi)
+    return jnp.stack([g[0], y]), z
+
+
+def shrunk_cell(sys: System, k, w_B, params: Params):
+    """Cell k of a DVB of width w_B, shrunk by base radius + margin (§2.6)."""
+    c = cell_centre_local(sys.n_cols, sys.n_rows, sys.col[k], sys.row[k], sys.l_B, w_B)
+    half = jnp.stack([0.5 * sys.l_B / sys.n_cols, 0.5 * w_B / sys.n_rows])
+    shrink = params.base_radius + params.cell_margin
+    lo, hi = c - half + shrink, c + half - shrink
+    # A cell too small for a base collapses to its centre line (flagged upstream).
+    mid = 0.5 * (lo + hi)
+    return jnp.minimum(lo, mid), jnp.maximum(hi, mid)
+
+
+def reach_box(params: Params, g_xy, g_z):
+    """A square inside the arm's horizontal reach around g's projection.
+
+    Reach from the shoulder: ‖g − m_shoulder‖ ≤ l2 + l3 − ε; at height
+    difference Δz the horizontal reach is ρ_max = √((l2+l3−ε)² − Δz²), and
+    the inscribed square has half side ρ_max/√2.
+    """
+    dz = g_z - params.shoulder_height
+    reach = params.l2 + params.l3 - params.reach_eps
+    rho_max = jnp.sqrt(jnp.maximum(reach**2 - dz**2, 0.0))
+    half = rho_max / jnp.sqrt(2.0)
+    return g_xy - half, g_xy + half
+
+
+def region(params: Params, sys: System, k, w_B, phi):
+    """Robot k's region at one step, in the DVB frame (§2.6)."""
+    cell_lo, cell_hi = shrunk_cell(sys, k, w_B, params)
+    g_xy, g_z = grasp_local(sys, k, phi, params.payload_height)
+    r_lo, r_hi = reach_box(params, g_xy, g_z)
+    lo, hi = jnp.maximum(cell_lo, r_lo), jnp.minimum(cell_hi, r_hi)
+    ok = jnp.all(lo <= hi)
+    lo, hi = jnp.where(ok, lo, cell_lo), jnp.where(ok, hi, cell_hi)
+    # Outboard of the grasp point by outboard_min along local y, where room.
+    s = sys.outboard[k]
+    edge = g_xy[1] + s * params.outboard_min
+    lo_y = jnp.where(s > 0, jnp.clip(edge, lo[1], hi[1]), lo[1])
+    hi_y = jnp.where(s > 0, hi[1], jnp.clip(edge, lo[1], hi[1]))
+    lo, hi = lo.at[1].set(lo_y), hi.at[1].set(hi_y)
+    return lo, hi, cell_lo, cell_hi, g_xy, g_z, ok
+
+
+def regions(params: Params, sys: System, k, x_B, psi, w, phi) -> Regions:
+    """Robot k's regions for DVB poses x_B (n,2), psi (n,), w (n,), roll phi (n,)."""
+
+    def one(x_n, psi_n, w_n, phi_n):
+        lo, hi, cell_lo, cell_hi, g_xy, g_z, ok = region(params, sys, k, w_n, phi_n)
+        R = rot2(psi_n)
+        g = jnp.concatenate([x_n + R @ g_xy, g_z[None]])
+        x_ref = x_n + R @ (0.5 * (lo + hi))
+        return lo, hi, cell_lo, cell_hi, g, x_ref, ok
+
+    return Regions(*jax.vmap(one)(x_B, psi, w, phi))
+
+
+def halfplanes(x_B, psi, reg: Regions, active):
+    """The region as two two-sided rows per step: lo ≤ e_i(n)·x ≤ hi."""
+    e1 = jnp.stack([jnp.cos(psi), jnp.sin(psi)], axis=-1)
+    e2 = jnp.stack([-jnp.sin(psi), jnp.cos(psi)], axis=-1)
+    normals = jnp.stack([e1, e2], axis=1)  # (n, 2, 2)
+    offset = jnp.einsum("nij,nj->ni", normals, x_B)
+    lo = jnp.where(active, offset + reg.lo, -jnp.inf)
+    hi = jnp.where(active, offset + reg.hi, jnp.inf)
+    return normals, lo, hi
+
+
+def elbow_field(params: Params, elbows, robot_mask):
+    """Inter-manipulator repulsion f_k from the shared elbows (§2.7)."""
+    return fields.elbow_repulsion(
+        elbows, robot_mask, params.link_radius, params.l2, params.l3, params.F_max,
+        params.base_u_max,
+    )
+
+
+def formation_qp(params: Params, n: int, x0, reg: Regions, f_k, hp, u_max, active):
+    """§2.8: robot k's condensed QP over n = Hr+1 controls."""
+    m = mpc.condensed_mpc(n, params.dt, params.form_w_u, params.form_w_x)
+    f = jnp.broadcast_to(f_k, (n, 2))
+    ref = jnp.where(active, reg.x_ref, x0)
+    big = jnp.where(active, 1.0, jnp.inf)
+    ws = params.workspace * big
+    return mpc.mpc_qp(m, x0, ref, f, -u_max * big, u_max * big, -ws, ws, halfplanes=hp)
+
+
+def solve_robot(params: Params, n: int, x0, reg, f_k, hp, active, warm: QPWarm, settings):
+    """Solve robot k's formation QP; returns (u (n,2), x (n,2), solution)."""
+    u_max = jnp.where(safe.norm(f_k) > 0.0, 0.5, 1.0) * params.base_u_max
+    problem = formation_qp(params, n, x0, reg, f_k, hp, u_max, active)
+    sol = qp.solve(problem, settings, warm_start=qp.Solution(warm.x, warm.z, warm.y, None))
+    u = jnp.clip(sol.x.reshape(n, 2), -u_max, u_max)
+    m = mpc.condensed_mpc(n, params.dt, params.form_w_u, params.form_w_x)
+    x = mpc.mpc_states(m, x0, u, jnp.broadcast_to(f_k, (n, 2)))
+    return u, x, sol, u_max

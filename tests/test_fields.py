@@ -1,0 +1,316 @@
+"""Repulsive fields (SPEC §2.2, §2.3, §2.7) against hand computations and brute force."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpt_jax import fields
+
+D_MIN, D_MAX, F_MAX = 1.0, 2.8, 2.5
+
+# jitted once each: eager op-by-op dispatch would dominate the test time
+magnitude = jax.jit(fields.magnitude)
+obstacle_field = jax.jit(fields.obstacle_field)
+approach_angle_field = jax.jit(fields.approach_angle_field)
+expansion_field = jax.jit(fields.expansion_field)
+total_field = jax.jit(fields.total_field)
+smooth = jax.jit(fields.smooth)
+elbow_repulsion = jax.jit(fields.elbow_repulsion)
+
+
+def _jgrad(fn, **kw):
+    return jax.jit(jax.grad(fn, **kw))
+
+
+def _all_finite(tree) -> bool:
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _f_numpy(d: float, d_min: float, d_max: float, f_max: float) -> float:
+    """SPEC §2.2 F(d), written independently."""
+    if d < d_min:
+        return f_max
+    if d > d_max:
+        return 0.0
+    z = 0.5 * math.pi * (d - d_min) / (d_max - d_min)
+    if z == 0.0:
+        return f_max
+    val = 0.5 * math.pi * (1.0 / math.tan(z) + z - 0.5 * math.pi) / (d_max - d_min)
+    return min(val, f_max)
+
+
+# --- F(d) -------------------------------------------------------------------
+
+
+def test_magnitude_matches_formula():
+    d = np.linspace(0.0, 4.0, 401)
+    got = np.asarray(jax.vmap(lambda x: magnitude(x, D_MIN, D_MAX, F_MAX))(d))
+    want = np.array([_f_numpy(float(x), D_MIN, D_MAX, F_MAX) for x in d])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_magnitude_continuous_at_d_max():
+    for eps in (1e-2, 1e-3, 1e-4):
+        below = magnitude(D_MAX - eps, D_MIN, D_MAX, F_MAX)
+        above = magnitude(D_MAX + eps, D_MIN, D_MAX, F_MAX)
+        assert float(above) == 0.0
+        assert 0.0 <= float(below) < 10 * eps  # F = O(eps³) just below d_max
+    assert float(magnitude(D_MAX, D_MIN, D_MAX, F_MAX)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_magnitude_monotone_and_clamped():
+    d = jnp.linspace(-1.0, 5.0, 20001)
+    f = np.asarray(jax.vmap(lambda x: magnitude(x, D_MIN, D_MAX, F_MAX))(d))
+    assert np.all(np.diff(f) <= 1e-6)
+    assert np.all(f <= F_MAX) and np.all(f >= 0.0)
+    assert f[0] == F_MAX and f[-1] == 0.0
+
+
+@pytest.mark.parametrize("d", [0.0, D_MIN, D_MAX, 0.5 * (D_MIN + D_MAX), D_MIN + 1e-7, 10.0])
+def test_magnitude_gradients_finite(d):
+    grads = _jgrad(magnitude, argnums=(0, 1, 2, 3))(d, D_MIN, D_MAX, F_MAX)
+    assert _all_finite(grads)
+
+
+def test_magnitude_gradient_matches_finite_difference():
+    d = 0.5 * (D_MIN + D_MAX) + 0.3
+    g = float(_jgrad(magnitude)(d, D_MIN, D_MAX, F_MAX))
+    h = 1e-4
+    fd = (_f_numpy(d + h, D_MIN, D_MAX, F_MAX) - _f_numpy(d - h, D_MIN, D_MAX, F_MAX)) / (2 * h)
+    assert g == pytest.approx(fd, rel=1e-2)
+
+
+def test_expansion_field_is_f_of_scale():
+    r_min, r_max = 1.585, 2.121
+    assert float(expansion_field(r_max, r_min, r_max, F_MAX)) == pytest.approx(0, abs=1e-6)
+    assert float(expansion_field(r_min - 0.1, r_min, r_max, F_MAX)) == F_MAX
+    mid = 0.5 * (r_min + r_max)
+    want = _f_numpy(mid, r_min, r_max, F_MAX)
+    assert float(expansion_field(mid, r_min, r_max, F_MAX)) == pytest.approx(want, rel=1e-5)
+
+
+# --- obstacle field -----------------------------------------------------------
+
+
+def _obstacles():
+    centres = jnp.array([[0.0, 0.0], [5.0, 5.0], [1.0, 1.5]])
+    radii = jnp.array([0.5, 0.8, 0.3])
+    return centres, radii
+
+
+def test_obstacle_field_points_away_and_matches_hand():
+    centres, radii = _obstacles()
+    mask = jnp.array([True, False, False])
+    x = jnp.array([1.2, 0.9])
+    f = np.asarray(obstacle_field(x, centres, radii, mask, 1.0, 1.8, F_MAX))
+    d = math.hypot(1.2, 0.9)
+    want = _f_numpy(d, 1.5, 3.3, F_MAX) * np.array([1.2, 0.9]) / d
+    np.testing.assert_allclose(f, want, rtol=1e-5)
+    assert np.dot(f, np.asarray(x - centres[0])) > 0.0
+
+
+def test_masked_obstacles_contribute_nothing():
+    centres, radii = _obstacles()
+    x = jnp.array([1.2, 0.9])
+    one = obstacle_field(x, centres, radii, jnp.array([True, False, False]), 1.0, 1.8, 2.5)
+    # moving a masked obstacle anywhere (even onto x) changes nothing
+    moved = centres.at[2].set(x)
+    again = obstacle_field(x, moved, radii, jnp.array([True, False, False]), 1.0, 1.8, 2.5)
+    np.testing.assert_array_equal(np.asarray(one), np.asarray(again))
+    none = obstacle_field(x, centres, radii, jnp.zeros(3, bool), 1.0, 1.8, 2.5)
+    np.testing.assert_array_equal(np.asarray(none), 0.0)
+
+
+def test_obstacle_field_finite_at_centre_and_breakpoints():
+    centres, radii = _obstacles()
+    mask = jnp.ones(3, bool)
+
+    def norm2(x, r_B, delta, f_max):
+        f = obstacle_field(x, centres, radii, mask, r_B, delta, f_max)
+        return jnp.sum(f * f)
+
+    grad = _jgrad(norm2, argnums=(0, 1, 2, 3))
+    # on a centre, exactly at d_min and d_max of obstacle 0, on the other centres
+    for x in ([0.0, 0.0], [1.5, 0.0], [3.3, 0.0], [1.0, 1.5], [5.0, 5.0]):
+        x = jnp.array(x)
+        assert _all_finite(obstacle_field(x, centres, radii, mask, 1.0, 1.8, 2.5))
+        assert _all_finite(grad(x, 1.0, 1.8, 2.5))
+
+
+# --- approach angle -----------------------------------------------------------
+
+
+def _angle(a, b) -> float:
+    return abs(math.atan2(a[0] * b[1] - a[1] * b[0], a[0] * b[0] + a[1] * b[1]))
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_approach_angle_perpendicular_and_turns_away(side):
+    x_T = jnp.array([0.0, 0.0])
+    x_B = jnp.array([8.0, 0.0])
+    centres = jnp.array([[4.0, side * 0.3]])  # slightly to one side, between
+    radii = jnp.array([0.8])
+    mask = jnp.array([True])
+    f = np.asarray(approach_angle_field(x_B, x_T, centres, radii, mask, 1.5, 0.5, 0.3, F_MAX))
+    v_TB = np.array([8.0, 0.0])
+    assert np.linalg.norm(f) > 0.0
+    assert abs(np.dot(f, v_TB)) < 1e-6 * np.linalg.norm(f) * 8.0
+    # moving along f increases the angle between target→DVB and target→obstacle
+    s = np.array([4.0, side * 0.3])
+    before = _angle(v_TB, s)
+    after = _angle(v_TB + 1e-2 * f / np.linalg.norm(f), s)
+    assert after > before
+    # obstacle at +y pushes the DVB towards −y and vice versa
+    assert np.sign(f[1]) == -side
+    assert np.linalg.norm(f) <= 0.3 * F_MAX + 1e-6
+
+
+def test_approach_angle_aligned_is_deterministic_and_finite():
+    x_T = jnp.array([0.0, 0.0])
+    x_B = jnp.array([8.0, 0.0])
+    centres, radii, mask = jnp.array([[4.0, 0.0]]), jnp.array([0.8]), jnp.array([True])
+    f = approach_angle_field(x_B, x_T, centres, radii, mask, 1.5, 0.5, 0.3, F_MAX)
+    np.testing.assert_allclose(np.asarray(f), [0.0, 0.3 * F_MAX], atol=1e-6)
+
+    def g(x_B, x_T, c, r_B, delta_ang, k_ang):
+        out = approach_angle_field(x_B, x_T, c, radii, mask, r_B, delta_ang, k_ang, F_MAX)
+        return jnp.sum(out)
+
+    assert _all_finite(_jgrad(g, argnums=(0, 1, 2, 3, 4, 5))(x_B, x_T, centres, 1.5, 0.5, 0.3))
+
+
+def test_approach_angle_zero_when_not_between_or_masked():
+    x_T = jnp.array([0.0, 0.0])
+    x_B = jnp.array([4.0, 0.0])
+    radii = jnp.array([0.8])
+    beyond = jnp.array([[6.0, 0.3]])  # farther from the target than the DVB
+    f = approach_angle_field(x_B, x_T, beyond, radii, jnp.array([True]), 1.5, 0.5, 0.3, 2.5)
+    np.testing.assert_array_equal(np.asarray(f), 0.0)
+    between = jnp.array([[2.0, 0.3]])
+    f = approach_angle_field(x_B, x_T, between, radii, jnp.array([False]), 1.5, 0.5, 0.3, 2.5)
+    np.testing.assert_array_equal(np.asarray(f), 0.0)
+
+
+def test_approach_angle_zero_beyond_angular_range():
+    x_T = jnp.array([0.0, 0.0])
+    x_B = jnp.array([8.0, 0.0])
+    centres = jnp.array([[0.0, 4.0]])  # between by distance, 90° off the approach line
+    radii, mask = jnp.array([0.5]), jnp.array([True])
+    f = approach_angle_field(x_B, x_T, centres, radii, mask, 1.0, 0.5, 0.3, F_MAX)
+    np.testing.assert_array_equal(np.asarray(f), 0.0)
+
+
+def test_approach_angle_finite_degenerate():
+    # DVB on the target, obstacle on the target: no NaN, values or gradients
+    z2 = jnp.zeros(2)
+    radii, mask = jnp.array([0.5]), jnp.array([True])
+
+    def g(x_B, x_T, c):
+        return jnp.sum(approach_angle_field(x_B, x_T, c, radii, mask, 1.0, 0.5, 0.3, 2.5))
+
+    for x_B, c in ((z2, z2[None]), (jnp.array([3.0, 0.0]), z2[None])):
+        assert _all_finite(g(x_B, z2, c))
+        assert _all_finite(_jgrad(g, argnums=(0, 1, 2))(x_B, z2, c))
+
+
+# --- total field and κ smoothing ------------------------------------------------
+
+
+def test_total_field_sum_and_clamp():
+    a, b, c = jnp.array([0.3, 0.1]), jnp.array([-0.1, 0.4]), jnp.array([0.0, 0.2])
+    np.testing.assert_allclose(np.asarray(total_field(a, b, c, 2.5)), [0.2, 0.7], rtol=1e-6)
+    big = total_field(jnp.array([3.0, 4.0]), jnp.zeros(2), jnp.zeros(2), 2.5)
+    np.testing.assert_allclose(np.asarray(big), [1.5, 2.0], rtol=1e-6)
+
+
+def test_smooth_against_hand():
+    f_rep, f_prev = jnp.array([0.4, -0.2]), jnp.array([1.0, 0.6])
+    got = smooth(f_rep, f_prev, 0.5, 2.5)
+    np.testing.assert_allclose(np.asarray(got), [0.9, 0.1], rtol=1e-6)
+    # clamped: direction kept, norm F_max
+    got = np.asarray(smooth(jnp.array([2.0, 0.0]), jnp.array([2.0, 0.0]), 0.5, 2.5))
+    np.testing.assert_allclose(got, [2.5, 0.0], rtol=1e-6)
+    assert _all_finite(_jgrad(lambda k: jnp.sum(smooth(f_rep, f_prev, k, 2.5)))(0.5))
+    z = jnp.zeros(2)
+    assert _all_finite(_jgrad(lambda v: jnp.sum(smooth(v, v, 0.5, 2.5)))(z))
+
+
+# --- elbow repulsion ------------------------------------------------------------
+
+
+def _elbow_brute(elbows, mask, link_radius, l2, l3, f_max, u_max):
+    k = len(elbows)
+    out = np.zeros((k, 2))
+    for i in range(k):
+        if not mask[i]:
+            continue
+        for j in range(k):
+            if j == i or not mask[j]:
+                continue
+            diff = elbows[i] - elbows[j]
+            d = float(np.linalg.norm(diff))
+            horiz = diff[:2]
+            n = np.linalg.norm(horiz)
+            beta = horiz / n if n > 0 else np.zeros(2)
+            out[i] += _f_numpy(d, 2 * link_radius, max(l2, l3), f_max) * beta
+        lim = 0.5 * math.hypot(u_max, u_max)
+        n = np.linalg.norm(out[i])
+        if n > lim:
+            out[i] *= lim / n
+    return out
+
+
+def test_elbow_repulsion_against_brute_force():
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        k = 8
+        elbows = rng.uniform([-1.5, -1.5, 0.8], [1.5, 1.5, 1.8], size=(k, 3))
+        mask = rng.uniform(size=k) < 0.75
+        u_max = 4.0 if trial % 2 else 0.8  # small u_max exercises the clamp
+        got = elbow_repulsion(
+            jnp.asarray(elbows, jnp.float32), jnp.asarray(mask), 0.05, 1.316, 1.484, 2.5, u_max
+        )
+        want = _elbow_brute(elbows, mask, 0.05, 1.316, 1.484, 2.5, u_max)
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5)
+        assert np.all(np.asarray(got)[~mask] == 0.0)
+
+
+def test_elbow_repulsion_clamp_and_masked_robots():
+    elbows = jnp.array([[0.0, 0.0, 1.0], [0.05, 0.0, 1.0], [0.0, 0.05, 1.0], [9.0, 9.0, 1.0]])
+    mask = jnp.array([True, True, True, False])
+    f = np.asarray(elbow_repulsion(elbows, mask, 0.05, 1.316, 1.484, 2.5, 1.0))
+    assert np.all(np.linalg.norm(f, axis=1) <= 0.5 * math.sqrt(2.0) + 1e-6)
+    assert np.linalg.norm(f[0]) == pytest.approx(0.5 * math.sqrt(2.0), rel=1e-5)
+    np.testing.assert_array_equal(f[3], 0.0)
+    # a masked robot right next to robot 0 would otherwise push it
+    near = elbows.at[3].set(jnp.array([-0.05, 0.0, 1.0]))
+    f2 = np.asarray(elbow_repulsion(near, mask, 0.05, 1.316, 1.484, 2.5, 1.0))
+    np.testing.assert_allclose(f2, f, atol=1e-7)
+
+
+def test_elbow_repulsion_finite_gradients_coincident():
+    elbows = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.5], [0.1, 0.0, 1.0]])
+    mask = jnp.ones(4, bool)
+
+    def g(e, link_radius, l2, u_max):
+        return jnp.sum(elbow_repulsion(e, mask, link_radius, l2, 1.484, 2.5, u_max) ** 2)
+
+    assert _all_finite(elbow_repulsion(elbows, mask, 0.05, 1.316, 1.484, 2.5, 4.0))
+    assert _all_finite(_jgrad(g, argnums=(0, 1, 2, 3))(elbows, 0.05, 1.316, 4.0))
+
+
+def test_fields_jit_and_vmap():
+    centres, radii = _obstacles()
+    mask = jnp.ones(3, bool)
+    xs = jnp.asarray(np.random.default_rng(1).uniform(-3, 3, size=(64, 2)), jnp.float32)
+    fn = jax.jit(jax.vmap(lambda x: obstacle_field(x, centres, radii, mask, 1.0, 1.8, 2.5)))
+    batched = np.asarray(fn(xs))
+    loop = np.stack(
+        [np.asarray(obstacle_field(x, centres, radii, mask, 1.0, 1.8, 2.5)) for x in xs]
+    )
+    np.testing.assert_allclose(batched, loop, rtol=1e-5, atol=1e-6)
