@@ -1,0 +1,524 @@
+"""OSQP's ADMM for small dense QPs, written for one instance and fast under ``vmap``.
+
+Solves ``min ½ xᵀPx + qᵀx  s.t.  l ≤ Ax ≤ u`` with Algorithm 1 of Stellato et
+al., "OSQP: an operator splitting solver for quadratic programs" (Math. Prog.
+Comp. 2020). Legend (paper → code): ``x, z, y`` the primal, constraint and dual
+iterates; ``x̃, z̃`` (``xt, zt``) the solution of the quasi-definite KKT system
+(eq. 24), here reduced to ``(P + σI + AᵀRA) x̃ = σx − q + Aᵀ(Rz − y)``; ``σ``
+(``sigma``) the x-proximal weight; ``R = diag(ρ)`` (``rho_vec``) with OSQP's
+row rule (``ρ`` on inequalities, ``10³ρ`` on equalities ``l = u``,
+``ρ_min = 10⁻⁶`` on free rows ``l = −∞, u = +∞``, §5.2); ``α`` (``alpha``) the
+over-relaxation; ``Π`` the projection on ``[l, u]``; ``r_prim = Ax − z``,
+``r_dual = Px + q + Aᵀy`` and their tolerances (eqs. 29–30); the infeasibility
+certificates ``δy`` and ``δx`` (eqs. 31–33); ``D, E, c`` the modified Ruiz
+equilibration (§5.1, Algorithm 2). Unlike OSQP, ρ is fixed (no adaptation, so
+the factorisation is shared by a whole batch), the cost scaling ``c`` uses P
+only (not q, which varies per instance), the iteration count is fixed, and the
+KKT matrix is inverted explicitly (small dense problems: one matmul per
+iteration). See ``docs/solver.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.custom_batching import custom_vmap
+
+from mmpt_jax import safe
+
+# osqp.SolverStatus values.
+SOLVED = 1
+SOLVED_INACCURATE = 2
+PRIMAL_INFEASIBLE = 3
+DUAL_INFEASIBLE = 5
+MAX_ITER_REACHED = 7
+
+INF = 1e20  # |bound| ≥ INF counts as infinite (OSQP uses 1e30)
+RHO_MIN = 1e-6  # ρ on free rows (OSQP's RHO_MIN)
+RHO_EQ_OVER_RHO_INEQ = 1e3  # ρ multiplier on equality rows (OSQP)
+RHO_TOL = 1e-4  # u − l below this (scaled) makes an equality row (OSQP)
+MIN_SCALING, MAX_SCALING = 1e-4, 1e4  # Ruiz limits (OSQP)
+INACCURATE_FACTOR = 10.0  # tolerances × this give SOLVED_INACCURATE
+_DIV_TOL = 1e-30  # OSQP_DIVISION_TOL for the certificates
+
+Array = jax.Array
+
+
+# ----------------------------------------------------------------------------- types
+
+
+@dataclass(frozen=True)
+class QP:
+    """One QP ``min ½xᵀPx + qᵀx s.t. l ≤ Ax ≤ u``.
+
+    | field | shape  | meaning                                              |
+    | ----- | ------ | ---------------------------------------------------- |
+    | P     | (n, n) | cost Hessian, positive semidefinite (symmetrised)     |
+    | q     | (n,)   | linear cost                                          |
+    | A     | (m, n) | constraint matrix                                    |
+    | l, u  | (m,)   | bounds; ±inf (or |b| ≥ 1e20) inactive, l = u equality |
+    """
+
+    P: Array
+    q: Array
+    A: Array
+    l: Array
+    u: Array
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Solver settings. ``iters``, ``scaling`` and ``implicit_diff`` are static.
+
+    ``iters``: fixed ADMM iteration count; ``scaling``: Ruiz iterations (0 off);
+    ``implicit_diff``: backward pass through the active-set KKT system instead of
+    through the unrolled iterations. The rest are traced (changing them never
+    recompiles): ``rho`` (fixed step), ``sigma``, ``alpha`` (over-relaxation),
+    ``eps_abs``/``eps_rel`` (termination), ``eps_prim_inf``/``eps_dual_inf``
+    (infeasibility certificates).
+    """
+
+    rho: Any = 2.0
+    sigma: Any = 1e-6
+    alpha: Any = 1.6
+    eps_abs: Any = 1e-4
+    eps_rel: Any = 1e-4
+    eps_prim_inf: Any = 1e-4
+    eps_dual_inf: Any = 1e-4
+    iters: int = 40
+    scaling: int = 0
+    implicit_diff: bool = False
+
+
+@dataclass(frozen=True)
+class Info:
+    """OSQP-style report: ``status`` (int32, an osqp.SolverStatus value), ``iter``
+    (int32, first iteration at which the tolerances held, else ``iters``),
+    ``obj_val``, ``prim_res = ‖Ax − z‖∞`` and ``dual_res = ‖Px + q + Aᵀy‖∞`` of
+    the returned iterate (before clipping)."""
+
+    status: Array
+    iter: Array
+    obj_val: Array
+    prim_res: Array
+    dual_res: Array
+
+
+@dataclass(frozen=True)
+class Solution:
+    """``x`` (n,), ``z`` (m,) clipped to [l, u], ``y`` (m,) duals; usable as a warm start."""
+
+    x: Array
+    z: Array
+    y: Array
+    info: Info
+
+
+jax.tree_util.register_dataclass(QP, data_fields=["P", "q", "A", "l", "u"], meta_fields=[])
+jax.tree_util.register_dataclass(
+    Settings,
+    data_fields=[
+        "rho",
+        "sigma",
+        "alpha",
+        "eps_abs",
+        "eps_rel",
+        "eps_prim_inf",
+        "eps_dual_inf",
+    ],
+    meta_fields=["iters", "scaling", "implicit_diff"],
+)
+jax.tree_util.register_dataclass(
+    Info, data_fields=["status", "iter", "obj_val", "prim_res", "dual_res"], meta_fields=[]
+)
+jax.tree_util.register_dataclass(Solution, data_fields=["x", "z", "y", "info"], meta_fields=[])
+
+
+@dataclass(frozen=True)
+class _Scaling:
+    """Ruiz-equilibrated data: ``P̄ = cDPD``, ``Ā = EAD`` (Algorithm 2)."""
+
+    P: Array
+    A: Array
+    D: Array
+    E: Array
+    c: Array
+
+
+@dataclass(frozen=True)
+class _Iterate:
+    """The ADMM carry, batch on the last axis: ``x`` (n,B), ``z, y`` (m,B) and
+    the products ``Ax``, ``Px``, ``Aᵀy`` kept for the residuals; ``hit`` (B,)
+    the first iteration that met the tolerances; ``conv`` (B,) met now."""
+
+    x: Array
+    z: Array
+    y: Array
+    Ax: Array
+    Px: Array
+    Aty: Array
+    hit: Array
+    conv: Array
+
+
+for _cls in (_Scaling, _Iterate):
+    jax.tree_util.register_dataclass(
+        _cls, data_fields=list(_cls.__dataclass_fields__), meta_fields=[]
+    )
+
+
+# ----------------------------------------------------------------------------- scaling
+
+
+def _limit(v: Array) -> Array:
+    """OSQP's limit_scaling: tiny norms give 1, huge ones are capped."""
+    return jnp.where(v < MIN_SCALING, 1.0, jnp.minimum(v, MAX_SCALING))
+
+
+def _ruiz(P: Array, A: Array, iters: int) -> _Scaling:
+    """Modified Ruiz equilibration of the KKT matrix [[P, Aᵀ], [A, 0]] (Alg. 2)."""
+    n, m = P.shape[0], A.shape[0]
+    D, E = jnp.ones(n, P.dtype), jnp.ones(m, P.dtype)
+    for _ in range(iters):
+        col_x = jnp.maximum(
+            jnp.max(jnp.abs(P), axis=0, initial=0.0), jnp.max(jnp.abs(A), axis=0, initial=0.0)
+        )
+        col_z = jnp.max(jnp.abs(A), axis=1, initial=0.0)
+        dx, dz = 1.0 / jnp.sqrt(_limit(col_x)), 1.0 / jnp.sqrt(_limit(col_z))
+        P = dx[:, None] * P * dx[None, :]
+        A = dz[:, None] * A * dx[None, :]
+        D, E = D * dx, E * dz
+    c = jnp.ones((), P.dtype)
+    if iters > 0:  # cost scaling from P only (q is per instance)
+        c = 1.0 / _limit(jnp.mean(jnp.max(jnp.abs(P), axis=0, initial=0.0)))
+    return _Scaling(P=c * P, A=A, D=D, E=E, c=c)
+
+
+def _row_rho(l_s: Array, u_s: Array, rho: Array) -> Array:
+    """OSQP's per-row ρ from the scaled bounds (§5.2)."""
+    free = (l_s <= -INF) & (u_s >= INF)
+    eq = (u_s - l_s) < RHO_TOL
+    return jnp.where(free, RHO_MIN, jnp.where(eq, RHO_EQ_OVER_RHO_INEQ * rho, rho))
+
+
+def _kkt_inverse(sc: _Scaling, rho_vec: Array, sigma: Array) -> Array:
+    """(P̄ + σI + ĀᵀRĀ)⁻¹ by Cholesky: the reduced KKT system of eq. 24."""
+    n = sc.P.shape[0]
+    K = sc.P + sigma * jnp.eye(n, dtype=sc.P.dtype) + sc.A.T @ (rho_vec[:, None] * sc.A)
+    L = jnp.linalg.cholesky(K)
+    Kinv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(n, dtype=K.dtype))
+    return 0.5 * (Kinv + Kinv.T)
+
+
+# ----------------------------------------------------------------------------- ADMM
+
+
+def _inf_norm(v: Array) -> Array:
+    return jnp.max(jnp.abs(v), axis=0, initial=0.0)
+
+
+def _residuals(it: _Iterate, q_s: Array, sc: _Scaling):
+    """Unscaled r_prim, r_dual and the norms their tolerances use (eqs. 29-30)."""
+    e_inv, d_inv = 1.0 / sc.E[:, None], 1.0 / sc.D[:, None]
+    prim = _inf_norm(e_inv * (it.Ax - it.z))
+    prim_scale = jnp.maximum(_inf_norm(e_inv * it.Ax), _inf_norm(e_inv * it.z))
+    dual = _inf_norm(d_inv * (it.Px + q_s + it.Aty)) / sc.c
+    dual_scale = jnp.maximum(
+        jnp.maximum(_inf_norm(d_inv * it.Px), _inf_norm(d_inv * it.Aty)), _inf_norm(d_inv * q_s)
+    )
+    return prim, prim_scale, dual, dual_scale / sc.c
+
+
+def _tolerances_hold(it: _Iterate, q_s, sc, s: Settings, factor=1.0) -> Array:
+    prim, prim_scale, dual, dual_scale = _residuals(it, q_s, sc)
+    ok_p = prim <= factor * (s.eps_abs + s.eps_rel * prim_scale)
+    ok_d = dual <= factor * (s.eps_abs + s.eps_rel * dual_scale)
+    return ok_p & ok_d
+
+
+def _admm_step(it: _Iterate, k, *, sc, Kinv, rho_vec, q_s, l_s, u_s, s: Settings) -> _Iterate:
+    """One pass of Algorithm 1 (lines 3-7), batch on the last axis."""
+    rhs = s.sigma * it.x - q_s + sc.A.T @ (rho_vec * it.z - it.y)
+    xt = Kinv @ rhs  # line 3: x̃ from the reduced KKT system
+    zt = sc.A @ xt  # line 4: z̃ = A x̃
+    x = s.alpha * xt + (1.0 - s.alpha) * it.x  # line 5
+    z_relax = s.alpha * zt + (1.0 - s.alpha) * it.z
+    z = jnp.clip(z_relax + it.y / rho_vec, l_s, u_s)  # line 6: Π onto [l, u]
+    y = it.y + rho_vec * (z_relax - z)  # line 7
+    Ax = s.alpha * zt + (1.0 - s.alpha) * it.Ax  # A x^{k+1}, no extra product
+    new = replace(it, x=x, z=z, y=y, Ax=Ax, Px=sc.P @ x, Aty=sc.A.T @ y)
+    conv = _tolerances_hold(new, q_s, sc, s)
+    hit = jnp.where((it.hit == s.iters) & conv, k, it.hit)
+    return replace(new, hit=hit, conv=conv)
+
+
+def _initial(sc: _Scaling, x0, z0, y0, batch: int, iters: int) -> _Iterate:
+    """Scale a warm start (x̄ = D⁻¹x, z̄ = Ez, ȳ = cE⁻¹y), batch last."""
+    x = jnp.broadcast_to(x0 / sc.D[:, None], (x0.shape[0], batch))
+    z = jnp.broadcast_to(z0 * sc.E[:, None], (z0.shape[0], batch))
+    y = jnp.broadcast_to(y0 * sc.c / sc.E[:, None], (y0.shape[0], batch))
+    hit = jnp.full((batch,), iters, jnp.int32)
+    return _Iterate(
+        x=x, z=z, y=y, Ax=sc.A @ x, Px=sc.P @ x, Aty=sc.A.T @ y, hit=hit, conv=hit < 0
+    )
+
+
+def _primal_infeasible(dy_s, sc, l, u, eps) -> Array:
+    """Certificate of eq. 31 on δy (OSQP's projected, normalised form)."""
+    dy = sc.E[:, None] * dy_s / sc.c
+    l_inf, u_inf = l <= -INF, u >= INF
+    dy = jnp.where(u_inf, jnp.minimum(dy, 0.0), dy)
+    dy = jnp.where(l_inf, jnp.maximum(dy, 0.0), dy)
+    norm = _inf_norm(dy)
+    dy = dy * safe.divide(1.0, norm)
+    support = jnp.sum(
+        jnp.where(dy > 0, jnp.where(u_inf, 0.0, u) * dy, 0.0)
+        + jnp.where(dy < 0, jnp.where(l_inf, 0.0, l) * dy, 0.0),
+        axis=0,
+    )
+    aty = (sc.A.T @ (dy / sc.E[:, None])) / sc.D[:, None]
+    return (norm > _DIV_TOL) & (support < -eps) & (_inf_norm(aty) < eps)
+
+
+def _dual_infeasible(last, prev, q_s, sc, l, u, eps) -> Array:
+    """Certificate of eqs. 32-33 on δx."""
+    dx = sc.D[:, None] * (last.x - prev.x)
+    norm = _inf_norm(dx)
+    inv = safe.divide(1.0, norm)
+    pdx = (last.Px - prev.Px) / (sc.D[:, None] * sc.c) * inv
+    qdx = jnp.sum(q_s * (last.x - prev.x), axis=0) / sc.c * inv
+    adx = (last.Ax - prev.Ax) / sc.E[:, None] * inv
+    rows_ok = ((u >= INF) | (adx <= eps)) & ((l <= -INF) | (adx >= -eps))
+    return (norm > _DIV_TOL) & (_inf_norm(pdx) < eps) & (qdx < -eps) & jnp.all(rows_ok, axis=0)
+
+
+def _box_bounds(A: Array, l: Array, u: Array, n: int):
+    """Bounds on x implied by rows of A with a single nonzero (pure box rows)."""
+    single = jnp.sum(A != 0, axis=1) == 1
+    col = jnp.argmax(jnp.abs(A), axis=1)
+    a = jnp.where(single, jnp.take_along_axis(A, col[:, None], axis=1)[:, 0], 1.0)[:, None]
+    lo = jnp.where(a > 0, l / a, u / a)
+    hi = jnp.where(a > 0, u / a, l / a)
+    shape = (n,) + l.shape[1:]
+    neg = jnp.full(shape, -jnp.inf, l.dtype)
+    x_lo = neg.at[col].max(jnp.where(single[:, None], lo, -jnp.inf))
+    x_hi = (-neg).at[col].min(jnp.where(single[:, None], hi, jnp.inf))
+    return x_lo, x_hi
+
+
+def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int):
+    """ADMM on batch-last data (q, l, u, warm: (·, B) or (·, 1)); P, A shared."""
+    q_s = sc.c * sc.D[:, None] * qp.q
+    l_s, u_s = sc.E[:, None] * qp.l, sc.E[:, None] * qp.u
+    it0 = _initial(sc, *warm, batch, s.iters)
+    step = lambda it, k: (
+        _admm_step(it, k, sc=sc, Kinv=Kinv, rho_vec=rho_vec, q_s=q_s, l_s=l_s, u_s=u_s, s=s),
+        None,
+    )
+    prev, _ = lax.scan(step, it0, jnp.arange(1, s.iters, dtype=jnp.int32))
+    last, _ = step(prev, jnp.int32(s.iters))
+    return _finish(qp, sc, s, q_s, last, prev)
+
+
+def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate):
+    """Status from the final iterate, unscaled and clipped solution."""
+    l, u = qp.l, qp.u
+    prim_inf = _primal_infeasible(last.y - prev.y, sc, l, u, s.eps_prim_inf)
+    dual_inf = _dual_infeasible(last, prev, q_s, sc, l, u, s.eps_dual_inf)
+    loose = _tolerances_hold(last, q_s, sc, s, INACCURATE_FACTOR)
+    status = jnp.where(
+        last.conv,
+        SOLVED,
+        jnp.where(
+            prim_inf,
+            PRIMAL_INFEASIBLE,
+            jnp.where(dual_inf, DUAL_INFEASIBLE, jnp.where(loose, SOLVED_INACCURATE, MAX_ITER_REACHED)),
+        ),
+    ).astype(jnp.int32)
+    prim, _, dual, _ = _residuals(last, q_s, sc)
+    x_lo, x_hi = _box_bounds(qp.A, l, u, qp.P.shape[0])
+    x = jnp.clip(sc.D[:, None] * last.x, x_lo, x_hi)
+    z = jnp.clip(last.z / sc.E[:, None], l, u)
+    y = sc.E[:, None] * last.y / sc.c
+    obj = 0.5 * jnp.sum(x * (qp.P @ x), axis=0) + jnp.sum(qp.q * x, axis=0)
+    info = Info(status=status, iter=last.hit, obj_val=obj, prim_res=prim, dual_res=dual)
+    return Solution(x=x, z=z, y=y, info=info)
+
+
+# ----------------------------------------------------------------------------- batching
+
+
+def _column(v: Array) -> Array:
+    return v[:, None]
+
+
+def _solve_one(qp: QP, s: Settings, warm) -> Solution:
+    """Plain single-instance solve (factorisation included); vmap batches it."""
+    qp = replace(qp, P=0.5 * (qp.P + qp.P.T))
+    sc = _ruiz(qp.P, qp.A, s.scaling)
+    rho_vec = _row_rho(sc.E * qp.l, sc.E * qp.u, s.rho)
+    Kinv = _kkt_inverse(sc, rho_vec, s.sigma)
+    cols = replace(qp, q=_column(qp.q), l=_column(qp.l), u=_column(qp.u))
+    sol = _core(cols, sc, Kinv, _column(rho_vec), s, tuple(map(_column, warm)), 1)
+    return jax.tree_util.tree_map(lambda a: a[..., 0], sol)
+
+
+def _to_batch_last(v: Array, batched: bool) -> Array:
+    return jnp.moveaxis(v, 0, -1) if batched else v[..., None]
+
+
+def _solve_shared(qp_bl: QP, s: Settings, warm_bl, batch: int) -> Solution:
+    """Batch-last fast path: one factorisation for the batch (rows of ρ uniform)."""
+    P = 0.5 * (qp_bl.P + qp_bl.P.T)
+    sc = _ruiz(P, qp_bl.A, s.scaling)
+    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho)
+    rho_vec = rho_all[:, :1]
+    Kinv = _kkt_inverse(sc, rho_vec[:, 0], s.sigma)
+    sol = _core(replace(qp_bl, P=P), sc, Kinv, rho_vec, s, warm_bl, batch)
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), sol)
+
+
+def _batch_rule(axis_size: int, in_batched, qp: QP, s: Settings, warm):
+    """custom_vmap rule: share the factorisation when P, A and settings are.
+
+    ρ per row depends on l and u; when the batch's row classes agree (the usual
+    MPC case) one factorisation serves all instances, otherwise a per-instance
+    factorisation is used (a ``lax.cond``, so both are compiled)."""
+    qb, sb, wb = in_batched
+    sol_batched = jax.tree_util.tree_map(lambda _: True, Solution(*([0] * 3), Info(*[0] * 5)))
+    axes = (
+        QP(*[0 if b else None for b in (qb.P, qb.q, qb.A, qb.l, qb.u)]),
+        jax.tree_util.tree_map(lambda b: 0 if b else None, sb),
+        tuple(0 if b else None for b in wb),
+    )
+    per_instance = lambda: jax.vmap(_solve_one, in_axes=axes)(qp, s, warm)
+    if qb.P or qb.A or any(jax.tree_util.tree_leaves(sb)):
+        return per_instance(), sol_batched
+    qp_bl = QP(
+        P=qp.P,
+        q=_to_batch_last(qp.q, qb.q),
+        A=qp.A,
+        l=_to_batch_last(qp.l, qb.l),
+        u=_to_batch_last(qp.u, qb.u),
+    )
+    warm_bl = tuple(_to_batch_last(w, b) for w, b in zip(warm, wb, strict=True))
+    shared = lambda: _solve_shared(qp_bl, s, warm_bl, axis_size)
+    if not (qb.l or qb.u):
+        return shared(), sol_batched
+    sc = _ruiz(0.5 * (qp.P + qp.P.T), qp.A, s.scaling)
+    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho)
+    uniform = jnp.all(rho_all == rho_all[:, :1])
+    return lax.cond(uniform, shared, per_instance), sol_batched
+
+
+_solve_fast = custom_vmap(_solve_one)
+_solve_fast.def_vmap(_batch_rule)
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+@jax.custom_vjp
+def _solve_unrolled(qp: QP, s: Settings, warm) -> Solution:
+    return _solve_fast(qp, s, warm)
+
+
+def _unrolled_fwd(qp, s, warm):
+    # custom_vmap has no transpose rule: differentiate the plain path instead.
+    sol, vjp = jax.vjp(_solve_one, qp, s, warm)
+    return sol, vjp
+
+
+def _unrolled_bwd(vjp, g):
+    return vjp(g)
+
+
+_solve_unrolled.defvjp(_unrolled_fwd, _unrolled_bwd)
+
+
+@jax.custom_vjp
+def _solve_implicit(qp: QP, s: Settings, warm) -> Solution:
+    return _solve_fast(qp, s, warm)
+
+
+def _implicit_fwd(qp, s, warm):
+    sol = _solve_fast(qp, s, warm)
+    return sol, (qp, s, warm, sol)
+
+
+def _active_set(qp: QP, sol: Solution):
+    """OSQP's polishing guess: a row is active when its dual beats its slack."""
+    eq = (qp.u - qp.l) < RHO_TOL
+    upper = ((qp.u - sol.z) < sol.y) | (eq & (sol.y >= 0))
+    lower = ~upper & (((sol.z - qp.l) < -sol.y) | eq)
+    return upper, lower
+
+
+def _kkt_solve(P: Array, A: Array, active: Array, rhs: Array, refine: int = 3) -> Array:
+    """Solve [[P, AᵀM], [MA, −(I−M)]] w = rhs, regularised (δ) and refined."""
+    n, m = P.shape[0], A.shape[0]
+    mask = active.astype(P.dtype)
+    K = jnp.block([[P, A.T * mask[None, :]], [mask[:, None] * A, -jnp.diag(1.0 - mask)]])
+    delta = 1e-7 * jnp.maximum(1.0, jnp.max(jnp.abs(P), initial=0.0))
+    reg = jnp.concatenate([jnp.full(n, delta), jnp.full(m, -delta)]).astype(P.dtype)
+    lu = jax.scipy.linalg.lu_factor(K + jnp.diag(reg))
+    w = jax.scipy.linalg.lu_solve(lu, rhs)
+    for _ in range(refine):
+        w = w + jax.scipy.linalg.lu_solve(lu, rhs - K @ w)
+    return w
+
+
+def _implicit_bwd(res, g: Solution):
+    """Adjoint of the active-set KKT conditions Px + q + A_Aᵀy_A = 0, A_A x = b_A."""
+    qp, s, warm, sol = res
+    P, A, n = 0.5 * (qp.P + qp.P.T), qp.A, qp.P.shape[0]
+    upper, lower = _active_set(qp, sol)
+    active = upper | lower
+    gz_free = jnp.where(active, 0.0, g.z)  # inactive rows: z = A x
+    rhs = jnp.concatenate([g.x + A.T @ gz_free, jnp.where(active, g.y, 0.0)])
+    w = _kkt_solve(P, A, active, rhs)
+    wx, wy = w[:n], jnp.where(active, w[n:], 0.0)
+    y_act = jnp.where(active, sol.y, 0.0)
+    gb = wy + jnp.where(active, g.z, 0.0)
+    g_qp = QP(
+        P=-0.5 * (jnp.outer(wx, sol.x) + jnp.outer(sol.x, wx)),
+        q=-wx,
+        A=-(jnp.outer(y_act, wx) + jnp.outer(wy, sol.x)) + jnp.outer(gz_free, sol.x),
+        l=jnp.where(lower, gb, 0.0),
+        u=jnp.where(upper, gb, 0.0),
+    )
+    zeros = lambda t: jax.tree_util.tree_map(jnp.zeros_like, t)
+    return g_qp, zeros(s), zeros(warm)
+
+
+_solve_implicit.defvjp(_implicit_fwd, _implicit_bwd)
+
+
+# ----------------------------------------------------------------------------- API
+
+
+def solve(qp: QP, settings: Settings = Settings(), warm_start: Solution | None = None) -> Solution:
+    """Solve one QP with a fixed number of OSQP iterations (jit/vmap/grad safe).
+
+    Returns ``z`` clipped to [l, u] and ``x`` clipped to the bounds of rows of A
+    that have a single nonzero (pure box rows), so those bounds hold exactly.
+    Under ``vmap`` with shared P, A and settings the KKT factorisation is
+    computed once for the batch and each iteration is a batch-last matmul.
+    Gradients: unrolled through the iterations (default) or, with
+    ``Settings(implicit_diff=True)``, through the active-set KKT conditions.
+    """
+    s = jax.tree_util.tree_map(jnp.asarray, settings)
+    n, m = qp.P.shape[-1], qp.A.shape[-2]
+    dtype = jnp.result_type(qp.P, qp.q, qp.A, qp.l, qp.u)
+    qp = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), qp)
+    if warm_start is None:
+        warm = (jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype))
+    else:
+        warm = tuple(jnp.asarray(a, dtype) for a in (warm_start.x, warm_start.z, warm_start.y))
+    if settings.implicit_diff:
+        return _solve_implicit(qp, s, warm)
+    return _solve_unrolled(qp, s, warm)

@@ -1,0 +1,131 @@
+"""The whole planning step: finite, batched, padded, compiled once (issue 3)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpt_jax import planner
+from mmpt_jax.params import Dims, Params
+from mmpt_jax.system import make_system
+from mmpt_jax.types import make_env
+
+
+def random_envs(n: int, dims: Dims, seed: int = 0, k_range=(2, None)):
+    """n random environments around a DVB at the origin (NumPy, seeded)."""
+    rng = np.random.default_rng(seed)
+    k_hi = k_range[1] or dims.k_max
+    envs, starts = [], []
+    for _ in range(n):
+        k = int(rng.integers(k_range[0], k_hi + 1))
+        target = rng.uniform(-8, 8, 2)
+        static = [
+            (tuple(rng.uniform(-10, 10, 2)), float(rng.uniform(0.2, 1.0)))
+            for _ in range(rng.integers(0, dims.n_static + 1))
+        ]
+        static = [(c, r) for c, r in static if np.hypot(*c) > 2.2 + r + 0.3]
+        dynamic = [
+            (tuple(rng.uniform(-10, 10, 2)), tuple(rng.uniform(-1, 1, 2)), 0.4)
+            for _ in range(rng.integers(0, dims.n_dynamic + 1))
+        ]
+        envs.append(make_env(dims, target, k, static, dynamic))
+        starts.append(float(rng.uniform(-np.pi, np.pi)))
+    return envs, starts
+
+
+def stack(trees):
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return Params().as_arrays()
+
+
+def test_derived_limits_for_the_papers_payload(params):
+    env = make_env(params.dims, (5.0, 0.0), 6)
+    sys = make_system(params, env.robot_mask)
+    assert float(sys.r_max) == pytest.approx(2.1213, abs=1e-3)  # SPEC D3: 2.12 m
+    assert float(sys.r_min) == pytest.approx(1.585, abs=2e-3)  # SPEC D3: ≈ 1.585 m
+    assert float(sys.d_des) == pytest.approx(4.72, abs=1e-2)  # SPEC §2.1
+    assert float(sys.n_rows) == 2 and float(sys.n_cols) == 3
+
+
+def rollout(params, env, state, steps):
+    step = jax.jit(planner.plan_step)
+    records = []
+    for _ in range(steps):
+        state, rec = step(params, env, state)
+        records.append(rec)
+    return state, records
+
+
+def _finite(tree) -> bool:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return all(
+        bool(jnp.all(jnp.isfinite(x)))
+        for x in leaves
+        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+    )
+
+
+def test_no_nan_on_1000_random_environments(params):
+    envs, starts = random_envs(1000, params.dims, seed=1)
+    env = stack(envs)
+    init = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
+    state = init(params, env, jnp.zeros(2), jnp.asarray(starts))
+    step = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
+    for _ in range(5):
+        state, rec = step(params, env, state)
+        assert _finite(state) and _finite(rec)
+
+
+def test_vmap_equals_a_loop(params):
+    envs, starts = random_envs(6, params.dims, seed=2)
+    init = jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0))
+    state = init(params, stack(envs), jnp.zeros(2), jnp.asarray(starts))
+    step_b = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
+    step_1 = jax.jit(planner.plan_step)
+    batched, _ = step_b(params, stack(envs), state)
+    for i, env in enumerate(envs):
+        s_i = jax.tree_util.tree_map(lambda x, i=i: x[i], state)
+        one, _ = step_1(params, env, s_i)
+        got = jax.tree_util.tree_map(lambda x, i=i: x[i], batched)
+        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
+def test_padded_team_equals_unpadded(params):
+    small = params.with_dims(k_max=4)
+    big = params.with_dims(k_max=8)
+    for k in (2, 3, 4):
+        e_small = make_env(small.dims, (6.0, 2.0), k, [((3.0, 3.5), 0.5)])
+        e_big = make_env(big.dims, (6.0, 2.0), k, [((3.0, 3.5), 0.5)])
+        s_small = planner.initial_state(small, e_small, jnp.zeros(2), 0.3)
+        s_big = planner.initial_state(big, e_big, jnp.zeros(2), 0.3)
+        s_small, r_small = rollout(small, e_small, s_small, 5)
+        s_big, r_big = rollout(big, e_big, s_big, 5)
+        np.testing.assert_allclose(s_small.x_B, s_big.x_B, atol=1e-5)
+        np.testing.assert_allclose(s_small.x_k[:k], s_big.x_k[:k], atol=1e-5)
+        np.testing.assert_allclose(s_small.theta[:k], s_big.theta[:k], atol=1e-4)
+        np.testing.assert_allclose(r_small[-1].u_k[:k], r_big[-1].u_k[:k], atol=1e-4)
+
+
+def test_second_call_does_not_recompile(params):
+    traces = []
+
+    def counted(p, e, s):
+        traces.append(1)
+        return planner.plan_step(p, e, s)
+
+    step = jax.jit(jax.vmap(counted, in_axes=(None, 0, 0)))
+    envs, starts = random_envs(8, params.dims, seed=3)
+    init = jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0))
+    state = init(params, stack(envs), jnp.zeros(2), jnp.asarray(starts))
+    state, _ = step(params, stack(envs), state)
+    envs2, _ = random_envs(8, params.dims, seed=4)
+    other = params.with_overrides(dvb_w_u=0.7, F_max=2.0).as_arrays()
+    step(other, stack(envs2), state)
+    assert len(traces) == 1
