@@ -36,13 +36,27 @@ LOST_MARGIN = 1.0  # m: the target is lost beyond d_des + this
 GRASP_TOL = 1e-3  # m: a wrist further than this from its grasp point is unreachable
 DVB_TOL = 1e-3  # m: containment excess counted as "payload outside the DVB"
 CLEARANCE_KEYS = (
-    "payload_static", "payload_dynamic", "base_static", "base_dynamic", "base_base",
-    "arm_obstacle", "arm_arm",
-)  # fmt: skip
+    "payload_static",
+    "payload_dynamic",
+    "base_static",
+    "base_dynamic",
+    "base_base",
+    "arm_obstacle",
+    "arm_arm",
+)
+# OSQP's SolverStatus values (the QP issue's contract); -1 = the layer reported none
 STATUS_NAMES = {
-    1: "solved", 2: "solved_inaccurate", 3: "primal_infeasible", 4: "primal_infeasible_inaccurate",
-    5: "dual_infeasible", 6: "dual_infeasible_inaccurate", 7: "max_iter_reached", -1: "unknown",
-}  # fmt: skip
+    1: "solved",
+    2: "solved_inaccurate",
+    3: "primal_infeasible",
+    4: "primal_infeasible_inaccurate",
+    5: "dual_infeasible",
+    6: "dual_infeasible_inaccurate",
+    7: "max_iter_reached",
+    8: "time_limit_reached",
+    9: "non_convex",
+    11: "unsolved",
+}
 
 
 # --- elementary geometry ------------------------------------------------------
@@ -85,26 +99,30 @@ def polygon_disc_clearance(points, mask, centre, radius):
     return hull_signed_distance(points, mask, centre) - radius
 
 
-def segment_segment_distance(p1, q1, p2, q2, eps: float = 1e-12):
+def segment_segment_distance(p1, q1, p2, q2):
     """Exact distance between segments [p1, q1] and [p2, q2] (3-D or 2-D).
 
-    Closed form of the closest-point problem (clamped parameters s, t; after
-    Ericson, *Real-Time Collision Detection* §5.1.9): s from the unclamped
-    line–line solution, t from s, then s again where t was clamped. Parallel
-    and zero-length segments take the degenerate branches; every division goes
-    through ``safe.divide``, so values and gradients stay finite.
+    Closed form: either the closest pair is interior to both segments, where
+    it is the line–line solution ``s = (b f − c e)/(a e − b²)`` (then ``t``
+    and ``s`` re-projected onto [0, 1], so it is always a real pair of
+    points), or one of its points is an endpoint, covered by the four
+    endpoint–segment distances. The minimum of the five is exact, also for
+    parallel, (nearly) parallel and zero-length segments, where the line–line
+    candidate degrades but the endpoint ones are exact; divisions go through
+    ``safe.divide``, so values and gradients stay finite.
     """
     d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a, e, f = jnp.dot(d1, d1), jnp.dot(d2, d2), jnp.dot(d2, r)
-    b, c = jnp.dot(d1, d2), jnp.dot(d1, r)
-    denom = a * e - b * b
-    general = denom > 1e-6 * a * e + eps  # not (nearly) parallel
-    s = jnp.where(general, jnp.clip(safe.divide(b * f - c * e, denom), 0.0, 1.0), 0.0)
-    s = jnp.where(a > eps, s, 0.0)
-    t = jnp.where(e > eps, safe.divide(b * s + f, e), 0.0)
-    t_cl = jnp.clip(t, 0.0, 1.0)
-    s = jnp.where((t != t_cl) & (a > eps), jnp.clip(safe.divide(b * t_cl - c, a), 0.0, 1.0), s)
-    return safe.norm(p1 + s * d1 - (p2 + t_cl * d2))
+    a, e, b = jnp.dot(d1, d1), jnp.dot(d2, d2), jnp.dot(d1, d2)
+    c, f = jnp.dot(d1, r), jnp.dot(d2, r)
+    s = jnp.clip(safe.divide(b * f - c * e, a * e - b * b), 0.0, 1.0)
+    t = jnp.clip(safe.divide(b * s + f, e), 0.0, 1.0)
+    s = jnp.clip(safe.divide(b * t - c, a), 0.0, 1.0)
+    interior = safe.norm(p1 + s * d1 - (p2 + t * d2))
+    ends = jnp.stack([
+        point_segment_distance(p1, p2, q2), point_segment_distance(q1, p2, q2),
+        point_segment_distance(p2, p1, q1), point_segment_distance(q2, p1, q1),
+    ])  # fmt: skip
+    return jnp.minimum(interior, jnp.min(ends))
 
 
 def _masked_min(x, mask):

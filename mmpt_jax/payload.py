@@ -1,0 +1,387 @@
+"""Payload roll planning (paper §IV-B, eq. 9; SPEC §1, §2.5, decision D3).
+
+Legend. The payload P is a convex body given by its hull vertices ``v_i``
+(``vertices``, (V, 3), padded, ``mask``) in the payload frame: x along the
+length L, y along the width W, z up; the cuboid L×W×T is the 8-vertex case
+(:func:`cuboid_vertices`). ``phi`` is the roll about the local x axis,
+``omega`` its rate, ``phi(n+1) = phi(n) + dt·omega(n)`` (eq. 9c). The paper's
+``T̂_P^F`` (roll, translate, project to the ground) is modelled with the
+payload's yaw equal to the DVB's and its centre above the DVB centroid plus
+a constant ``centre_offset`` (o_x, o_y) in the DVB frame, so vertex v lands
+at ``(o_x + v_x, o_y + v_y cos phi − v_z sin phi)`` and ``Reg_B(n) p ≤ b_B(n)``
+(eq. 9b) is ``|o_x + v_x| ≤ l_B/2`` and ``|o_y + v_y cos phi − v_z sin phi| ≤
+w_B(n)/2``. Index decision: the horizon has H_p steps, decision
+``omega(0..H_p−1)``, states ``phi(1..H_p)``, and ``widths[n] = w_B(n+1)``;
+the paper's extra ``omega(H_p)`` would act on a phi beyond the horizon.
+The objective is eq. 9a, ``Σ w1 phi(n+1)² + w2 omega(n)²``.
+
+Algorithm (why it is exact). The containment constraint is non-convex in
+phi (the cuboid's half width ``(W/2)cos phi + (T/2)sin phi`` first rises,
+then falls), but it acts on one scalar per step, so its feasible set in
+``[0, phi_max]`` is a union of intervals, found per step by a grid and
+bisection: a *top* interval ``[b_n, phi_max]`` (non-empty by D3) and, when
+the level payload fits, a *bottom* interval ``[0, a_n]``. On these interval
+boxes the problem is a strictly convex QP in omega. (1) Solve the relaxed QP
+(bottom and top merged) by projected gradient (FISTA) on the augmented
+Lagrangian of the phi boxes, projecting omega onto ``|omega| ≤ omega_max``
+(exact: a clip), from the smallest feasible roll per step; omega is the
+variable because the objective is well conditioned there. (2) Polish as OSQP
+does: guess the active set from the iterate and solve the equality QP's KKT
+system, a few primal-dual active-set rounds. (3) Where a step has two
+intervals, pick the one nearer the relaxed roll and polish again. (4) Repair
+forward in time so that ``0 ≤ phi ≤ phi_max`` and ``|omega| ≤ omega_max``
+hold exactly, and keep the best candidate. Rolls a rate-limited plan cannot
+reach are replaced by the nearest reachable ones, which makes an infeasible
+width sequence return the least-violation plan (each step's containment
+violation the smallest any plan can achieve), flagged ``feasible = False``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mmpt_jax import safe
+
+Array = Any
+
+FEAS_TOL = 1e-4  # containment violation (m) below which a plan counts as feasible
+_GRID = 33  # grid points on [0, phi_max] that locate the feasible intervals
+_BISECT = 30  # bisection steps per interval end (grid cell / 2**30)
+_GRID_TOL = 1e-7  # m; a vertex exactly on the DVB edge counts as inside
+_AL_BETA = 4.0  # penalty = beta × the objective's curvature in phi
+_AL_INNER = 5  # projected-gradient steps between multiplier updates
+_POLISH = 5  # active-set rounds of the polish
+_KKT_EPS = 1e-9  # quasi-definite regularisation: the KKT matrix is never singular
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class RollInfo:
+    """What the roll solver reports (OSQP style).
+
+    | field         | shape | meaning                                              |
+    |---------------|-------|------------------------------------------------------|
+    | objective     | ()    | eq. 9a at the returned plan                          |
+    | max_violation | ()    | worst containment violation over the horizon (m)     |
+    | feasible      | ()    | bool: max_violation ≤ FEAS_TOL                       |
+    | iterations    | ()    | projected-gradient iterations run (int32)            |
+    """
+
+    objective: Array
+    max_violation: Array
+    feasible: Array
+    iterations: Array
+
+
+# --- geometry -------------------------------------------------------------
+
+
+def cuboid_vertices(L, W, T) -> Array:
+    """The 8 vertices (±L/2, ±W/2, ±T/2) of the cuboid payload, shape (8, 3)."""
+    signs = jnp.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    half = 0.5 * jnp.stack(jnp.broadcast_arrays(*map(jnp.asarray, (L, W, T))))
+    return signs * half
+
+
+def _lateral(vertices: Array, phi: Array, offset_y=0.0) -> Array:
+    """Projected lateral coordinate o_y + v_y cos phi − v_z sin phi per vertex."""
+    return offset_y + vertices[:, 1] * jnp.cos(phi) - vertices[:, 2] * jnp.sin(phi)
+
+
+def _half_extent(vertices: Array, mask: Array, phi: Array, offset_y=0.0) -> Array:
+    """max_v |lateral|; padded vertices give 0, which never wins (|·| ≥ 0)."""
+    return jnp.max(jnp.where(mask, jnp.abs(_lateral(vertices, phi, offset_y)), 0.0))
+
+
+def projected_half_width(vertices: Array, mask: Array, phi: Array) -> Array:
+    """Half width of the rolled payload's ground projection, max_v |v_y cos phi − v_z sin phi|."""
+    return _half_extent(vertices, mask, phi)
+
+
+def min_width(vertices: Array, mask: Array, phi_max: Array) -> Array:
+    """D3: the projected width at full roll, W cos phi_max + T sin phi_max for the cuboid."""
+    return 2.0 * projected_half_width(vertices, mask, phi_max)
+
+
+def _excess(vertices, mask, phi, width, offset_y):
+    """Lateral containment violation (m, > 0 outside) of one step at roll phi."""
+    return _half_extent(vertices, mask, phi, offset_y) - 0.5 * width
+
+
+# --- feasible intervals per step --------------------------------------------
+
+
+def _bisect(excess, inside, outside):
+    """Boundary between a feasible and an infeasible roll; returns the feasible end."""
+
+    def body(_, ends):
+        a, b = ends
+        mid = 0.5 * (a + b)
+        ok = excess(mid) <= _GRID_TOL
+        return jnp.where(ok, mid, a), jnp.where(ok, b, mid)
+
+    return jax.lax.fori_loop(0, _BISECT, body, (inside, outside))[0]
+
+
+def _refine(excess, phi, active):
+    """One Newton step on excess(phi) = 0 at a bisected boundary.
+
+    Its value barely moves, but it carries the implicit-function gradient
+    d phi / d w_B = (1/2) / excess'(phi) to the widths (bisection has none).
+    """
+    phi0 = jax.lax.stop_gradient(phi)
+    slope = jax.grad(excess)(phi0)
+    step = safe.divide(excess(phi0), slope)
+    return jnp.where(active, phi0 - step + jax.lax.stop_gradient(step), phi)
+
+
+def _intervals(vertices, mask, width, offset_y, phi_max):
+    """One step's feasible set: top interval [b, phi_max], bottom [0, a] if has_low.
+
+    If the whole range fits, a = phi_max and b = 0. If not even phi_max fits
+    (width below D3's w_min), b is the least-violation roll on the grid.
+    """
+    excess = lambda p: _excess(vertices, mask, p, width, offset_y)
+    grid = jnp.linspace(0.0, 1.0, _GRID) * phi_max
+    ex = jax.vmap(excess)(grid)
+    ok = ex <= _GRID_TOL
+    idx = jnp.arange(_GRID)
+    last_bad = jnp.max(jnp.where(ok, -1, idx))  # -1: everything fits
+    first_bad = jnp.min(jnp.where(ok, idx, _GRID))  # _GRID: everything fits
+    top_bad = last_bad >= _GRID - 1
+    lb = jnp.clip(last_bad, 0, _GRID - 2)
+    b = _bisect(excess, grid[lb + 1], grid[lb])
+    b = _refine(excess, b, (last_bad >= 0) & ~top_bad)
+    b = jnp.where(last_bad < 0, 0.0, jnp.where(top_bad, grid[jnp.argmin(ex)], b))
+    fb = jnp.clip(first_bad, 1, _GRID - 1)
+    a = _refine(excess, _bisect(excess, grid[fb - 1], grid[fb]), first_bad < _GRID)
+    has_low = ok[0]
+    a = jnp.where(first_bad >= _GRID, phi_max, jnp.where(has_low, a, 0.0))
+    return b, has_low, a
+
+
+# --- the convex QP on interval boxes -----------------------------------------
+
+
+def _roll(phi0, omega, dt):
+    return phi0 + dt * jnp.cumsum(omega)
+
+
+def _objective(phi0, omega, w1, w2, dt):
+    return w1 * jnp.sum(_roll(phi0, omega, dt) ** 2) + w2 * jnp.sum(omega**2)
+
+
+def _reachable(phi0, lo, hi, delta):
+    """Tighten the boxes: what a rate-limited plan from phi0 can and must do.
+
+    ``lo_eff`` lowers unreachable lower bounds to the highest reachable roll
+    phi0 + n·delta (the least-violation rule). ``lo_req`` / ``hi_req`` add
+    what later steps imply (phi(n) ≥ lo(k) − (k−n)·delta), so that a forward
+    pass that clips each step into them never gets stuck.
+    """
+    n = jnp.arange(1, lo.shape[0] + 1, dtype=lo.dtype)
+    lo_eff = jnp.minimum(lo, phi0 + n * delta)
+
+    def back(nxt, box):
+        lo_n = jnp.maximum(box[0], nxt[0] - delta)
+        hi_n = jnp.minimum(box[1], nxt[1] + delta)
+        return (lo_n, hi_n), (lo_n, hi_n)
+
+    _, (lo_req, hi_req) = jax.lax.scan(back, (lo_eff[-1], hi[-1]), (lo_eff, hi), reverse=True)
+    return lo_eff, lo_req, hi_req
+
+
+def _repair(phi0, omega, lo, hi, omega_max, phi_max, dt):
+    """Forward pass: clip omega(n) so that the rate and range hold exactly,
+    and phi(n+1) lies in [lo(n), hi(n)] wherever that is still possible."""
+
+    def step(phi, x):
+        om, l, h = x
+        hard_lo = jnp.maximum(-omega_max, -phi / dt)
+        hard_hi = jnp.minimum(omega_max, (phi_max - phi) / dt)
+        soft_lo = jnp.clip((l - phi) / dt, hard_lo, hard_hi)
+        soft_hi = jnp.clip((h - phi) / dt, soft_lo, hard_hi)
+        om = jnp.clip(om, soft_lo, soft_hi)
+        return jnp.clip(phi + dt * om, 0.0, phi_max), om
+
+    return jax.lax.scan(step, phi0, (omega, lo, hi))[1]
+
+
+def _al_pg(phi0, omega, lo, hi, w1, w2, omega_max, dt, iters: int):
+    """FISTA on the augmented Lagrangian of lo ≤ phi ≤ hi, omega clipped to its box.
+
+    The multipliers are updated (and momentum restarted) every _AL_INNER
+    steps. Returns omega and the multiplier estimates the polish starts from.
+    """
+    horizon = lo.shape[0]
+    rho = _AL_BETA * 2.0 * (w1 + w2 / dt**2)
+    lam_max = 1.0 / (4.0 * math.sin(math.pi / (4 * horizon + 2)) ** 2)  # ‖cumsum‖²
+    step = 1.0 / (2.0 * w2 + (2.0 * w1 + rho) * dt**2 * lam_max)
+
+    def grad(om, lam_lo, lam_hi):
+        phi = _roll(phi0, om, dt)
+        m_lo = rho * jnp.maximum(0.0, lo - phi + lam_lo / rho)
+        m_hi = rho * jnp.maximum(0.0, phi - hi + lam_hi / rho)
+        g_phi = 2.0 * w1 * phi - m_lo + m_hi
+        return 2.0 * w2 * om + dt * jnp.cumsum(g_phi[::-1])[::-1], m_lo, m_hi
+
+    def body(k, s):
+        om, y, t, lam_lo, lam_hi = s
+        om_new = jnp.clip(y - step * grad(y, lam_lo, lam_hi)[0], -omega_max, omega_max)
+        t_new = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * t * t))
+        y = om_new + (t - 1.0) / t_new * (om_new - om)
+        update = (k % _AL_INNER) == _AL_INNER - 1
+        _, m_lo, m_hi = grad(om_new, lam_lo, lam_hi)
+        lam_lo = jnp.where(update, m_lo, lam_lo)
+        lam_hi = jnp.where(update, m_hi, lam_hi)
+        return om_new, jnp.where(update, om_new, y), jnp.where(update, 1.0, t_new), lam_lo, lam_hi
+
+    zero = jnp.zeros_like(lo)
+    om, _, _, lam_lo, lam_hi = jax.lax.fori_loop(0, iters, body, (omega, omega, 1.0, zero, zero))
+    g, m_lo, m_hi = grad(om, lam_lo, lam_hi)
+    nu = jnp.where(jnp.abs(om) >= omega_max, -g, 0.0)  # box multipliers: the pushing gradient
+    return om, m_hi - m_lo, nu
+
+
+def _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt):
+    """Equality QP: phi(n) = tgt_phi where act_phi, omega(n) = tgt_om where act_om.
+
+    KKT system [[P, Aᵀ], [A, −E]] with E = I on inactive rows (their
+    multipliers vanish) and E = eps·I on active ones: quasi-definite, so it
+    is always solvable, and dependent constraint pairs do no harm.
+    """
+    h = tgt_phi.shape[0]
+    cum = jnp.tril(jnp.ones((h, h), tgt_phi.dtype))
+    eye = jnp.eye(h, dtype=tgt_phi.dtype)
+    p_mat = 2.0 * w2 * eye + 2.0 * w1 * dt**2 * cum.T @ cum
+    q = 2.0 * w1 * dt * phi0 * jnp.sum(cum, axis=0)
+    s, r = act_phi.astype(p_mat.dtype), act_om.astype(p_mat.dtype)
+    zero = jnp.zeros_like(eye)
+    kkt = jnp.block(
+        [
+            [p_mat, dt * cum.T, eye],
+            [s[:, None] * dt * cum, -jnp.diag(1.0 - s + _KKT_EPS * s), zero],
+            [jnp.diag(r), zero, -jnp.diag(1.0 - r + _KKT_EPS * r)],
+        ]
+    )
+    rhs = jnp.concatenate([-q, s * (tgt_phi - phi0), r * tgt_om])
+    sol = jnp.linalg.solve(kkt, rhs)
+    return sol[:h], sol[h : 2 * h], sol[2 * h :]
+
+
+def _polish(phi0, omega, mu, nu, boxes, w1, w2, omega_max, phi_max, dt):
+    """Primal-dual active-set rounds from (omega, mu, nu); keep the best repaired plan.
+
+    A constraint is taken active when its multiplier plus c × its violation
+    is positive (the semismooth-Newton rule); every round's KKT solution is
+    repaired and scored, so a wrong active set can only be ignored, never
+    returned.
+    """
+    lo, hi, lo_req, hi_req = boxes
+    c_phi = 2.0 * (w1 + w2 / dt**2)
+    c_om = 2.0 * (w2 + w1 * dt**2)
+
+    def score(om):
+        phi = _roll(phi0, om, dt)
+        viol = jnp.maximum(0.0, jnp.max(jnp.maximum(lo - phi, phi - hi)))
+        return _objective(phi0, om, w1, w2, dt), viol
+
+    tol = 100.0 * jnp.finfo(omega.dtype).eps
+
+    def better(a, b):  # lower violation first, then lower objective
+        tie = a[1] <= jnp.maximum(b[1], tol)
+        return (tie & (a[0] < b[0])) | (a[1] < b[1] - tol)
+
+    best = (_repair(phi0, omega, lo_req, hi_req, omega_max, phi_max, dt), mu, nu)
+    best_score = score(best[0])
+    for _ in range(_POLISH):
+        phi = _roll(phi0, omega, dt)
+        s_lo, s_hi = -mu + c_phi * (lo - phi), mu + c_phi * (phi - hi)
+        s_up, s_dn = nu + c_om * (omega - omega_max), -nu - c_om * (omega + omega_max)
+        act_phi, tgt_phi = (s_lo > 0) | (s_hi > 0), jnp.where(s_lo >= s_hi, lo, hi)
+        act_om = (s_up > 0) | (s_dn > 0)
+        tgt_om = jnp.where(s_up >= s_dn, omega_max, -omega_max)
+        omega, mu, nu = _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt)
+        cand = (_repair(phi0, omega, lo_req, hi_req, omega_max, phi_max, dt), mu, nu)
+        cand_score = score(cand[0])
+        take = better(cand_score, best_score)
+        best, best_score = _select(take, (cand, cand_score), (best, best_score))
+    return best
+
+
+def _select(take, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(take, x, y), a, b)
+
+
+def _boxes(phi0, lo, hi, delta):
+    lo_eff, lo_req, hi_req = _reachable(phi0, lo, hi, delta)
+    return lo_eff, hi, lo_req, hi_req
+
+
+def _consistent(phi0, lo, hi, delta):
+    """Can a rate-limited plan from phi0 meet every box? (forward interval pass)"""
+
+    def step(reach, box):
+        r_lo = jnp.maximum(box[0], reach[0] - delta)
+        r_hi = jnp.minimum(box[1], reach[1] + delta)
+        return (r_lo, r_hi), r_lo <= r_hi + 1e-9
+
+    return jnp.all(jax.lax.scan(step, (phi0, phi0), (lo, hi))[1])
+
+
+# --- the planner's entry point -------------------------------------------------
+
+
+def plan_roll(
+    phi0, widths, l_B, vertices, mask, w1, w2, phi_max, omega_max, dt,
+    iters: int, centre_offset=(0.0, 0.0),
+):  # fmt: skip
+    """Plan the roll over H_p = len(widths) steps (SPEC §2.5). Unbatched; vmap outside.
+
+    Args: phi0 the current roll (clipped into [0, phi_max]); widths (H_p,),
+    ``widths[n] = w_B(n+1)``; l_B the DVB length; vertices (V, 3) and mask
+    (V,) the payload hull; w1, w2 the weights; iters (a Python int) the
+    projected-gradient iterations. Returns ``phi`` (H_p+1,) from phi(0),
+    ``omega`` (H_p,) and a :class:`RollInfo`. The planner uses ``phi[1]``.
+    """
+    widths = jnp.asarray(widths)
+    dtype = widths.dtype
+    phi0 = jnp.clip(jnp.asarray(phi0, dtype), 0.0, phi_max)
+    o_x, o_y = centre_offset
+    delta = dt * omega_max
+    b, has_low, a = jax.vmap(lambda w: _intervals(vertices, mask, w, o_y, phi_max))(widths)
+    hole = has_low & (a < b)
+
+    # (1)+(2): the relaxed problem, bottom and top intervals merged.
+    boxes = _boxes(phi0, jnp.where(has_low, 0.0, b), jnp.full_like(b, phi_max), delta)
+    start = _repair(phi0, jnp.full_like(b, -omega_max), *boxes[2:], omega_max, phi_max, dt)
+    omega, mu, nu = _al_pg(phi0, start, boxes[0], boxes[1], w1, w2, omega_max, dt, iters)
+    solve = lambda om, mu, nu, bx: _polish(phi0, om, mu, nu, bx, w1, w2, omega_max, phi_max, dt)
+    omega, mu, nu = solve(omega, mu, nu, boxes)
+
+    # (3): one interval per step, the one nearer the relaxed roll; all-top if
+    # that choice is not rate-consistent (the top intervals always are).
+    low = hole & (_roll(phi0, omega, dt) <= 0.5 * (a + b))
+    lo = jnp.where(has_low & ~hole, 0.0, jnp.where(low, 0.0, b))
+    hi = jnp.where(low, a, phi_max)
+    ok = _consistent(phi0, lo, hi, delta)
+    lo, hi = jnp.where(ok, lo, jnp.where(hole, b, lo)), jnp.where(ok, hi, phi_max)
+    omega, _, _ = solve(omega, mu, nu, _boxes(phi0, lo, hi, delta))
+
+    phi = jnp.concatenate([phi0[None], _roll(phi0, omega, dt)])
+    phi = jnp.clip(phi, 0.0, phi_max)  # float rounding of the cumulative sum only
+    lateral = jax.vmap(lambda p, w: _excess(vertices, mask, p, w, o_y))(phi[1:], widths)
+    along = jnp.max(jnp.where(mask, jnp.abs(o_x + vertices[:, 0]), 0.0)) - 0.5 * l_B
+    violation = jnp.maximum(0.0, jnp.maximum(jnp.max(lateral), along))
+    info = RollInfo(
+        objective=_objective(phi0, omega, w1, w2, dt),
+        max_violation=violation,
+        feasible=violation <= FEAS_TOL,
+        iterations=jnp.asarray(iters, jnp.int32),
+    )
+    return phi, omega, info
