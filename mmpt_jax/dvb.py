@@ -140,19 +140,26 @@ def yaw_step(params: Params, psi, psi_TB):
     return jnp.clip(params.yaw_gain * safe.wrap(psi_TB - psi), -lim, lim)
 
 
-def dvb_qp(params: Params, H: int, x0, x_Bd, f) -> qp.QP:
-    """§2.4: the condensed DVB MPC for controls u_B(0..H)."""
+def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0) -> qp.QP:
+    """§2.4: the condensed DVB MPC for controls u_B(0..H).
+
+    The centroid's bounds are the workspace shrunk by ``margin`` (the planner
+    passes r_max, so that the whole DVB, and with it every base's region,
+    stays inside the workspace).
+    """
     n = H + 1
     m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
     ref = jnp.broadcast_to(x_Bd, (n, 2))
-    ws = params.workspace
+    ws = params.workspace - margin
     return mpc.mpc_qp(m, x0, ref, f, -params.dvb_u_max, params.dvb_u_max, -ws, ws)
 
 
-def solve_dvb(params: Params, dims: Dims, x0, x_Bd, f, warm: QPWarm, settings: qp.Settings):
+def solve_dvb(
+    params: Params, dims: Dims, x0, x_Bd, f, warm: QPWarm, settings: qp.Settings, margin=0.0
+):
     """Solve the DVB QP; on infeasibility keep the clamped least-violation u."""
     H = dims.horizon
-    problem = dvb_qp(params, H, x0, x_Bd, f)
+    problem = dvb_qp(params, H, x0, x_Bd, f, margin)
     sol = qp.solve(problem, settings, warm_start=_warm(warm))
     u = jnp.clip(sol.x.reshape(H + 1, 2), -params.dvb_u_max, params.dvb_u_max)
     m = mpc.condensed_mpc(H + 1, params.dt, params.dvb_w_u, params.dvb_w_x)
@@ -172,7 +179,9 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     f, f_dyn, f_sta, f_ang, f_e, w = horizon_fields(
         params, sys, env, x_plan, state.f_prev, state.w_B, H
     )
-    u, x_next, sol = solve_dvb(params, dims, state.x_B, x_Bd, f, state.dvb_warm, settings)
+    u, x_next, sol = solve_dvb(
+        params, dims, state.x_B, x_Bd, f, state.dvb_warm, settings, sys.r_max
+    )
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)
     r = half_diagonal(sys.l_B, w)

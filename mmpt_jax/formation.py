@@ -7,9 +7,9 @@ per robot. Robot k's region ``Reg_k(n) x ≤ b_k(n)`` is its cell shrunk by the
 base radius plus a margin, intersected with a box inside the arm's horizontal
 reach around its grasp point ``g_k(n)`` and kept outboard of the grasp point
 where the cell leaves room (away from the shoulder singularity). Regions are
-axis-aligned boxes in the DVB frame, i.e. four half-planes in the world, given
-to the QP as two two-sided rows ``lo ≤ e_i(n)·x ≤ hi`` with ``e_1, e_2`` the
-DVB's axes. ``x_ref,k(n)`` is the region's centre. The formation MPC of robot
+axis-aligned boxes in the DVB frame, i.e. four half-planes in the world. The
+QP is written in the frame of the DVB's next yaw, where they become plain
+state bounds (``body_frame_bounds``). ``x_ref,k(n)`` is the region's centre. The formation MPC of robot
 k (§2.8) tracks it under ``x_k(n+1) = x_k(n) + dt (u_k(n) + f_k)`` with the
 elbow repulsion ``f_k`` (§2.7) held constant; its control box is halved while
 ``f_k`` is non-zero. Everything is written for one robot and vmapped over k.
@@ -117,15 +117,32 @@ def regions(params: Params, sys: System, k, x_B, psi, w, phi) -> Regions:
     return Regions(*jax.vmap(one)(x_B, psi, w, phi))
 
 
-def halfplanes(x_B, psi, reg: Regions, active):
-    """The region as two two-sided rows per step: lo ≤ e_i(n)·x ≤ hi."""
-    e1 = jnp.stack([jnp.cos(psi), jnp.sin(psi)], axis=-1)
-    e2 = jnp.stack([-jnp.sin(psi), jnp.cos(psi)], axis=-1)
-    normals = jnp.stack([e1, e2], axis=1)  # (n, 2, 2)
-    offset = jnp.einsum("nij,nj->ni", normals, x_B)
-    lo = jnp.where(active, offset + reg.lo, -jnp.inf)
-    hi = jnp.where(active, offset + reg.hi, jnp.inf)
-    return normals, lo, hi
+def body_frame_bounds(x_B, psi, reg: Regions, psi_1):
+    """The regions as boxes in the frame of the DVB's next yaw ``psi_1``.
+
+    The formation QP is solved in the frame rotated by psi(1) (the executed
+    yaw after this step), where the region of step 1 is exactly an
+    axis-aligned box. A later step's region is rotated by
+    ``δ = psi(n) − psi(1)`` in that frame; it is replaced by the largest
+    axis-aligned box with the same centre and aspect that fits inside it (an
+    inner approximation, so cells stay disjoint). Returns the centres
+    (n, 2) and the boxes lo, hi (n, 2), in frame-1 coordinates.
+    """
+    R1t = rot2(psi_1).T
+
+    def one(x_n, psi_n, lo, hi):
+        c_loc, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        centre = R1t @ (x_n + rot2(psi_n) @ c_loc)
+        d = safe.wrap(psi_n - psi_1)
+        cd, sd = jnp.abs(jnp.cos(d)), jnp.abs(jnp.sin(d))
+        a, b = half[0], half[1]
+        s = jnp.minimum(
+            safe.divide(a, a * cd + b * sd), safe.divide(b, a * sd + b * cd)
+        )
+        s = jnp.where((a > 0) & (b > 0), jnp.minimum(s, 1.0), 0.0)
+        return centre, centre - s * half, centre + s * half
+
+    return jax.vmap(one)(x_B, psi, reg.lo, reg.hi)
 
 
 def elbow_field(params: Params, elbows, robot_mask):
@@ -136,22 +153,36 @@ def elbow_field(params: Params, elbows, robot_mask):
     )
 
 
-def formation_qp(params: Params, n: int, x0, reg: Regions, f_k, hp, u_max, active):
-    """§2.8: robot k's condensed QP over n = Hr+1 controls."""
+def formation_qp(params: Params, n: int, x0, f, ref, lo, hi, u_max, active) -> qp.QP:
+    """§2.8: robot k's condensed QP over n = Hr+1 controls, in the psi(1) frame.
+
+    The region boxes are the state bounds (so A is the plain condensed A,
+    shared by every robot of every environment); an absent robot's QP has no
+    bounds and its own position as reference, so it returns u = 0.
+    """
     m = mpc.condensed_mpc(n, params.dt, params.form_w_u, params.form_w_x)
-    f = jnp.broadcast_to(f_k, (n, 2))
-    ref = jnp.where(active, reg.x_ref, x0)
     big = jnp.where(active, 1.0, jnp.inf)
-    ws = params.workspace * big
-    return mpc.mpc_qp(m, x0, ref, f, -u_max * big, u_max * big, -ws, ws, halfplanes=hp)
+    ref = jnp.where(active, ref, x0)
+    lo = jnp.where(active, lo, -jnp.inf)
+    hi = jnp.where(active, hi, jnp.inf)
+    f = jnp.broadcast_to(f, (n, 2))
+    return mpc.mpc_qp(m, x0, ref, f, -u_max * big, u_max * big, lo, hi)
 
 
-def solve_robot(params: Params, n: int, x0, reg, f_k, hp, active, warm: QPWarm, settings):
-    """Solve robot k's formation QP; returns (u (n,2), x (n,2), solution)."""
+def solve_robot(params: Params, n: int, x0, f_k, bounds, psi_1, active, warm: QPWarm, settings):
+    """Solve robot k's formation QP; returns world-frame (u (n,2), x (n,2)).
+
+    Controls are limited per axis of the base's own frame (its yaw is the
+    DVB's, psi(1) after this step); the limit is halved while the elbow field
+    is non-zero (§2.8).
+    """
+    ref, lo, hi = bounds
+    R1 = rot2(psi_1)
+    x0_b, f_b = R1.T @ x0, R1.T @ f_k
     u_max = jnp.where(safe.norm(f_k) > 0.0, 0.5, 1.0) * params.base_u_max
-    problem = formation_qp(params, n, x0, reg, f_k, hp, u_max, active)
+    problem = formation_qp(params, n, x0_b, f_b, ref, lo, hi, u_max, active)
     sol = qp.solve(problem, settings, warm_start=qp.Solution(warm.x, warm.z, warm.y, None))
-    u = jnp.clip(sol.x.reshape(n, 2), -u_max, u_max)
+    u_b = jnp.clip(sol.x.reshape(n, 2), -u_max, u_max)
     m = mpc.condensed_mpc(n, params.dt, params.form_w_u, params.form_w_x)
-    x = mpc.mpc_states(m, x0, u, jnp.broadcast_to(f_k, (n, 2)))
-    return u, x, sol, u_max
+    x_b = mpc.mpc_states(m, x0_b, u_b, jnp.broadcast_to(f_b, (n, 2)))
+    return u_b @ R1.T, x_b @ R1.T, sol, u_max

@@ -182,39 +182,56 @@ def _pair_mask(robot_mask):
     return upper & robot_mask[:, None] & robot_mask[None, :]
 
 
+def _link_segments(links, robot_mask):
+    """Links shoulder–elbow and elbow–wrist as (2K, 3) start / end points."""
+    shoulder, elbow, wrist = links
+    start = jnp.stack([shoulder, elbow], 1).reshape(-1, 3)
+    end = jnp.stack([elbow, wrist], 1).reshape(-1, 3)
+    owner = jnp.repeat(jnp.arange(shoulder.shape[0]), 2)
+    return start, end, owner, robot_mask[owner]
+
+
+def _arm_clearances(params, env, links):
+    """Links vs obstacle axes (2-D segment–point, (2K, M+N)) and vs other robots'
+    links (3-D segment–segment, (2K, 2K), upper triangle over robots)."""
+    a, b, owner, live = _link_segments(links, env.robot_mask)
+    obs_c = jnp.concatenate([env.static_c, env.dyn_p])
+    obs_r = jnp.concatenate([env.static_r, env.dyn_r])
+    obs_m = jnp.concatenate([env.static_mask, env.dyn_mask])
+    to_axis = jax.vmap(jax.vmap(point_segment_distance, (0, None, None)), (None, 0, 0))
+    arm_obs = to_axis(obs_c, a[:, :2], b[:, :2]) - params.link_radius - obs_r[None]
+    pairs = jax.vmap(jax.vmap(segment_segment_distance, (None, None, 0, 0)), (0, 0, None, None))
+    arm_arm = pairs(a, b, a, b) - 2.0 * params.link_radius
+    other = live[:, None] & live[None] & (owner[:, None] < owner[None])
+    return (arm_obs, live[:, None] & obs_m[None]), (arm_arm, other)
+
+
+def _base_clearances(params, env, x_k):
+    """Base discs vs static (K, M) and dynamic (K, N) obstacles and each other (K, K)."""
+    rm = env.robot_mask
+    to = lambda c, r: safe.norm(x_k[:, None] - c[None], axis=-1) - params.base_radius - r[None]
+    bb = safe.norm(x_k[:, None] - x_k[None], axis=-1) - 2.0 * params.base_radius
+    return (
+        (to(env.static_c, env.static_r), rm[:, None] & env.static_mask[None]),
+        (to(env.dyn_p, env.dyn_r), rm[:, None] & env.dyn_mask[None]),
+        (bb, _pair_mask(rm)),
+    )
+
+
 def obstacle_clearances(params, sys, env: Any, x_B, psi_B, phi, x_k, links):
     """Every clearance, per entry, with masks: a dict name -> (value, mask)."""
     pts = payload_world(sys.vertices, x_B, psi_B, phi, params.payload_height)[:, :2]
-    vm = sys.vertex_mask
     disc = jax.vmap(polygon_disc_clearance, (None, None, 0, 0))
-    rm, sm, dm = env.robot_mask, env.static_mask, env.dyn_mask
-    base_to = lambda cs, rs: (
-        safe.norm(x_k[:, None] - cs[None], axis=-1) - (params.base_radius + rs[None])
-    )
-    bb = safe.norm(x_k[:, None] - x_k[None], axis=-1) - 2.0 * params.base_radius
-    shoulder, elbow, wrist = links
-    seg_a = jnp.stack([shoulder, elbow], 1).reshape(-1, 3)  # (2K, 3): link starts
-    seg_b = jnp.stack([elbow, wrist], 1).reshape(-1, 3)
-    seg_robot = jnp.repeat(jnp.arange(x_k.shape[0]), 2)
-    seg_mask = rm[seg_robot]
-    obs_c = jnp.concatenate([env.static_c, env.dyn_p])
-    obs_r = jnp.concatenate([env.static_r, env.dyn_r])
-    obs_m = jnp.concatenate([sm, dm])
-    to_axis = jax.vmap(jax.vmap(point_segment_distance, (0, None, None)), (None, 0, 0))(
-        obs_c, seg_a[:, :2], seg_b[:, :2]
-    )  # (2K, M+N)
-    arm_obs = to_axis - params.link_radius - obs_r[None]
-    seg_seg = jax.vmap(jax.vmap(segment_segment_distance, (None, None, 0, 0)), (0, 0, None, None))
-    aa = seg_seg(seg_a, seg_b, seg_a, seg_b) - 2.0 * params.link_radius
-    aa_mask = seg_mask[:, None] & seg_mask[None] & (seg_robot[:, None] < seg_robot[None])
+    base_static, base_dynamic, base_base = _base_clearances(params, env, x_k)
+    arm_obstacle, arm_arm = _arm_clearances(params, env, links)
     return {
-        "payload_static": (disc(pts, vm, env.static_c, env.static_r), sm),
-        "payload_dynamic": (disc(pts, vm, env.dyn_p, env.dyn_r), dm),
-        "base_static": (base_to(env.static_c, env.static_r), rm[:, None] & sm[None]),
-        "base_dynamic": (base_to(env.dyn_p, env.dyn_r), rm[:, None] & dm[None]),
-        "base_base": (bb, _pair_mask(rm)),
-        "arm_obstacle": (arm_obs, seg_mask[:, None] & obs_m[None]),
-        "arm_arm": (aa, aa_mask),
+        "payload_static": (disc(pts, sys.vertex_mask, env.static_c, env.static_r), env.static_mask),
+        "payload_dynamic": (disc(pts, sys.vertex_mask, env.dyn_p, env.dyn_r), env.dyn_mask),
+        "base_static": base_static,
+        "base_dynamic": base_dynamic,
+        "base_base": base_base,
+        "arm_obstacle": arm_obstacle,
+        "arm_arm": arm_arm,
     }
 
 
@@ -236,7 +253,7 @@ class Metrics:
     | target_distance    | ()    | ‖x_B − x_T‖ (m)                                   |
     | target_lost        | ()    | target_distance > d_des + 1 m                    |
     | joint_speed        | (K,)  | each robot's fastest joint (rad/s; 0 if absent)  |
-    | dvb_effort, base_effort | () | ‖u_B(0)‖ and the largest ‖u_k(0)‖ (m/s)      |
+    | dvb_effort, base_effort | () | ‖u_B(0)‖, largest ‖u_k(0) + f_k‖ (m/s)       |
     | r_B, w_B, phi      | ()    | executed DVB scale, width, payload roll          |
     | dvb_status, roll_status | () | QP / solver status codes (-1: not reported)  |
     | form_status        | (K,)  | each robot's formation QP status                 |

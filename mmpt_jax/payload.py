@@ -28,7 +28,8 @@ Lagrangian of the phi boxes, projecting omega onto ``|omega| ≤ omega_max``
 variable because the objective is well conditioned there. (2) Polish as OSQP
 does: guess the active set from the iterate and solve the equality QP's KKT
 system, a few primal-dual active-set rounds. (3) Where a step has two
-intervals, pick the one nearer the relaxed roll and polish again. (4) Repair
+intervals, try three choices (the interval nearer the relaxed roll, all
+bottom, all top), polish each and keep the best. (4) Repair
 forward in time so that ``0 ≤ phi ≤ phi_max`` and ``|omega| ≤ omega_max``
 hold exactly, and keep the best candidate. Rolls a rate-limited plan cannot
 reach are replaced by the nearest reachable ones, which makes an infeasible
@@ -51,7 +52,7 @@ Array = Any
 
 FEAS_TOL = 1e-4  # containment violation (m) below which a plan counts as feasible
 _GRID = 33  # grid points on [0, phi_max] that locate the feasible intervals
-_BISECT = 30  # bisection steps per interval end (grid cell / 2**30)
+_BISECT = 20  # bisection steps per interval end (grid cell / 2**20 ≈ 4e-8 rad)
 _GRID_TOL = 1e-7  # m; a vertex exactly on the DVB edge counts as inside
 _AL_BETA = 4.0  # penalty = beta × the objective's curvature in phi
 _AL_INNER = 5  # projected-gradient steps between multiplier updates
@@ -168,8 +169,13 @@ def _intervals(vertices, mask, width, offset_y, phi_max):
 # --- the convex QP on interval boxes -----------------------------------------
 
 
+def _cumsum(x):
+    """Cumulative sum as a triangular matmul: much faster than a scan on CPU."""
+    return jnp.tril(jnp.ones((x.shape[0], x.shape[0]), x.dtype)) @ x
+
+
 def _roll(phi0, omega, dt):
-    return phi0 + dt * jnp.cumsum(omega)
+    return phi0 + dt * _cumsum(omega)
 
 
 def _objective(phi0, omega, w1, w2, dt):
@@ -228,7 +234,7 @@ def _al_pg(phi0, omega, lo, hi, w1, w2, omega_max, dt, iters: int):
         m_lo = rho * jnp.maximum(0.0, lo - phi + lam_lo / rho)
         m_hi = rho * jnp.maximum(0.0, phi - hi + lam_hi / rho)
         g_phi = 2.0 * w1 * phi - m_lo + m_hi
-        return 2.0 * w2 * om + dt * jnp.cumsum(g_phi[::-1])[::-1], m_lo, m_hi
+        return 2.0 * w2 * om + dt * _cumsum(g_phi[::-1])[::-1], m_lo, m_hi
 
     def body(k, s):
         om, y, t, lam_lo, lam_hi = s
@@ -274,6 +280,22 @@ def _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt):
     return sol[:h], sol[h : 2 * h], sol[2 * h :]
 
 
+def _independent(act_phi, act_om):
+    """Drop rate rows that the active roll rows already fix.
+
+    Between two active roll rows (phi(0) counts as one) the rolls fix the sum
+    of the omegas; if every omega there is also at its bound, one of those
+    rows is redundant or contradicts the others, so the last is dropped.
+    """
+
+    def step(all_at_bound, rows):
+        a_phi, a_om = rows
+        run = all_at_bound & a_om
+        return jnp.where(a_phi, True, run), a_om & ~(a_phi & run)
+
+    return jax.lax.scan(step, jnp.array(True), (act_phi, act_om))[1]
+
+
 def _polish(phi0, omega, mu, nu, boxes, w1, w2, omega_max, phi_max, dt):
     """Primal-dual active-set rounds from (omega, mu, nu); keep the best repaired plan.
 
@@ -297,21 +319,24 @@ def _polish(phi0, omega, mu, nu, boxes, w1, w2, omega_max, phi_max, dt):
         tie = a[1] <= jnp.maximum(b[1], tol)
         return (tie & (a[0] < b[0])) | (a[1] < b[1] - tol)
 
-    best = (_repair(phi0, omega, lo_req, hi_req, omega_max, phi_max, dt), mu, nu)
-    best_score = score(best[0])
-    for _ in range(_POLISH):
+    def round_(_, carry):
+        omega, mu, nu, best, best_score = carry
         phi = _roll(phi0, omega, dt)
         s_lo, s_hi = -mu + c_phi * (lo - phi), mu + c_phi * (phi - hi)
         s_up, s_dn = nu + c_om * (omega - omega_max), -nu - c_om * (omega + omega_max)
         act_phi, tgt_phi = (s_lo > 0) | (s_hi > 0), jnp.where(s_lo >= s_hi, lo, hi)
-        act_om = (s_up > 0) | (s_dn > 0)
+        act_om = _independent(act_phi, (s_up > 0) | (s_dn > 0))
         tgt_om = jnp.where(s_up >= s_dn, omega_max, -omega_max)
         omega, mu, nu = _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt)
         cand = (_repair(phi0, omega, lo_req, hi_req, omega_max, phi_max, dt), mu, nu)
         cand_score = score(cand[0])
         take = better(cand_score, best_score)
         best, best_score = _select(take, (cand, cand_score), (best, best_score))
-    return best
+        return omega, mu, nu, best, best_score
+
+    best = (_repair(phi0, omega, lo_req, hi_req, omega_max, phi_max, dt), mu, nu)
+    carry = (omega, mu, nu, best, score(best[0]))
+    return jax.lax.fori_loop(0, _POLISH, round_, carry)[3]
 
 
 def _select(take, a, b):
@@ -321,6 +346,27 @@ def _select(take, a, b):
 def _boxes(phi0, lo, hi, delta):
     lo_eff, lo_req, hi_req = _reachable(phi0, lo, hi, delta)
     return lo_eff, hi, lo_req, hi_req
+
+
+def _choose(phi0, b, has_low, a, low, phi_max, delta):
+    """Boxes for one choice of interval per step (``low`` where a step has two).
+
+    A choice that no rate-limited plan can meet falls back to the top
+    intervals, which always can (up to the least-violation rule).
+    """
+    hole = has_low & (a < b)
+    low = hole & low
+    lo = jnp.where(has_low & ~hole, 0.0, jnp.where(low, 0.0, b))
+    hi = jnp.where(low, a, phi_max)
+    ok = _consistent(phi0, lo, hi, delta)
+    return jnp.where(ok, lo, jnp.where(hole, b, lo)), jnp.where(ok, hi, phi_max)
+
+
+def _score(phi0, omega, widths, vertices, mask, offset_y, w1, w2, dt):
+    """(objective, worst lateral containment violation in m) of a plan."""
+    phi = _roll(phi0, omega, dt)
+    lateral = jax.vmap(lambda p, w: _excess(vertices, mask, p, w, offset_y))(phi, widths)
+    return _objective(phi0, omega, w1, w2, dt), jnp.maximum(0.0, jnp.max(lateral))
 
 
 def _consistent(phi0, lo, hi, delta):
@@ -355,31 +401,35 @@ def plan_roll(
     o_x, o_y = centre_offset
     delta = dt * omega_max
     b, has_low, a = jax.vmap(lambda w: _intervals(vertices, mask, w, o_y, phi_max))(widths)
-    hole = has_low & (a < b)
 
-    # (1)+(2): the relaxed problem, bottom and top intervals merged.
-    boxes = _boxes(phi0, jnp.where(has_low, 0.0, b), jnp.full_like(b, phi_max), delta)
-    start = _repair(phi0, jnp.full_like(b, -omega_max), *boxes[2:], omega_max, phi_max, dt)
-    omega, mu, nu = _al_pg(phi0, start, boxes[0], boxes[1], w1, w2, omega_max, dt, iters)
-    solve = lambda om, mu, nu, bx: _polish(phi0, om, mu, nu, bx, w1, w2, omega_max, phi_max, dt)
-    omega, mu, nu = solve(omega, mu, nu, boxes)
+    # (1): projected gradient on the relaxed problem (both intervals merged).
+    relaxed = _boxes(phi0, jnp.where(has_low, 0.0, b), jnp.full_like(b, phi_max), delta)
+    start = _repair(phi0, jnp.full_like(b, -omega_max), *relaxed[2:], omega_max, phi_max, dt)
+    omega, mu, nu = _al_pg(phi0, start, relaxed[0], relaxed[1], w1, w2, omega_max, dt, iters)
 
-    # (3): one interval per step, the one nearer the relaxed roll; all-top if
-    # that choice is not rate-consistent (the top intervals always are).
-    low = hole & (_roll(phi0, omega, dt) <= 0.5 * (a + b))
-    lo = jnp.where(has_low & ~hole, 0.0, jnp.where(low, 0.0, b))
-    hi = jnp.where(low, a, phi_max)
-    ok = _consistent(phi0, lo, hi, delta)
-    lo, hi = jnp.where(ok, lo, jnp.where(hole, b, lo)), jnp.where(ok, hi, phi_max)
-    omega, _, _ = solve(omega, mu, nu, _boxes(phi0, lo, hi, delta))
+    # (2)+(3): where a step has two intervals, try three choices (the one
+    # nearer the relaxed roll, all bottom, all top), polish each, keep the best.
+    near = _roll(phi0, omega, dt) <= 0.5 * (a + b)
+    choices = jnp.stack([near, jnp.ones_like(near), jnp.zeros_like(near)])
+
+    def candidate(low):
+        lo, hi = _choose(phi0, b, has_low, a, low, phi_max, delta)
+        bx = _boxes(phi0, lo, hi, delta)
+        om = _polish(phi0, omega, mu, nu, bx, w1, w2, omega_max, phi_max, dt)[0]
+        return om, _score(phi0, om, widths, vertices, mask, o_y, w1, w2, dt)
+
+    cands, scores = jax.vmap(candidate)(choices)
+    # least violation first (all feasible ones tie), then the cheapest
+    best = jnp.lexsort((scores[0], jnp.maximum(scores[1], FEAS_TOL)))[0]
+    omega = cands[best]
 
     phi = jnp.concatenate([phi0[None], _roll(phi0, omega, dt)])
     phi = jnp.clip(phi, 0.0, phi_max)  # float rounding of the cumulative sum only
-    lateral = jax.vmap(lambda p, w: _excess(vertices, mask, p, w, o_y))(phi[1:], widths)
+    objective, lateral = _score(phi0, omega, widths, vertices, mask, o_y, w1, w2, dt)
     along = jnp.max(jnp.where(mask, jnp.abs(o_x + vertices[:, 0]), 0.0)) - 0.5 * l_B
-    violation = jnp.maximum(0.0, jnp.maximum(jnp.max(lateral), along))
+    violation = jnp.maximum(lateral, along)
     info = RollInfo(
-        objective=_objective(phi0, omega, w1, w2, dt),
+        objective=objective,
         max_violation=violation,
         feasible=violation <= FEAS_TOL,
         iterations=jnp.asarray(iters, jnp.int32),

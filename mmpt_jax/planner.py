@@ -74,11 +74,11 @@ class Record:
 
 
 def dvb_settings(params: Params) -> qp.Settings:
-    return qp.Settings(iters=params.dims.dvb_iters)
+    return qp.Settings(iters=params.dims.dvb_iters, row_rho=False)
 
 
 def formation_settings(params: Params) -> qp.Settings:
-    return qp.Settings(iters=params.dims.formation_iters)
+    return qp.Settings(iters=params.dims.formation_iters, row_rho=False)
 
 
 def _pad_to(x, n: int):
@@ -107,9 +107,9 @@ def plan_formation(params: Params, sys: System, env: Env, state: State, plan, ph
 
     def robot(k, x0, fk, active, warm):
         reg = formation.regions(params, sys, k, x_B, psi, w, phi_n)
-        hp = formation.halfplanes(x_B, psi, reg, active)
+        bounds = formation.body_frame_bounds(x_B, psi, reg, psi[0])
         u, x, sol, u_max = formation.solve_robot(
-            params, n, x0, reg, fk, hp, active, warm, settings
+            params, n, x0, fk, bounds, psi[0], active, warm, settings
         )
         return reg, u, x, sol, u_max
 
@@ -196,7 +196,7 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
         f_prev=jnp.zeros((n_dvb, 2), dtype),
         x_k=x_k, psi_k=psi_k, theta=theta, elbows=elbows,
         dvb_warm=_zero_warm(2 * n_dvb, 4 * n_dvb, dtype),
-        form_warm=jax.vmap(lambda _: _zero_warm(2 * n_form, 6 * n_form, dtype))(
+        form_warm=jax.vmap(lambda _: _zero_warm(2 * n_form, 4 * n_form, dtype))(
             jnp.arange(K)
         ),
         step=jnp.zeros((), jnp.int32),

@@ -72,26 +72,36 @@ class QP:
 
 @dataclass(frozen=True)
 class Settings:
-    """Solver settings. ``iters``, ``scaling`` and ``implicit_diff`` are static.
+    """Solver settings. ``iters``, ``scaling``, ``implicit_diff``, ``check_every`` are static.
 
     ``iters``: fixed ADMM iteration count; ``scaling``: Ruiz iterations (0 off);
     ``implicit_diff``: backward pass through the active-set KKT system instead of
-    through the unrolled iterations. The rest are traced (changing them never
-    recompiles): ``rho`` (fixed step), ``sigma``, ``alpha`` (over-relaxation),
+    through the unrolled iterations; ``check_every``: test the tolerances every
+    that many iterations (and at the last), like OSQP's ``check_termination``,
+    so ``Info.iter`` is a multiple of it (1 gives the exact first iteration);
+    ``row_rho``: OSQP's per-row ρ (larger on equality rows, tiny on free rows,
+    classified from l and u at run time). ``row_rho=False`` uses one ρ on
+    every row, so the factorisation depends on P and A only: for problems
+    known to have inequality rows only (the MPC families) it needs no run-time
+    classification and stays shared under any nesting of ``vmap``.
+    The rest are traced (changing them never recompiles): ``rho`` (fixed
+    step), ``sigma``, ``alpha`` (over-relaxation),
     ``eps_abs``/``eps_rel`` (termination), ``eps_prim_inf``/``eps_dual_inf``
     (infeasibility certificates).
     """
 
-    rho: Any = 2.0
+    rho: Any = 4.0
     sigma: Any = 1e-6
     alpha: Any = 1.6
     eps_abs: Any = 1e-4
     eps_rel: Any = 1e-4
     eps_prim_inf: Any = 1e-4
     eps_dual_inf: Any = 1e-4
-    iters: int = 40
+    iters: int = 100
     scaling: int = 0
     implicit_diff: bool = False
+    check_every: int = 5
+    row_rho: bool = True
 
 
 @dataclass(frozen=True)
@@ -130,7 +140,7 @@ jax.tree_util.register_dataclass(
         "eps_prim_inf",
         "eps_dual_inf",
     ],
-    meta_fields=["iters", "scaling", "implicit_diff"],
+    meta_fields=["iters", "scaling", "implicit_diff", "check_every", "row_rho"],
 )
 jax.tree_util.register_dataclass(
     Info, data_fields=["status", "iter", "obj_val", "prim_res", "dual_res"], meta_fields=[]
@@ -152,15 +162,13 @@ class _Scaling:
 @dataclass(frozen=True)
 class _Iterate:
     """The ADMM carry, batch on the last axis: ``x`` (n,B), ``z, y`` (m,B) and
-    the products ``Ax``, ``Px``, ``Aᵀy`` kept for the residuals; ``hit`` (B,)
+    ``Ax`` kept by linearity for the residuals; ``hit`` (B,)
     the first iteration that met the tolerances; ``conv`` (B,) met now."""
 
     x: Array
     z: Array
     y: Array
     Ax: Array
-    Px: Array
-    Aty: Array
     hit: Array
     conv: Array
 
@@ -198,8 +206,10 @@ def _ruiz(P: Array, A: Array, iters: int) -> _Scaling:
     return _Scaling(P=c * P, A=A, D=D, E=E, c=c)
 
 
-def _row_rho(l_s: Array, u_s: Array, rho: Array) -> Array:
-    """OSQP's per-row ρ from the scaled bounds (§5.2)."""
+def _row_rho(l_s: Array, u_s: Array, rho: Array, per_row: bool = True) -> Array:
+    """OSQP's per-row ρ from the scaled bounds (§5.2); uniform if not per_row."""
+    if not per_row:
+        return jnp.full(l_s.shape, rho, jnp.result_type(l_s, rho))
     free = (l_s <= -INF) & (u_s >= INF)
     eq = (u_s - l_s) < RHO_TOL
     return jnp.where(free, RHO_MIN, jnp.where(eq, RHO_EQ_OVER_RHO_INEQ * rho, rho))
@@ -217,18 +227,29 @@ def _kkt_inverse(sc: _Scaling, rho_vec: Array, sigma: Array) -> Array:
 # ----------------------------------------------------------------------------- ADMM
 
 
+def _mv(M: Array, v: Array) -> Array:
+    """M v with the batch on the last axis of v: one (r×c)·(c×B) product."""
+    return M @ v
+
+
+def _mtv(M: Array, v: Array) -> Array:
+    """Mᵀ v, batch last."""
+    return M.T @ v
+
+
 def _inf_norm(v: Array) -> Array:
     return jnp.max(jnp.abs(v), axis=0, initial=0.0)
 
 
 def _residuals(it: _Iterate, q_s: Array, sc: _Scaling):
     """Unscaled r_prim, r_dual and the norms their tolerances use (eqs. 29-30)."""
-    e_inv, d_inv = 1.0 / sc.E[:, None], 1.0 / sc.D[:, None]
+    e_inv, d_inv = 1.0 / sc.E, 1.0 / sc.D
+    Px, Aty = _mv(sc.P, it.x), _mtv(sc.A, it.y)
     prim = _inf_norm(e_inv * (it.Ax - it.z))
     prim_scale = jnp.maximum(_inf_norm(e_inv * it.Ax), _inf_norm(e_inv * it.z))
-    dual = _inf_norm(d_inv * (it.Px + q_s + it.Aty)) / sc.c
+    dual = _inf_norm(d_inv * (Px + q_s + Aty)) / sc.c
     dual_scale = jnp.maximum(
-        jnp.maximum(_inf_norm(d_inv * it.Px), _inf_norm(d_inv * it.Aty)), _inf_norm(d_inv * q_s)
+        jnp.maximum(_inf_norm(d_inv * Px), _inf_norm(d_inv * Aty)), _inf_norm(d_inv * q_s)
     )
     return prim, prim_scale, dual, dual_scale / sc.c
 
@@ -242,34 +263,35 @@ def _tolerances_hold(it: _Iterate, q_s, sc, s: Settings, factor=1.0) -> Array:
 
 def _admm_step(it: _Iterate, k, *, sc, Kinv, rho_vec, q_s, l_s, u_s, s: Settings) -> _Iterate:
     """One pass of Algorithm 1 (lines 3-7), batch on the last axis."""
-    rhs = s.sigma * it.x - q_s + sc.A.T @ (rho_vec * it.z - it.y)
-    xt = Kinv @ rhs  # line 3: x̃ from the reduced KKT system
-    zt = sc.A @ xt  # line 4: z̃ = A x̃
+    rhs = s.sigma * it.x - q_s + _mtv(sc.A, rho_vec * it.z - it.y)
+    xt = _mv(Kinv, rhs)  # line 3: x̃ from the reduced KKT system
+    zt = _mv(sc.A, xt)  # line 4: z̃ = A x̃
     x = s.alpha * xt + (1.0 - s.alpha) * it.x  # line 5
     z_relax = s.alpha * zt + (1.0 - s.alpha) * it.z
     z = jnp.clip(z_relax + it.y / rho_vec, l_s, u_s)  # line 6: Π onto [l, u]
     y = it.y + rho_vec * (z_relax - z)  # line 7
     Ax = s.alpha * zt + (1.0 - s.alpha) * it.Ax  # A x^{k+1}, no extra product
-    new = replace(it, x=x, z=z, y=y, Ax=Ax, Px=sc.P @ x, Aty=sc.A.T @ y)
-    conv = _tolerances_hold(new, q_s, sc, s)
+    new = replace(it, x=x, z=z, y=y, Ax=Ax)
+    # Termination test every `check_every` iterations and at the last one
+    # (OSQP's check_termination): it costs two more products (Px, Aᵀy).
+    check = lambda: _tolerances_hold(new, q_s, sc, s)
+    conv = lax.cond((k % s.check_every == 0) | (k == s.iters), check, lambda: it.conv & False)
     hit = jnp.where((it.hit == s.iters) & conv, k, it.hit)
     return replace(new, hit=hit, conv=conv)
 
 
 def _initial(sc: _Scaling, x0, z0, y0, batch: int, iters: int) -> _Iterate:
     """Scale a warm start (x̄ = D⁻¹x, z̄ = Ez, ȳ = cE⁻¹y), batch last."""
-    x = jnp.broadcast_to(x0 / sc.D[:, None], (x0.shape[0], batch))
-    z = jnp.broadcast_to(z0 * sc.E[:, None], (z0.shape[0], batch))
-    y = jnp.broadcast_to(y0 * sc.c / sc.E[:, None], (y0.shape[0], batch))
+    x = jnp.broadcast_to(x0 / sc.D, (x0.shape[0], batch))
+    z = jnp.broadcast_to(z0 * sc.E, (z0.shape[0], batch))
+    y = jnp.broadcast_to(y0 * sc.c / sc.E, (y0.shape[0], batch))
     hit = jnp.full((batch,), iters, jnp.int32)
-    return _Iterate(
-        x=x, z=z, y=y, Ax=sc.A @ x, Px=sc.P @ x, Aty=sc.A.T @ y, hit=hit, conv=hit < 0
-    )
+    return _Iterate(x=x, z=z, y=y, Ax=_mv(sc.A, x), hit=hit, conv=hit < 0)
 
 
 def _primal_infeasible(dy_s, sc, l, u, eps) -> Array:
     """Certificate of eq. 31 on δy (OSQP's projected, normalised form)."""
-    dy = sc.E[:, None] * dy_s / sc.c
+    dy = sc.E * dy_s / sc.c
     l_inf, u_inf = l <= -INF, u >= INF
     dy = jnp.where(u_inf, jnp.minimum(dy, 0.0), dy)
     dy = jnp.where(l_inf, jnp.maximum(dy, 0.0), dy)
@@ -280,18 +302,18 @@ def _primal_infeasible(dy_s, sc, l, u, eps) -> Array:
         + jnp.where(dy < 0, jnp.where(l_inf, 0.0, l) * dy, 0.0),
         axis=0,
     )
-    aty = (sc.A.T @ (dy / sc.E[:, None])) / sc.D[:, None]
+    aty = _mtv(sc.A, dy / sc.E) / sc.D
     return (norm > _DIV_TOL) & (support < -eps) & (_inf_norm(aty) < eps)
 
 
 def _dual_infeasible(last, prev, q_s, sc, l, u, eps) -> Array:
     """Certificate of eqs. 32-33 on δx."""
-    dx = sc.D[:, None] * (last.x - prev.x)
+    dx = sc.D * (last.x - prev.x)
     norm = _inf_norm(dx)
     inv = safe.divide(1.0, norm)
-    pdx = (last.Px - prev.Px) / (sc.D[:, None] * sc.c) * inv
+    pdx = _mv(sc.P, last.x - prev.x) / (sc.D * sc.c) * inv
     qdx = jnp.sum(q_s * (last.x - prev.x), axis=0) / sc.c * inv
-    adx = (last.Ax - prev.Ax) / sc.E[:, None] * inv
+    adx = (last.Ax - prev.Ax) / sc.E * inv
     rows_ok = ((u >= INF) | (adx <= eps)) & ((l <= -INF) | (adx >= -eps))
     return (norm > _DIV_TOL) & (_inf_norm(pdx) < eps) & (qdx < -eps) & jnp.all(rows_ok, axis=0)
 
@@ -300,20 +322,23 @@ def _box_bounds(A: Array, l: Array, u: Array, n: int):
     """Bounds on x implied by rows of A with a single nonzero (pure box rows)."""
     single = jnp.sum(A != 0, axis=1) == 1
     col = jnp.argmax(jnp.abs(A), axis=1)
-    a = jnp.where(single, jnp.take_along_axis(A, col[:, None], axis=1)[:, 0], 1.0)[:, None]
+    a = jnp.where(single, jnp.take_along_axis(A, col[:, None], axis=1)[:, 0], 1.0)
+    a = a.reshape(a.shape + (1,) * (l.ndim - 1))
     lo = jnp.where(a > 0, l / a, u / a)
     hi = jnp.where(a > 0, u / a, l / a)
     shape = (n,) + l.shape[1:]
     neg = jnp.full(shape, -jnp.inf, l.dtype)
-    x_lo = neg.at[col].max(jnp.where(single[:, None], lo, -jnp.inf))
-    x_hi = (-neg).at[col].min(jnp.where(single[:, None], hi, jnp.inf))
+    single = single.reshape(a.shape)
+    x_lo = neg.at[col].max(jnp.where(single, lo, -jnp.inf))
+    x_hi = (-neg).at[col].min(jnp.where(single, hi, jnp.inf))
     return x_lo, x_hi
 
 
-def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int):
-    """ADMM on batch-last data (q, l, u, warm: (·, B) or (·, 1)); P, A shared."""
-    q_s = sc.c * sc.D[:, None] * qp.q
-    l_s, u_s = sc.E[:, None] * qp.l, sc.E[:, None] * qp.u
+def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int, x_box):
+    """ADMM on batch-last data: q, l, u, warm, D, E as (·, B) or (·, 1); P, A,
+    Kinv shared (2-D) or batch-last (3-D); x_box the pure-box bounds on x."""
+    q_s = sc.c * sc.D * qp.q
+    l_s, u_s = sc.E * qp.l, sc.E * qp.u
     it0 = _initial(sc, *warm, batch, s.iters)
     step = lambda it, k: (
         _admm_step(it, k, sc=sc, Kinv=Kinv, rho_vec=rho_vec, q_s=q_s, l_s=l_s, u_s=u_s, s=s),
@@ -321,10 +346,10 @@ def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int):
     )
     prev, _ = lax.scan(step, it0, jnp.arange(1, s.iters, dtype=jnp.int32))
     last, _ = step(prev, jnp.int32(s.iters))
-    return _finish(qp, sc, s, q_s, last, prev)
+    return _finish(qp, sc, s, q_s, last, prev, x_box)
 
 
-def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate):
+def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate, x_box):
     """Status from the final iterate, unscaled and clipped solution."""
     l, u = qp.l, qp.u
     prim_inf = _primal_infeasible(last.y - prev.y, sc, l, u, s.eps_prim_inf)
@@ -336,15 +361,17 @@ def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Itera
         jnp.where(
             prim_inf,
             PRIMAL_INFEASIBLE,
-            jnp.where(dual_inf, DUAL_INFEASIBLE, jnp.where(loose, SOLVED_INACCURATE, MAX_ITER_REACHED)),
+            jnp.where(
+                dual_inf, DUAL_INFEASIBLE, jnp.where(loose, SOLVED_INACCURATE, MAX_ITER_REACHED)
+            ),
         ),
     ).astype(jnp.int32)
     prim, _, dual, _ = _residuals(last, q_s, sc)
-    x_lo, x_hi = _box_bounds(qp.A, l, u, qp.P.shape[0])
-    x = jnp.clip(sc.D[:, None] * last.x, x_lo, x_hi)
-    z = jnp.clip(last.z / sc.E[:, None], l, u)
-    y = sc.E[:, None] * last.y / sc.c
-    obj = 0.5 * jnp.sum(x * (qp.P @ x), axis=0) + jnp.sum(qp.q * x, axis=0)
+    x_lo, x_hi = x_box
+    x = jnp.clip(sc.D * last.x, x_lo, x_hi)
+    z = jnp.clip(last.z / sc.E, l, u)
+    y = sc.E * last.y / sc.c
+    obj = 0.5 * jnp.sum(x * _mv(qp.P, x), axis=0) + jnp.sum(qp.q * x, axis=0)
     info = Info(status=status, iter=last.hit, obj_val=obj, prim_res=prim, dual_res=dual)
     return Solution(x=x, z=z, y=y, info=info)
 
@@ -360,10 +387,12 @@ def _solve_one(qp: QP, s: Settings, warm) -> Solution:
     """Plain single-instance solve (factorisation included); vmap batches it."""
     qp = replace(qp, P=0.5 * (qp.P + qp.P.T))
     sc = _ruiz(qp.P, qp.A, s.scaling)
-    rho_vec = _row_rho(sc.E * qp.l, sc.E * qp.u, s.rho)
+    rho_vec = _row_rho(sc.E * qp.l, sc.E * qp.u, s.rho, s.row_rho)
     Kinv = _kkt_inverse(sc, rho_vec, s.sigma)
     cols = replace(qp, q=_column(qp.q), l=_column(qp.l), u=_column(qp.u))
-    sol = _core(cols, sc, Kinv, _column(rho_vec), s, tuple(map(_column, warm)), 1)
+    x_box = _box_bounds(qp.A, cols.l, cols.u, qp.P.shape[0])
+    sc = replace(sc, D=_column(sc.D), E=_column(sc.E))
+    sol = _core(cols, sc, Kinv, _column(rho_vec), s, tuple(map(_column, warm)), 1, x_box)
     return jax.tree_util.tree_map(lambda a: a[..., 0], sol)
 
 
@@ -375,10 +404,12 @@ def _solve_shared(qp_bl: QP, s: Settings, warm_bl, batch: int) -> Solution:
     """Batch-last fast path: one factorisation for the batch (rows of ρ uniform)."""
     P = 0.5 * (qp_bl.P + qp_bl.P.T)
     sc = _ruiz(P, qp_bl.A, s.scaling)
-    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho)
+    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho, s.row_rho)
     rho_vec = rho_all[:, :1]
     Kinv = _kkt_inverse(sc, rho_vec[:, 0], s.sigma)
-    sol = _core(replace(qp_bl, P=P), sc, Kinv, rho_vec, s, warm_bl, batch)
+    x_box = _box_bounds(qp_bl.A, qp_bl.l, qp_bl.u, P.shape[0])
+    sc = replace(sc, D=_column(sc.D), E=_column(sc.E))
+    sol = _core(replace(qp_bl, P=P), sc, Kinv, rho_vec, s, warm_bl, batch, x_box)
     return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), sol)
 
 
@@ -396,7 +427,10 @@ def _batch_rule(axis_size: int, in_batched, qp: QP, s: Settings, warm):
         tuple(0 if b else None for b in wb),
     )
     per_instance = lambda: jax.vmap(_solve_one, in_axes=axes)(qp, s, warm)
-    if qb.P or qb.A or any(jax.tree_util.tree_leaves(sb)):
+    if any(jax.tree_util.tree_leaves(sb)):
+        return per_instance(), sol_batched
+    warm_bl = tuple(_to_batch_last(w, b) for w, b in zip(warm, wb, strict=True))
+    if qb.P or qb.A:  # per-instance matrices: per-instance factorisations
         return per_instance(), sol_batched
     qp_bl = QP(
         P=qp.P,
@@ -405,12 +439,11 @@ def _batch_rule(axis_size: int, in_batched, qp: QP, s: Settings, warm):
         l=_to_batch_last(qp.l, qb.l),
         u=_to_batch_last(qp.u, qb.u),
     )
-    warm_bl = tuple(_to_batch_last(w, b) for w, b in zip(warm, wb, strict=True))
     shared = lambda: _solve_shared(qp_bl, s, warm_bl, axis_size)
-    if not (qb.l or qb.u):
+    if not (qb.l or qb.u) or not s.row_rho:
         return shared(), sol_batched
     sc = _ruiz(0.5 * (qp.P + qp.P.T), qp.A, s.scaling)
-    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho)
+    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho, s.row_rho)
     uniform = jnp.all(rho_all == rho_all[:, :1])
     return lax.cond(uniform, shared, per_instance), sol_batched
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import tomllib
 from collections.abc import Sequence
@@ -185,7 +186,17 @@ def _hold_problem(p: Params, K: int, phi: float) -> str | None:
 
 def geometry(sc: Scenario) -> Geometry:
     """The SPEC §1 check: the largest roll limit the arms can hold, or a refusal."""
-    p = scenario_params(sc.replace(phi_max_effective=None))
+    planner = tuple(sorted(sc.planner.items()))
+    return _geometry(sc.robots, tuple(sc.payload_size), sc.payload_height, planner)
+
+
+@functools.lru_cache(maxsize=256)
+def _geometry(robots: int, payload_size, payload_height: float, planner) -> Geometry:
+    sc = Scenario(
+        robots=robots, payload_size=payload_size, payload_height=payload_height,
+        planner=dict(planner),
+    )  # fmt: skip
+    p = scenario_params(sc)
     L, W, T = p.payload_length, p.payload_width, p.payload_thickness
     rows, cols, _, _ = cell_layout(sc.robots, L, W)
     s = p.base_radius + p.cell_margin
@@ -216,7 +227,7 @@ def geometry(sc: Scenario) -> Geometry:
 
 def _largest_roll(p: Params, K: int) -> tuple[float, str | None]:
     """Largest phi <= phi_max with every roll in [0, phi] holdable (grid + bisection)."""
-    grid = np.linspace(0.0, p.phi_max, 257)
+    grid = np.linspace(0.0, p.phi_max, 129)
     problems = [_hold_problem(p, K, float(f)) for f in grid]
     bad = [i for i, q in enumerate(problems) if q]
     if not bad:

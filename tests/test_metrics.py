@@ -3,7 +3,9 @@ and against brute force / SciPy where the answer is not obvious."""
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -20,6 +22,8 @@ from mmpt_jax.types import make_env
 hull_sd = jax.jit(jax.vmap(metrics.hull_signed_distance, (None, None, 0)))
 seg_seg = jax.jit(jax.vmap(metrics.segment_segment_distance))
 PARAMS = Params().as_arrays()
+ik = jax.jit(kinematics.inverse_kinematics)
+step_metrics = jax.jit(metrics.step_metrics)
 
 
 def cuboid(L, W, T):
@@ -179,9 +183,7 @@ def test_segment_segment_gradients_finite_and_match_fd():
         np.array(v, float)
         for v in ([0.1, 0.2, 0.0], [2.0, 0.3, 0.4], [1.0, -1.0, 1.0], [1.3, 1.2, 0.7])
     ]
-    grads = jax.grad(metrics.segment_segment_distance, argnums=(0, 1, 2, 3))(
-        *(jnp.array(v, jnp.float32) for v in x)
-    )
+    grads = g(*(jnp.array(v, jnp.float32) for v in x))
     f = lambda v: float(_brute_seg_seg(*v))
     for a in range(4):
         for i in range(3):
@@ -342,7 +344,7 @@ def _held_state(theta_offset=0.0):
     x_k = jnp.array([[0.0, 1.6], [0.0, -1.6], [0.0, 0.0]])
     centre = jnp.array([0.0, 0.0, 1.8])
     thetas = [
-        kinematics.inverse_kinematics(
+        ik(
             x_k[k],
             0.0,
             jnp.asarray(grasp[k]) + centre,
@@ -378,19 +380,19 @@ def test_step_metrics_on_a_held_payload():
     prev = prev_._replace(theta=prev_.theta.at[0, 0].add(0.05))
     env = make_env(
         Dims(k_max=3, n_static=1, n_dynamic=1),
-        (7.0, 0.0),
+        (5.0, 0.0),
         2,
         static=[((4.0, 0.0), 0.5)],
         dynamic=[((0.0, 3.0), (0.0, 0.0), 0.3)],
     )
-    m = jax.jit(lambda s: metrics.step_metrics(PARAMS, sys, env, prev, s, _record()))(new)
+    m = step_metrics(PARAMS, sys, env, prev, new, _record())
     assert float(m.payload_static) == pytest.approx(4.0 - 1.5 - 0.5, abs=1e-5)
     assert float(m.payload_dynamic) == pytest.approx(3.0 - 1.5 - 0.3, abs=1e-5)
     assert float(m.base_base) == pytest.approx(3.2 - 0.4, abs=1e-5)
     assert float(m.base_dynamic) == pytest.approx(1.4 - 0.5, abs=1e-5)
     assert int(m.ik_unreachable) == 0 and float(m.grasp_error) < 1e-4
     assert int(m.ik_flagged) == 0  # the padded robot's flag is masked out
-    assert float(m.tracking_error) == pytest.approx(abs(7.0 - 4.72), abs=1e-5)
+    assert float(m.tracking_error) == pytest.approx(abs(5.0 - 4.72), abs=1e-5)
     assert not bool(m.target_lost)
     np.testing.assert_allclose(m.joint_speed, [0.5, 0.0, 0.0], atol=1e-4)
     assert float(m.dvb_effort) == pytest.approx(0.5, abs=1e-6)
@@ -408,7 +410,7 @@ def test_step_metrics_flags_unreachable_and_lost():
     sys, new = _held_state(theta_offset=0.2)
     env = make_env(Dims(k_max=3, n_static=1, n_dynamic=1), (7.0, 0.0), 2)
     env = env.replace(target=jnp.array([10.0, 0.0]))
-    m = jax.jit(lambda s: metrics.step_metrics(PARAMS, sys, env, s, s, _record()))(new)
+    m = step_metrics(PARAMS, sys, env, new, new, _record())
     assert int(m.ik_unreachable) == 1 and float(m.grasp_error) > 0.1
     assert bool(m.target_lost)  # 10 m > d_des + 1
     assert float(m.payload_static) == math.inf  # nothing real to collide with
@@ -474,8 +476,6 @@ def test_summarize_counts_and_minima():
     assert s["plan_time_ms"]["p50"] == pytest.approx(50.5) and s["plan_time_ms"][
         "p99"
     ] == pytest.approx(99.01)
-    import json
-
     json.dumps(s)  # JSON-clean (no numpy scalars, no inf)
 
 
@@ -490,3 +490,33 @@ def test_summarize_batch_distributions():
     assert s["min_clearance"]["base_base"]["min"] == pytest.approx(-0.5)
     assert s["min_clearance"]["payload_dynamic"]["finite"] == 1  # env b has none
     assert s["qp_status"]["dvb"] == {"solved": 8}
+
+
+# --- END-TO-END: scenario -> planner -> world -> metrics (opt-in) ----------------------
+# Needs the finished planner and compiles the whole step (~20 s), so it runs only
+# with MMPT_E2E=1; the closed-loop tests of the rollout module cover it in CI.
+
+
+@pytest.mark.skipif(not os.environ.get("MMPT_E2E"), reason="opt-in: set MMPT_E2E=1")
+def test_end_to_end_paper_closed_loop():
+    from mmpt_jax import planner, scenarios, system, world
+
+    init = scenarios.to_arrays(scenarios.get_scenario("paper"))
+    params, env0 = init.params, init.env
+    sys = system.make_system(params, env0.robot_mask)
+
+    def step(carry, key):
+        state, w = carry
+        new, record = planner.plan_step(params, world.perceive(w, env0), state)
+        w = world.world_step(w, key, new.x_B, params.dt)
+        m = metrics.step_metrics(params, sys, world.perceive(w, env0), state, new, record)
+        return (new, w), m
+
+    state0 = planner.initial_state(params, env0, init.x_B0, init.psi_B0)
+    keys = jax.random.split(jax.random.key(0), 40)
+    _, ms = jax.jit(lambda s, w: jax.lax.scan(step, (s, w), keys))(state0, init.world)
+    summary = metrics.summarize(ms, dt=0.1, plan_time_ms=np.ones(40))
+    assert summary["steps"] == 40 and summary["nonfinite_steps"] == 0
+    assert summary["collisions"]["payload_static"] == 0
+    assert summary["collisions"]["base_base"] == 0
+    json.dumps(summary)

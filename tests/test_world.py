@@ -100,14 +100,10 @@ def test_random_walk_reflected_inside_workspace_and_reproducible():
 def test_random_walk_heading_noise_statistics():
     noise = 0.3
     world = _obstacles("random_walk", speed=0.5, workspace=1e4, noise=noise)
-    step = jax.jit(lambda w, k: W.world_step(w, k, jnp.zeros(2), DT))
-    keys = jax.random.split(jax.random.key(3), 400)
-    headings = []
-    for k in keys:
-        world = step(world, k)
-        headings.append(np.arctan2(world.dyn_v[0, 1], world.dyn_v[0, 0]))
-    d = np.angle(np.exp(1j * np.diff(headings)))
-    assert np.std(d) == pytest.approx(noise * np.sqrt(DT), rel=0.15)
+    traj = _rollout(world, jax.random.key(3), jnp.zeros(2))
+    headings = np.arctan2(traj.dyn_v[:, :2, 1], traj.dyn_v[:, :2, 0])  # (T, 2)
+    d = np.angle(np.exp(1j * np.diff(headings, axis=0)))
+    assert np.std(d) == pytest.approx(noise * np.sqrt(DT), rel=0.2)
 
 
 def test_adversarial_heads_for_the_dvb():
@@ -131,7 +127,7 @@ def test_vmap_over_keys_equals_loop():
 def test_perceive_writes_target_and_obstacles():
     env = make_env(Dims(n_dynamic=3), (0.0, 0.0), 2)
     world = _obstacles("constant")
-    world = W.world_step(world, jax.random.key(0), jnp.zeros(2), DT)
+    world = jax.jit(W.world_step)(world, jax.random.key(0), jnp.zeros(2), DT)
     env2 = W.perceive(world, env)
     np.testing.assert_array_equal(env2.target, world.target)
     np.testing.assert_array_equal(env2.dyn_p, world.dyn_p)

@@ -1,0 +1,470 @@
+"""``mmpt bench qp``: our batched ADMM (``mmpt_jax.qp``) against OSQP, side by side.
+
+Builds the two QP families of the planner (SPEC §2.4, the DVB MPC with H = 12,
+i.e. N = 13 controls; §2.8, the formation MPC with H_r = 5, N = 6 controls and
+two two-sided regional rows per step), solves them with OSQP in a loop (set up
+once, update q/l/u (and A), warm start) and with ``qp.solve`` jitted and vmapped,
+and writes ``results/bench_qp.json`` and ``results/bench_qp.md``. The family
+builders are public: the tests use the same instances.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+DVB = dict(n_steps=13, dt=0.1, w_u=0.5, w_x=1.0, u_max=2.0, x_max=30.0, f_max=2.5)
+FORMATION = dict(n_steps=6, dt=0.1, w_u=0.1, w_x=5.0, u_max=4.0, x_max=30.0)
+
+
+@dataclass(frozen=True)
+class Family:
+    """A batch of QPs: ``P`` (n,n) shared, ``q`` (B,n), ``A`` (m,n) or (B,m,n), ``l, u`` (B,m)."""
+
+    name: str
+    P: np.ndarray
+    q: np.ndarray
+    A: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return self.q.shape[0]
+
+    @property
+    def shared_A(self) -> bool:
+        return self.A.ndim == 2
+
+    def take(self, count: int) -> Family:
+        A = self.A if self.shared_A else self.A[:count]
+        return replace(self, q=self.q[:count], A=A, l=self.l[:count], u=self.u[:count])
+
+    def instance(self, i: int):
+        A = self.A if self.shared_A else self.A[i]
+        return self.P, self.q[i], A, self.l[i], self.u[i]
+
+
+def _to_family(name: str, qps) -> Family:
+    arr = lambda a: np.asarray(a, np.float32)
+    A = arr(qps.A)
+    if np.all(A == A[:1]):
+        A = A[0]
+    return Family(name, arr(qps.P[0]), arr(qps.q), A, arr(qps.l), arr(qps.u))
+
+
+def dvb_family(count: int, seed: int = 0, w_u: float | None = None, w_x: float | None = None):
+    """DVB MPC instances: start anywhere in the workspace, goal up to 8 m away
+    (controls saturate), field up to F_max (state bounds active near walls;
+    some instances are infeasible: the field beats the controls at a wall)."""
+    import jax
+
+    from mmpt_jax import mpc as M
+
+    c = DVB
+    rng = np.random.default_rng(seed)
+    N = c["n_steps"]
+    mpc = M.condensed_mpc(N, c["dt"], w_u or c["w_u"], w_x or c["w_x"])
+    x0 = rng.uniform(-c["x_max"] + 0.2, c["x_max"] - 0.2, (count, 2))
+    goal = np.clip(x0 + rng.uniform(-8.0, 8.0, (count, 2)), -c["x_max"], c["x_max"])
+    x_ref = np.repeat(goal[:, None, :], N, axis=1)
+    f = rng.normal(size=(count, 1, 2)) + 0.3 * rng.normal(size=(count, N, 2))
+    norm = np.linalg.norm(f, axis=-1, keepdims=True)
+    f = f * np.minimum(1.0, rng.uniform(0, c["f_max"], (count, 1, 1)) / np.maximum(norm, 1e-9))
+    b = c["u_max"], c["x_max"]
+    build = jax.vmap(lambda a, r, g: M.mpc_qp(mpc, a, r, g, -b[0], b[0], -b[1], b[1]))
+    return _to_family("dvb", build(*(np.float32(v) for v in (x0, x_ref, f))))
+
+
+def formation_family(count: int, seed: int = 1):
+    """Formation MPC instances: a rotated rectangular cell per step (four
+    half-planes as two two-sided rows along its axes), reference its centre,
+    start in or just outside the cell; controls halved where the field is nonzero."""
+    import jax
+
+    from mmpt_jax import mpc as M
+
+    c = FORMATION
+    rng = np.random.default_rng(seed)
+    N = c["n_steps"]
+    mpc = M.condensed_mpc(N, c["dt"], c["w_u"], c["w_x"])
+    centre0 = rng.uniform(-25, 25, (count, 1, 2))
+    drift = rng.uniform(-0.4, 0.4, (count, 1, 2)) * np.arange(1, N + 1)[None, :, None] * c["dt"]
+    centre = centre0 + drift
+    yaw = rng.uniform(-np.pi, np.pi, count)
+    axes = np.stack([np.cos(yaw), np.sin(yaw), -np.sin(yaw), np.cos(yaw)], -1).reshape(count, 2, 2)
+    normals = np.repeat(axes[:, None], N, axis=1)  # (B, N, 2 rows, 2)
+    half = rng.uniform(0.2, 0.8, (count, 1, 2))
+    mid = np.einsum("bnra,bna->bnr", normals, centre)
+    lo, hi = mid - half, mid + half
+    # start in the cell or up to 5 cm outside it (one step covers 0.2-0.4 m)
+    local = rng.uniform(-1.0, 1.0, (count, 2)) * (half[:, 0] + 0.05)
+    x0 = centre0[:, 0] + np.einsum("bra,br->ba", axes, local)
+    f = np.where(rng.uniform(size=(count, 1, 1)) < 0.5, 0.0, 1.0) * rng.uniform(
+        -1, 1, (count, 1, 2)
+    )
+    f = np.repeat(f, N, axis=1)
+    u_max = np.where(np.any(f[:, 0] != 0, axis=-1), 0.5, 1.0)[:, None] * c["u_max"]
+    x_max = c["x_max"]
+
+    def one(a, r, g, um, nr, lo_, hi_):
+        return M.mpc_qp(mpc, a, r, g, -um, um, -x_max, x_max, halfplanes=(nr, lo_, hi_))
+
+    args = (x0, centre, f, u_max, normals, lo, hi)
+    return _to_family("formation", jax.vmap(one)(*(np.float32(v) for v in args)))
+
+
+# ----------------------------------------------------------------------------- OSQP
+
+
+def _csc_pattern(A: np.ndarray):
+    """CSC of the union sparsity pattern of A (m,n) or (B,m,n), and its gather index."""
+    from scipy import sparse
+
+    mask = np.any(A != 0, axis=0) if A.ndim == 3 else A != 0
+    pattern = sparse.csc_matrix(mask.astype(float))
+    rows = pattern.indices
+    cols = np.repeat(np.arange(mask.shape[1]), np.diff(pattern.indptr))
+    return pattern, rows, cols
+
+
+def osqp_solve(fam: Family, eps: float, polish: bool = False, max_iter: int = 100_000):
+    """OSQP in a loop (set up once, update, warm start). Returns x, status, seconds."""
+    import osqp
+    from scipy import sparse
+
+    pattern, rows, cols = _csc_pattern(fam.A)
+    A0 = fam.A if fam.shared_A else fam.A[0]
+    A_csc = sparse.csc_matrix((A0[rows, cols].astype(float), pattern.indices, pattern.indptr))
+    solver = osqp.OSQP()
+    solver.setup(
+        P=sparse.csc_matrix(np.triu(fam.P.astype(float))),
+        q=fam.q[0].astype(float),
+        A=A_csc,
+        l=fam.l[0].astype(float),
+        u=fam.u[0].astype(float),
+        eps_abs=eps,
+        eps_rel=eps,
+        polishing=polish,
+        verbose=False,
+        max_iter=max_iter,
+    )
+    xs, status = np.zeros(fam.q.shape), np.zeros(fam.size, np.int32)
+    start = time.perf_counter()
+    for i in range(fam.size):
+        upd = dict(q=fam.q[i].astype(float), l=fam.l[i].astype(float), u=fam.u[i].astype(float))
+        if not fam.shared_A:
+            upd["Ax"] = fam.A[i][rows, cols].astype(float)
+        solver.update(**upd)
+        res = solver.solve(raise_error=False)
+        xs[i], status[i] = res.x, res.info.status_val
+    return xs, status, time.perf_counter() - start
+
+
+def osqp_reference(fam: Family):
+    """High-accuracy reference: eps 1e-9 with polishing (x, status)."""
+    x, status, _ = osqp_solve(fam, 1e-9, polish=True)
+    return x, status
+
+
+# ----------------------------------------------------------------------------- ours
+
+
+def qp_axes(fam: Family):
+    from mmpt_jax.qp import QP
+
+    return QP(P=None, q=0, A=None if fam.shared_A else 0, l=0, u=0)
+
+
+def batched_solver(fam: Family, settings):
+    """jit(vmap(solve)) over the family's batched fields."""
+    import jax
+
+    from mmpt_jax import qp as Q
+
+    return jax.jit(jax.vmap(lambda p: Q.solve(p, settings), in_axes=(qp_axes(fam),)))
+
+
+def as_qp(fam: Family):
+    import jax.numpy as jnp
+
+    from mmpt_jax.qp import QP
+
+    return QP(*(jnp.asarray(v) for v in (fam.P, fam.q, fam.A, fam.l, fam.u)))
+
+
+def accuracy(fam: Family, x: np.ndarray, x_ref: np.ndarray, ref_status: np.ndarray) -> dict:
+    """max|u − u_ref| over instances OSQP solved, and our constraint violation."""
+    ok = ref_status == 1
+    err = np.max(np.abs(x[ok].astype(float) - x_ref[ok]), axis=1)
+    A = fam.A.astype(float)
+    Ax = x.astype(float) @ A.T if fam.shared_A else np.einsum("bmn,bn->bm", A, x)
+    viol = np.maximum(np.maximum(Ax - fam.u, fam.l - Ax), 0.0)[ok].max(axis=1)
+    return dict(
+        max_err=float(err.max()),
+        p999_err=float(np.quantile(err, 0.999)),
+        frac_err_le_1e3=float(np.mean(err <= 1e-3)),
+        frac_err_le_1e4=float(np.mean(err <= 1e-4)),
+        max_violation=float(viol.max()),
+    )
+
+
+def _time(fn, *args, repeats: int = 5) -> float:
+    import jax
+
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def _compile_and_time(fam: Family, settings, batch: int):
+    import jax
+
+    sub = as_qp(fam.take(batch))
+    fn = batched_solver(fam, settings)
+    start = time.perf_counter()
+    jax.block_until_ready(fn(sub))
+    compile_s = time.perf_counter() - start
+    run_s = _time(fn, sub, repeats=5 if batch > 64 else 20)
+    return compile_s, run_s, fn(sub)
+
+
+def flops_per_solve(fam: Family, settings) -> float:
+    """Dense flops of one solve: per iteration Aᵀ·, K⁻¹·, A· and per check P·, Aᵀ·."""
+    n, m = fam.P.shape[0], fam.l.shape[1]
+    checks = settings.iters // settings.check_every + 1
+    return settings.iters * (4 * m * n + 2 * n * n) + checks * (2 * n * n + 2 * m * n)
+
+
+def matmul_peak() -> float:
+    """GFLOP/s of a 1024² float32 matmul in this process."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(1024, 1024)), jnp.float32)
+    mm = jax.jit(lambda a: a @ a)
+    return 2 * 1024**3 / _time(mm, a, repeats=10) / 1e9
+
+
+def _sharded_solver(fam: Family, settings):
+    """The batch split over all host devices (pmap), one vmap per device."""
+    import jax
+
+    from mmpt_jax import qp as Q
+
+    ndev = jax.device_count()
+    axes = qp_axes(fam)
+    inner = jax.vmap(lambda p: Q.solve(p, settings), in_axes=(axes,))
+    fn = jax.pmap(inner, in_axes=(axes,))
+
+    def put(qp):
+        split = lambda a, ax: a if ax is None else a.reshape((ndev, -1) + a.shape[1:])
+        return jax.tree_util.tree_map(split, qp, axes, is_leaf=lambda v: v is None)
+
+    return fn, put
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _peers() -> list[str]:
+    found = []
+    for name in ("jaxopt", "qpax"):
+        try:
+            __import__(name)
+            found.append(name)
+        except ImportError:
+            pass
+    return found
+
+
+def _sweep(fam: Family, ref, settings, grid) -> list[dict]:
+    rows = []
+    for rho, iters in grid:
+        s = replace(settings, rho=rho, iters=iters)
+        sol = batched_solver(fam, s)(as_qp(fam))
+        acc = accuracy(fam, np.asarray(sol.x), *ref)
+        rows.append(dict(family=fam.name, rho=rho, iters=iters, **acc))
+    return rows
+
+
+def _bench_family(fam: Family, ref, settings, batches, osqp_rate) -> list[dict]:
+    rows = []
+    peak_flops = flops_per_solve(fam, settings)
+    for batch in batches:
+        compile_s, run_s, sol = _compile_and_time(fam, settings, batch)
+        row = dict(family=fam.name, solver="ours", batch=batch, compile_s=compile_s)
+        row.update(solves_per_s=batch / run_s, latency_ms=run_s * 1e3)
+        row.update(ratio_to_osqp=row["solves_per_s"] / osqp_rate)
+        row.update(gflops=peak_flops * batch / run_s / 1e9)
+        if batch == fam.size:
+            row.update(accuracy(fam, np.asarray(sol.x), *ref))
+            status = np.asarray(sol.info.status)
+            row.update(
+                infeasible_ref=int(np.sum(ref[1] == 3)),
+                infeasible_found=int(np.sum((status == 3) & (ref[1] == 3))),
+                false_infeasible=int(np.sum((status == 3) & (ref[1] == 1))),
+            )
+        rows.append(row)
+    return rows
+
+
+def _osqp_rows(fam: Family, ref) -> tuple[list[dict], float]:
+    rows, rate = [], 0.0
+    for eps in (1e-3, 1e-5):
+        x, status, seconds = osqp_solve(fam, eps)
+        row = dict(family=fam.name, solver=f"osqp eps={eps:g}", batch=1)
+        row.update(solves_per_s=fam.size / seconds, latency_ms=seconds / fam.size * 1e3)
+        row.update(accuracy(fam, x, *ref))
+        rate = rate or row["solves_per_s"]  # the eps = 1e-3 loop is the baseline
+        rows.append(row)
+    for row in rows:
+        row["ratio_to_osqp"] = row["solves_per_s"] / rate
+    return rows, rate
+
+
+def _markdown(report: dict) -> str:
+    cols = [
+        ("family", "{}"),
+        ("solver", "{}"),
+        ("batch", "{}"),
+        ("solves_per_s", "{:,.0f}"),
+        ("ratio_to_osqp", "{:.1f}×"),
+        ("latency_ms", "{:.3f}"),
+        ("compile_s", "{:.2f}"),
+        ("gflops", "{:.1f}"),
+        ("max_err", "{:.1e}"),
+        ("p999_err", "{:.1e}"),
+        ("max_violation", "{:.1e}"),
+    ]
+    lines = ["| " + " | ".join(c for c, _ in cols) + " |", "|" + " --- |" * len(cols)]
+    for row in report["speed"]:
+        cells = [fmt.format(row[c]) if c in row else "" for c, fmt in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    out = [f"# QP benchmark ({report['machine']})", "", *lines, ""]
+    out.append(f"Dense matmul peak in this run: {report['matmul_gflops']:.0f} GFLOP/s. ")
+    out.append(f"Settings: {report['settings']}.")
+    out += ["", "## ρ / iteration sweep (batch = family size)", ""]
+    keys = ["family", "rho", "iters", "max_err", "p999_err", "frac_err_le_1e4", "max_violation"]
+    out += ["| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
+    for row in report["sweep"]:
+        cells = [
+            f"{row[k]:.2e}" if isinstance(row[k], float) and k != "rho" else str(row[k])
+            for k in keys
+        ]
+        out.append("| " + " | ".join(cells) + " |")
+    out += ["", "## Ill-conditioned DVB weights (Ω_u = 0.05, Ω_x = 10)", ""]
+    keys = ["scaling", "iters", "max_err", "p999_err", "frac_err_le_1e4"]
+    out += ["| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
+    for row in report["ill_conditioned"]:
+        cells = [f"{row[k]:.2e}" if isinstance(row[k], float) else str(row[k]) for k in keys]
+        out.append("| " + " | ".join(cells) + " |")
+    if report["peers"]:
+        out += ["", f"Peers importable: {', '.join(report['peers'])} (not benchmarked here)."]
+    return "\n".join(out) + "\n"
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def run(quick: bool = False) -> dict:
+    """The whole benchmark; returns the report dictionary."""
+    import jax
+
+    from mmpt_jax.qp import Settings
+
+    count = 256 if quick else 4096
+    batches = [1, 64, count] if quick else [1, 64, 1024, 4096]
+    settings = Settings()
+    report = dict(machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus")
+    report.update(settings=repr(settings), devices=jax.device_count(), peers=_peers())
+    report["matmul_gflops"] = matmul_peak()
+    speed, sweep = [], []
+    for fam in (dvb_family(count), formation_family(count)):
+        ref = osqp_reference(fam)
+        osqp_rows, rate = _osqp_rows(fam, ref)
+        speed += osqp_rows + _bench_family(fam, ref, settings, batches, rate)
+        if jax.device_count() > 1:
+            fn, put = _sharded_solver(fam, settings)
+            qps = put(as_qp(fam))
+            jax.block_until_ready(fn(qps))
+            seconds = _time(fn, qps)
+            speed.append(
+                dict(
+                    family=fam.name,
+                    solver=f"ours, {jax.device_count()} devices",
+                    batch=count,
+                    solves_per_s=count / seconds,
+                    latency_ms=seconds * 1e3,
+                    ratio_to_osqp=count / seconds / rate,
+                    gflops=flops_per_solve(fam, settings) * count / seconds / 1e9,
+                )
+            )
+        grid = (
+            [(2.0, 25), (2.0, 40)]
+            if quick
+            else [(r, i) for r in (1.0, 2.0, 4.0, 8.0) for i in (25, 40, 60, 100)]
+        )
+        sweep += _sweep(fam, ref, settings, grid)
+    report.update(
+        speed=speed, sweep=sweep, ill_conditioned=_ill_conditioned(count, settings, quick)
+    )
+    return report
+
+
+def _ill_conditioned(count: int, settings, quick: bool) -> list[dict]:
+    fam = dvb_family(count, w_u=0.05, w_x=10.0)
+    ref = osqp_reference(fam)
+    rows = []
+    for scaling in (0, 10):
+        for mult in (1, 4):
+            s = replace(settings, scaling=scaling, iters=settings.iters * mult)
+            sol = batched_solver(fam, s)(as_qp(fam))
+            rows.append(
+                dict(scaling=scaling, iters=s.iters, **accuracy(fam, np.asarray(sol.x), *ref))
+            )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``mmpt bench qp [--quick] [--out DIR]``."""
+    parser = argparse.ArgumentParser(prog="mmpt bench qp", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes, a smoke run")
+    parser.add_argument("--out", default="results", help="output folder (default results/)")
+    args = parser.parse_args(argv)
+    flags = os.environ.get("XLA_FLAGS")
+    if "device_count" not in (flags or "") and not args.quick:
+        # Two host devices beat one device with two threads (takes effect only
+        # when the XLA backend has not started yet).
+        os.environ["XLA_FLAGS"] = f"{flags or ''} --xla_force_host_platform_device_count=2"
+    try:
+        report = run(quick=args.quick)
+    finally:
+        if flags is None:
+            os.environ.pop("XLA_FLAGS", None)
+        else:
+            os.environ["XLA_FLAGS"] = flags
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = _markdown(report)
+    _write_atomic(out / "bench_qp.json", json.dumps(report, indent=2))
+    _write_atomic(out / "bench_qp.md", text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

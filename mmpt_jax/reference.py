@@ -1,0 +1,822 @@
+"""A plain NumPy / OSQP / SciPy re-implementation of one planning step (issue 3).
+
+``reference_step(params, env, state) -> (state, record)`` computes what
+:func:`mmpt_jax.planner.plan_step` computes (SPEC §2, with the modelling
+choices of ``docs/model.md`` and the module legends), written independently:
+one environment at a time, float64, for loops where natural, and general
+purpose solvers instead of the planner's fixed-iteration ones:
+
+* the DVB MPC (§2.4) and every robot's formation MPC (§2.8) are built here in
+  *sparse* (non-condensed) form, in world coordinates, states and controls
+  both decision variables and the dynamics as equality rows, and solved by
+  ``osqp`` (eps 1e-8, polishing on). An infeasible QP (OSQP's status says so)
+  is re-solved with slacks on the state and region rows, heavily penalised:
+  the least-violation plan within the control box (docs/model.md,
+  "Infeasible QPs"). The planner's choices followed here: the DVB centroid
+  keeps ``r_max`` from the workspace edge (``dvb.dvb_qp``); a base's
+  controls are boxed per axis of the frame of the DVB's next yaw psi(1), and
+  the region of a later step n, rotated by psi(n) − psi(1) in that frame, is
+  replaced by the largest box of the same centre and aspect inside it
+  (``formation`` legend, ``body_frame_bounds``). The SPEC's workspace bound
+  on the bases is kept (it is redundant when the DVB's holds);
+* the payload roll (§2.5) is ``scipy.optimize.minimize(method="SLSQP")`` on
+  the exact vertex-containment constraints, from several starts, keeping the
+  best feasible plan; if no plan is feasible, each step's containment
+  violation is first minimised over the rolls a rate-limited plan can reach,
+  and the objective is then minimised under those violations (the planner's
+  least-violation rule);
+* the inverse kinematics (§2.9) is the closed form with the conventions of
+  the legend of ``mmpt_jax/kinematics.py`` (elbow-up θ3 = −acos(c), wrist
+  roll–yaw–roll about the forearm frame, θ1 held near the shoulder
+  singularity); reachability is checked by forward kinematics.
+
+Nothing here calls a numerical module of ``mmpt_jax``; only the parameter
+values (``Params``) and the containers (``Env``, ``State``, ``QPWarm``) are
+shared. The record is a plain dict of NumPy arrays (see :func:`reference_step`).
+It is the planner's test oracle (``tests/test_reference.py``) and the
+baseline of ``mmpt bench step``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields as dc_fields
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from scipy.optimize import brentq, minimize, minimize_scalar
+
+from mmpt_jax.params import Params
+from mmpt_jax.types import Env, QPWarm, State
+
+# OSQP status values (osqp.SolverStatus)
+SOLVED, SOLVED_INACCURATE, PRIMAL_INFEASIBLE = 1, 2, 3
+OSQP_EPS = 1e-8
+RHO_HOLD = 0.01  # m, theta1 held below this horizontal reach (kinematics legend)
+REACH_TOL = 1e-5  # m, an arm pose missing its grasp point by more is unreachable
+ROLL_TOL = 1e-7  # m: a vertex this close outside the DVB edge counts as inside
+FIELD_ZERO = 1e-6  # m/s: an elbow field below this (cancelling pushes) counts as zero
+SLACK_WEIGHT = 1e6  # penalty on the slacks of a least-violation QP
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _p(params: Params) -> dict:
+    """Every traced parameter as a Python float."""
+    return {
+        f.name: float(np.asarray(getattr(params, f.name)))
+        for f in dc_fields(params)
+        if f.name != "dims"
+    }
+
+
+def wrap(a):
+    """Angle to [-π, π)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def clamp_norm(v, r):
+    n = float(np.linalg.norm(v))
+    return v * (r / n) if n > r else v
+
+
+def unit(v, eps=1e-9):
+    n = float(np.linalg.norm(v))
+    return v / n if n > eps else np.zeros_like(v)
+
+
+def bearing(v):
+    """atan2 of a 2-vector; 0 for the zero vector."""
+    return math.atan2(v[1], v[0]) if v[0] * v[0] + v[1] * v[1] > 1e-12 else 0.0
+
+
+def field_magnitude(d, d_min, d_max, F_max):
+    """SPEC §2.2 F(d): F_max below d_min, hyperbolic between, 0 above, clamped."""
+    if d < d_min:
+        return F_max
+    if d > d_max:
+        return 0.0
+    span = max(d_max - d_min, 1e-9)
+    z = 0.5 * math.pi * (d - d_min) / span
+    if z <= 0.0:
+        return F_max
+    val = 0.5 * math.pi * (math.cos(z) / math.sin(z) + z - 0.5 * math.pi) / span
+    return min(val, F_max)
+
+
+def rot2(psi):
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s], [s, c]])
+
+
+def payload_R(psi, phi):
+    """Yaw psi about z, then roll phi about the payload's local x."""
+    c, s, cr, sr = math.cos(psi), math.sin(psi), math.cos(phi), math.sin(phi)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return Rz @ Rx
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+class Geometry:
+    """The team's derived geometry (SPEC §1, §2.3 D3, §2.6; docs/model.md)."""
+
+    def __init__(self, p: dict, K_env: int, K_slots: int):
+        L, W, T = p["payload_length"], p["payload_width"], p["payload_thickness"]
+        self.L, self.W, self.T = L, W, T
+        self.K = K_env
+        # Layout: 2 rows × ceil(K/2) columns unless one row gives a larger
+        # smallest cell side (ties: two rows).
+        cols2 = math.ceil(K_env / 2)
+        side2, side1 = min(L / cols2, W / 2), min(L / K_env, W)
+        self.one_row = side1 > side2
+        self.n_rows = 1 if self.one_row else 2
+        self.n_cols = K_env if self.one_row else cols2
+        self.col = np.zeros(K_slots)
+        self.row = np.zeros(K_slots)
+        self.outboard = np.zeros(K_slots)
+        for k in range(K_slots):
+            if self.one_row:
+                self.col[k], self.row[k] = k, 0
+                self.outboard[k] = 1.0 if k % 2 == 0 else -1.0
+            else:
+                self.col[k], self.row[k] = k // 2, k % 2
+                self.outboard[k] = 1.0 if k % 2 == 0 else -1.0  # row 0 (+y) outwards +y
+        self.vertices = np.array(
+            [
+                [sx * L / 2, sy * W / 2, sz * T / 2]
+                for sx in (-1, 1)
+                for sy in (-1, 1)
+                for sz in (-1, 1)
+            ]
+        )
+        # Grasp points: underside, above the cell centre at full width.
+        self.grasp = np.zeros((K_slots, 3))
+        for k in range(K_slots):
+            self.grasp[k, :2] = self.cell_centre(k, W)
+            self.grasp[k, 2] = -T / 2
+        w_roll = 2.0 * self.half_extent(p["phi_max"])
+        w_cells = self.n_rows * 2.0 * (p["base_radius"] + p["cell_margin"])
+        self.l_B, self.w_max = L, W
+        self.w_min = min(max(w_roll, w_cells), W)
+        self.r_min = 0.5 * math.hypot(L, self.w_min)
+        self.r_max = 0.5 * math.hypot(L, W)
+        self.d_des = self.r_max + p["target_radius"] + p["delta"] + p["d_des_margin"]
+
+    def cell_centre(self, k, w):
+        cx = -0.5 * self.L + (self.col[k] + 0.5) * self.L / self.n_cols
+        cy = (0.5 - self.row[k]) * 0.5 * w if self.n_rows == 2 else 0.0
+        return np.array([cx, cy])
+
+    def lateral(self, phi):
+        """Projected lateral coordinate of every vertex, v_y cos phi − v_z sin phi."""
+        return self.vertices[:, 1] * math.cos(phi) - self.vertices[:, 2] * math.sin(phi)
+
+    def half_extent(self, phi):
+        return float(np.max(np.abs(self.lateral(phi))))
+
+
+# ----------------------------------------------------------------------------- QPs
+
+
+def _osqp(P, q, A, l, u):
+    prob = osqp.OSQP()
+    prob.setup(
+        sp.csc_matrix(P),
+        q,
+        sp.csc_matrix(A),
+        l,
+        u,
+        verbose=False,
+        eps_abs=OSQP_EPS,
+        eps_rel=OSQP_EPS,
+        polishing=True,
+        max_iter=20000,
+    )
+    res = prob.solve(raise_error=False)
+    return res.x, int(res.info.status_val)
+
+
+def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
+    """Sparse single-integrator MPC, N steps, solved by OSQP.
+
+    Variables [u(0..N-1), x(1..N)] (4N), world frame. x(n+1) = x(n) + dt (u(n)
+    + f(n)). Cost Σ w_u‖u(n)‖² + w_x‖x(n+1) − x_ref(n)‖². |Eᵀu| ≤ u_max per
+    axis of the frame ``u_frame`` (E, 2×2 rotation; default the world),
+    |x| ≤ ws, and optional rows ``(a (N,R,2), lo (N,R), hi (N,R))``:
+    lo ≤ a·x(n+1) ≤ hi.
+    Returns (u (N,2), status). An infeasible problem is re-solved with slacks
+    on the state and region rows (least violation within the control box).
+    """
+    N = x_ref.shape[0]
+    nu = 2 * N
+    nv = 4 * N
+    P = np.diag(np.concatenate([np.full(nu, 2 * w_u), np.full(nu, 2 * w_x)]))
+    q = np.concatenate([np.zeros(nu), -2 * w_x * x_ref.reshape(-1)])
+    # dynamics: x(n+1) − x(n) − dt u(n) = dt f(n) (+ x0 for n = 0)
+    Aeq = np.zeros((2 * N, nv))
+    beq = dt * f.reshape(-1).copy()
+    for n in range(N):
+        for i in range(2):
+            r = 2 * n + i
+            Aeq[r, nu + r] = 1.0
+            Aeq[r, r] = -dt
+            if n > 0:
+                Aeq[r, nu + r - 2] = -1.0
+            else:
+                beq[r] += x0[i]
+    E = np.eye(2) if u_frame is None else np.asarray(u_frame)
+    Au = np.hstack([np.kron(np.eye(N), E.T), np.zeros((nu, nu))])
+    soft_A = [np.hstack([np.zeros((nu, nu)), np.eye(nu)])]
+    soft_l, soft_u = [np.full(nu, -ws)], [np.full(nu, ws)]
+    if rows is not None:
+        a, lo, hi = rows
+        R = a.shape[1]
+        Ar = np.zeros((N * R, nv))
+        for n in range(N):
+            for j in range(R):
+                Ar[n * R + j, nu + 2 * n : nu + 2 * n + 2] = a[n, j]
+        soft_A.append(Ar)
+        soft_l.append(lo.reshape(-1))
+        soft_u.append(hi.reshape(-1))
+    As, ls, us = np.vstack(soft_A), np.concatenate(soft_l), np.concatenate(soft_u)
+    big = 1e30
+    ls, us = np.clip(ls, -big, big), np.clip(us, -big, big)
+    A = np.vstack([Aeq, Au, As])
+    l = np.concatenate([beq, np.full(nu, -u_max), ls])
+    u = np.concatenate([beq, np.full(nu, u_max), us])
+    z, status = _osqp(P, q, A, l, u)
+    if status in (SOLVED, SOLVED_INACCURATE) and z is not None and np.all(np.isfinite(z)):
+        return z[:nu].reshape(N, 2), status
+    # Least violation: lo − s ≤ row ≤ hi + s, s ≥ 0, penalised.
+    ns = As.shape[0]
+    P2 = np.zeros((nv + ns, nv + ns))
+    P2[:nv, :nv] = P
+    P2[nv:, nv:] = 2 * SLACK_WEIGHT * np.eye(ns)
+    q2 = np.concatenate([q, np.full(ns, SLACK_WEIGHT)])
+    A2 = np.block(
+        [
+            [Aeq, np.zeros((2 * N, ns))],
+            [Au, np.zeros((nu, ns))],
+            [As, np.eye(ns)],
+            [As, -np.eye(ns)],
+            [np.zeros((ns, nv)), np.eye(ns)],
+        ]
+    )
+    l2 = np.concatenate([beq, np.full(nu, -u_max), ls, np.full(ns, -big), np.zeros(ns)])
+    u2 = np.concatenate([beq, np.full(nu, u_max), np.full(ns, big), us, np.full(ns, big)])
+    z2, _ = _osqp(P2, q2, A2, l2, u2)
+    return z2[:nu].reshape(N, 2), status
+
+
+def rollout(x0, u, f, dt):
+    """x(1..N) of x(n+1) = x(n) + dt (u(n) + f(n))."""
+    return x0[None, :] + dt * np.cumsum(u + f, axis=0)
+
+
+# ----------------------------------------------------------------------------- roll
+
+
+class _RollProblem:
+    """SPEC §2.5 as an NLP in omega(0..Hp-1); widths[n] = w_B(n+1)."""
+
+    def __init__(self, geo: Geometry, p: dict, phi0, widths):
+        self.geo, self.phi0, self.w = geo, phi0, np.asarray(widths, float)
+        self.H = len(widths)
+        self.dt, self.w1, self.w2 = p["dt"], p["roll_w1"], p["roll_w2"]
+        self.phi_max, self.om_max = p["phi_max"], p["omega_max"]
+        self.cum = np.tril(np.ones((self.H, self.H)))
+        self.vy, self.vz = geo.vertices[:, 1], geo.vertices[:, 2]
+
+    def phi(self, om):
+        return self.phi0 + self.dt * np.cumsum(om)
+
+    def obj(self, om):
+        return self.w1 * np.sum(self.phi(om) ** 2) + self.w2 * np.sum(om**2)
+
+    def obj_grad(self, om):
+        return 2 * self.w1 * self.dt * (self.cum.T @ self.phi(om)) + 2 * self.w2 * om
+
+    def lateral(self, phi):
+        """Projected lateral vertex coordinates, (..., V), for rolls phi (...)."""
+        phi = np.asarray(phi)[..., None]
+        return np.cos(phi) * self.vy - np.sin(phi) * self.vz
+
+    def excess(self, phi, width):
+        """Containment violation (m): max_v |lateral| − w/2 (vectorised over phi)."""
+        return np.max(np.abs(self.lateral(phi)), axis=-1) - 0.5 * width
+
+    def cons(self, om, slack):
+        """All inequality constraints g ≥ 0: range, then ±lateral containment."""
+        ph = self.phi(om)
+        lat = self.lateral(ph)  # (H, V)
+        half = (0.5 * self.w + slack)[:, None]
+        return np.concatenate([ph, self.phi_max - ph, (half - lat).ravel(), (half + lat).ravel()])
+
+    def cons_jac(self, om):
+        ph = self.phi(om)
+        dphi = self.dt * self.cum  # d phi(n) / d omega
+        dlat = -np.outer(np.sin(ph), self.vy) - np.outer(np.cos(ph), self.vz)  # (H, V)
+        J_lat = (dlat[:, :, None] * dphi[:, None, :]).reshape(-1, self.H)
+        return np.vstack([dphi, -dphi, -J_lat, J_lat])
+
+    def containment(self, om):
+        """Per-step containment violation of a plan (H,)."""
+        return self.excess(self.phi(om), self.w)
+
+    def range_rate_violation(self, om):
+        ph = self.phi(om)
+        return max(0.0, np.max(-ph), np.max(ph - self.phi_max), np.max(np.abs(om)) - self.om_max)
+
+    def solve(self, om0, slack):
+        cons = {"type": "ineq", "fun": lambda o: self.cons(o, slack), "jac": self.cons_jac}
+        res = minimize(
+            self.obj,
+            om0,
+            jac=self.obj_grad,
+            method="SLSQP",
+            bounds=[(-self.om_max, self.om_max)] * self.H,
+            constraints=[cons],
+            options={"ftol": 1e-14, "maxiter": 500},
+        )
+        return np.clip(res.x, -self.om_max, self.om_max)
+
+
+def _track(phi0, targets, dt, om_max):
+    """Rate-limited omega that follows the target rolls (a start for SLSQP)."""
+    om, cur = np.zeros(len(targets)), phi0
+    for n, t in enumerate(targets):
+        om[n] = np.clip((t - cur) / dt, -om_max, om_max)
+        cur += dt * om[n]
+    return om
+
+
+def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001):
+    """SPEC §2.5 by SLSQP from several starts. Returns phi (Hp+1,), omega (Hp,), info.
+
+    A vertex within ROLL_TOL of the DVB edge counts as inside (as in the
+    planner: a level payload on a full-width DVB fits). The containment set
+    of one step can be two intervals (the cuboid's half width first grows
+    with the roll), which SLSQP cannot cross from one start: the starts track
+    the lowest feasible roll of the bottom interval up to a step m and of the
+    top interval from m on, for every m, and the best feasible result wins.
+    """
+    phi_max, om_max, dt = p["phi_max"], p["omega_max"], p["dt"]
+    phi0 = float(np.clip(phi0, 0.0, phi_max))
+    prob = _RollProblem(geo, p, phi0, widths)
+    H, delta = prob.H, dt * om_max
+    g = np.linspace(0.0, phi_max, grid)
+    ex = prob.excess(g[None, :], prob.w[:, None])  # (H, grid)
+    ok = ex <= ROLL_TOL
+    bottom = np.where(ok[:, 0], 0.0, np.nan)
+    top = np.full(H, np.nan)
+    for n in range(H):
+        bad = np.nonzero(~ok[n])[0]
+        if len(bad) == 0:
+            top[n] = 0.0
+        elif bad[-1] < grid - 1:
+            i = bad[-1]
+            top[n] = brentq(
+                lambda x, w=prob.w[n]: prob.excess(x, w) - ROLL_TOL, g[i], g[i + 1], xtol=1e-14
+            )
+    starts = [np.zeros(H)]
+    if not np.isnan(top).any():
+        for m in range(H + 1):
+            tg = np.where((np.arange(H) < m) & ~np.isnan(bottom), bottom, top)
+            starts.append(_track(phi0, tg, dt, om_max))
+    best, best_obj = None, np.inf
+    slack = np.full(H, ROLL_TOL)
+    for st in starts:
+        om = prob.solve(st, slack)
+        viol = max(np.max(prob.containment(om)) - ROLL_TOL, prob.range_rate_violation(om))
+        if viol <= 1e-9 and prob.obj(om) < best_obj:
+            best, best_obj = om, prob.obj(om)
+    feasible = best is not None
+    if not feasible:
+        # Least violation: each step's excess no worse than the least any
+        # rate-limited plan reaches at that step, then the objective.
+        least = np.zeros(H)
+        targets = np.zeros(H)
+        for n in range(H):
+            lo = max(0.0, phi0 - (n + 1) * delta)
+            hi = min(phi_max, phi0 + (n + 1) * delta)
+            r = minimize_scalar(
+                lambda x, w=prob.w[n]: prob.excess(x, w),
+                bounds=(lo, hi),
+                method="bounded",
+                options={"xatol": 1e-12},
+            )
+            gg = np.linspace(lo, hi, 401)
+            e_g = prob.excess(gg, prob.w[n])
+            i = int(np.argmin(e_g))
+            targets[n], least[n] = (r.x, r.fun) if r.fun <= e_g[i] else (gg[i], e_g[i])
+        slack = np.maximum(least, ROLL_TOL) + 1e-9
+        for st in starts + [_track(phi0, targets, dt, om_max)]:
+            om = prob.solve(st, slack)
+            viol = max(np.max(prob.containment(om) - slack), prob.range_rate_violation(om))
+            if viol <= 1e-9 and prob.obj(om) < best_obj:
+                best, best_obj = om, prob.obj(om)
+        if best is None:
+            best = _track(phi0, targets, dt, om_max)
+    phi = np.concatenate([[phi0], np.clip(prob.phi(best), 0.0, phi_max)])
+    viol = max(0.0, float(np.max(prob.excess(phi[1:], prob.w))))
+    return (
+        phi,
+        best,
+        {"objective": float(prob.obj(best)), "max_violation": viol, "feasible": bool(viol <= 1e-4)},
+    )
+
+
+# ----------------------------------------------------------------------------- fields
+
+
+def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H):
+    """SPEC §2.2–2.3 over n = 0..H (docs/model.md: one scan)."""
+    F_max, delta = p["F_max"], p["delta"]
+    T = env["target"]
+    statics = [
+        (env["static_c"][i], env["static_r"][i])
+        for i in range(len(env["static_r"]))
+        if env["static_mask"][i]
+    ]
+    dynamics = [
+        (env["dyn_p"][i], env["dyn_v"][i], env["dyn_r"][i])
+        for i in range(len(env["dyn_r"]))
+        if env["dyn_mask"][i]
+    ]
+    out = {k: np.zeros((H + 1, 2)) for k in ("f", "f_dyn", "f_sta", "f_ang")}
+    out["f_e"] = np.zeros(H + 1)
+    w = np.zeros(H + 2)
+    w[0] = w0
+    for n in range(H + 1):
+        x = x_plan[n]
+        r_B = 0.5 * math.hypot(geo.l_B, w[n])
+        t = n * p["dt"]
+        f_dyn = np.zeros(2)
+        for c, v, rad in dynamics:
+            c_n = c + t * v
+            d = float(np.linalg.norm(x - c_n))
+            d_min = r_B + rad
+            f_dyn += field_magnitude(d, d_min, d_min + delta, F_max) * unit(x - c_n)
+        f_sta = np.zeros(2)
+        for c, rad in statics + [(T, p["target_radius"])]:
+            d = float(np.linalg.norm(x - c))
+            d_min = r_B + rad
+            f_sta += field_magnitude(d, d_min, d_min + delta, F_max) * unit(x - c)
+        # Approach angle: obstacles between the DVB and the target.
+        f_ang = np.zeros(2)
+        v_TB = x - T
+        psi_TB = bearing(v_TB)
+        u_TB = unit(v_TB)
+        left = np.array([-u_TB[1], u_TB[0]])
+        for c, rad in statics:
+            v_TS = c - T
+            dist_TS = float(np.linalg.norm(v_TS))
+            if not dist_TS < float(np.linalg.norm(v_TB)):
+                continue
+            d_ang = abs(float(wrap(psi_TB - bearing(v_TS))))
+            ratio = (rad + r_B) / dist_TS if dist_TS > 1e-9 else 1.0
+            ang_min = math.asin(min(1.0, ratio))
+            mag = p["k_ang"] * field_magnitude(d_ang, ang_min, ang_min + p["delta_ang"], F_max)
+            cross = v_TS[0] * v_TB[1] - v_TS[1] * v_TB[0]
+            f_ang += mag * (1.0 if cross >= 0.0 else -1.0) * left
+        f_rep = clamp_norm(f_dyn + f_sta + f_ang, F_max)
+        f = clamp_norm(f_rep + p["kappa"] * f_prev[n], F_max)
+        f_e = field_magnitude(r_B, geo.r_min, geo.r_max, F_max)
+        w[n + 1] = np.clip(
+            w[n] - p["k_s"] * np.linalg.norm(f) + p["k_e"] * f_e, geo.w_min, geo.w_max
+        )
+        out["f"][n], out["f_dyn"][n], out["f_sta"][n], out["f_ang"][n] = f, f_dyn, f_sta, f_ang
+        out["f_e"][n] = f_e
+    out["w"] = w
+    return out
+
+
+def elbow_field(p: dict, elbows, mask):
+    """SPEC §2.7: Σ_{j≠k} F(‖m3_k − m3_j‖) β_kj, clamped to 0.5‖(u_max, u_max)‖."""
+    K = len(mask)
+    f = np.zeros((K, 2))
+    d_min, d_max = 2.0 * p["link_radius"], max(p["l2"], p["l3"])
+    for k in range(K):
+        if not mask[k]:
+            continue
+        for j in range(K):
+            if j == k or not mask[j]:
+                continue
+            diff = elbows[k] - elbows[j]
+            mag = field_magnitude(float(np.linalg.norm(diff)), d_min, d_max, p["F_max"])
+            f[k] += mag * unit(diff[:2])
+        f[k] = clamp_norm(f[k], 0.5 * math.hypot(p["base_u_max"], p["base_u_max"]))
+    return f
+
+
+# ----------------------------------------------------------------------------- regions
+
+
+def region(p: dict, geo: Geometry, k, w, phi):
+    """Robot k's region (DVB frame) at one step: (lo, hi, grasp_xy, grasp_z, ok)."""
+    c = geo.cell_centre(k, w)
+    half = np.array([0.5 * geo.L / geo.n_cols, 0.5 * w / geo.n_rows])
+    shrink = p["base_radius"] + p["cell_margin"]
+    lo, hi = c - half + shrink, c + half - shrink
+    mid = 0.5 * (lo + hi)
+    cell_lo, cell_hi = np.minimum(lo, mid), np.maximum(hi, mid)
+    g = geo.grasp[k]
+    g_xy = np.array([g[0], g[1] * math.cos(phi) - g[2] * math.sin(phi)])
+    g_z = p["payload_height"] + g[1] * math.sin(phi) + g[2] * math.cos(phi)
+    reach = p["l2"] + p["l3"] - p["reach_eps"]
+    dz = g_z - p["shoulder_height"]
+    half_r = math.sqrt(max(reach**2 - dz**2, 0.0)) / math.sqrt(2.0)
+    lo, hi = np.maximum(cell_lo, g_xy - half_r), np.minimum(cell_hi, g_xy + half_r)
+    ok = bool(np.all(lo <= hi))
+    if not ok:
+        lo, hi = cell_lo.copy(), cell_hi.copy()
+    s = geo.outboard[k]
+    edge = g_xy[1] + s * p["outboard_min"]
+    if s > 0:
+        lo[1] = min(max(edge, lo[1]), hi[1])
+    else:
+        hi[1] = min(max(edge, lo[1]), hi[1])
+    return lo, hi, g_xy, g_z, ok
+
+
+# ----------------------------------------------------------------------------- kinematics
+
+
+def _arm_frame(az, elev):
+    a = np.array([math.cos(az), math.sin(az), 0.0])
+    b = np.array([-math.sin(az), math.cos(az), 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    c, s = math.cos(elev), math.sin(elev)
+    return np.stack([c * a + s * up, b, c * up - s * a], axis=1)
+
+
+def forward_kinematics(p: dict, x_k, psi, theta):
+    """(elbow, wrist) for joint angles theta (kinematics legend conventions)."""
+    sh = np.array([x_k[0], x_k[1], p["shoulder_height"]])
+    az = psi + theta[0]
+    elbow = sh + p["l2"] * _arm_frame(az, theta[1])[:, 0]
+    wrist = elbow + p["l3"] * _arm_frame(az, theta[1] + theta[2])[:, 0]
+    return elbow, wrist
+
+
+def inverse_kinematics(p: dict, x_k, psi, g, centre, R, theta1_prev):
+    """SPEC §2.9 closed form; returns (theta (6,), reachable)."""
+    l2, l3 = p["l2"], p["l3"]
+    v = g - np.array([x_k[0], x_k[1], p["shoulder_height"]])
+    rho = math.hypot(v[0], v[1])
+    raw = float(wrap(bearing(v[:2]) - psi))
+    t = min(max(rho / RHO_HOLD, 0.0), 1.0)
+    blend = t * t * (3.0 - 2.0 * t)
+    th1 = float(wrap(theta1_prev + blend * float(wrap(raw - theta1_prev))))
+    az = psi + th1
+    pr = v[0] * math.cos(az) + v[1] * math.sin(az)  # signed reach in the arm plane
+    z = v[2]
+    c = min(max((pr * pr + z * z - l2 * l2 - l3 * l3) / (2 * l2 * l3), -1.0), 1.0)
+    th3 = -math.acos(c)  # elbow up
+    th2 = float(wrap(math.atan2(z, pr) - math.atan2(l3 * math.sin(th3), l2 + l3 * math.cos(th3))))
+    F = _arm_frame(az, th2 + th3)
+    e = unit(centre - g)
+    eF = F.T @ e
+    th5 = math.atan2(math.hypot(eF[1], eF[2]), eF[0])
+    th4 = bearing(np.array([eF[1], eF[2]]))
+    # theta6: the tool's x (wrist y after the roll) along the payload's local x
+    # projected perpendicular to e (its local y where x ∥ e).
+    px, py = R[:, 0], R[:, 1]
+    xr = px - (px @ e) * e
+    if np.linalg.norm(xr) <= 1e-3:
+        xr = py - (py @ e) * e
+    xr = unit(xr)
+    c4, s4, c5, s5 = math.cos(th4), math.sin(th4), math.cos(th5), math.sin(th5)
+    Rx4 = np.array([[1, 0, 0], [0, c4, -s4], [0, s4, c4]])
+    Rz5 = np.array([[c5, -s5, 0], [s5, c5, 0], [0, 0, 1]])
+    R45 = F @ Rx4 @ Rz5
+    th6 = bearing(np.array([xr @ R45[:, 1], xr @ R45[:, 2]]))
+    theta = np.array([th1, th2, th3, th4, th5, th6])
+    _, wrist = forward_kinematics(p, x_k, psi, theta)
+    return theta, bool(np.linalg.norm(wrist - g) <= REACH_TOL)
+
+
+# ----------------------------------------------------------------------------- the step
+
+
+def _np(x):
+    return np.asarray(x, dtype=np.float64)
+
+
+def reference_step(params: Params, env: Env, state: State, roll=None):
+    """One planning step (SPEC §2), plainly. Unbatched; returns (State, record dict).
+
+    ``roll``: optional ``(phi (Hp+1,), omega (Hp,))`` used instead of planning
+    the roll, so that a test can check the later layers on the same roll.
+
+    Record keys: ``x_Bd`` (2,), ``psi_TB``, ``dvb_x`` (H+2,2) x_B(0..H+1),
+    ``dvb_u`` (H+1,2), ``f``, ``f_dyn``, ``f_sta``, ``f_ang`` (H+1,2), ``f_e``
+    (H+1,), ``w``, ``r``, ``psi`` (H+2,), ``phi`` (Hp+1,), ``omega`` (Hp,),
+    ``roll_info`` (dict), ``u_k`` (K,Hr+1,2), ``x_k_plan`` (K,Hr+1,2),
+    ``region_lo``/``region_hi`` (K,Hr+1,2) DVB frame, ``x_ref`` (K,Hr+1,2),
+    ``region_ok`` (K,Hr+1), ``f_k`` (K,2), ``u_max_k`` (K,), ``grasp`` (K,3),
+    ``theta`` (K,6), ``reachable`` (K,), ``elbows`` (K,3), ``dvb_status``
+    (int, OSQP), ``form_status`` (K,) (OSQP; 0 for absent robots), ``w_min``,
+    ``r_min``, ``r_max``, ``d_des``.
+    """
+    d = params.dims
+    p = _p(params)
+    H, Hp, Hr = d.horizon, d.payload_horizon, d.formation_horizon
+    dt = p["dt"]
+    e = {f.name: np.asarray(getattr(env, f.name)) for f in dc_fields(env)}
+    for k in ("static_c", "static_r", "dyn_p", "dyn_v", "dyn_r", "target"):
+        e[k] = e[k].astype(np.float64)
+    mask = e["robot_mask"].astype(bool)
+    K = mask.shape[0]
+    geo = Geometry(p, int(mask.sum()), K)
+    x_B, psi_B, w_B = _np(state.x_B), float(state.psi_B), float(state.w_B)
+    x_T = e["target"]
+
+    # §2.1 target point
+    psi_TB = bearing(x_T - x_B)
+    x_Bd = x_T - geo.d_des * np.array([math.cos(psi_TB), math.sin(psi_TB)])
+
+    # §2.2–2.3 fields and deformation at the shifted previous plan
+    x_plan = _np(state.plan_x_B).copy()
+    x_plan[0] = x_B
+    fl = horizon_fields(p, geo, e, x_plan, _np(state.f_prev), w_B, H)
+
+    # §2.4 DVB MPC
+    ref = np.tile(x_Bd, (H + 1, 1))
+    # The centroid keeps r_max from the workspace edge, so that the whole DVB
+    # (and every base's region) stays inside (dvb.py, dvb_qp).
+    u_B, dvb_status = mpc_solve(
+        dt,
+        p["dvb_w_u"],
+        p["dvb_w_x"],
+        x_B,
+        ref,
+        fl["f"],
+        p["dvb_u_max"],
+        p["workspace"] - geo.r_max,
+    )
+    u_B = np.clip(u_B, -p["dvb_u_max"], p["dvb_u_max"])
+    x = np.vstack([x_B, rollout(x_B, u_B, fl["f"], dt)])  # x_B(0..H+1)
+
+    # predicted yaw over the horizon (docs/model.md)
+    lim = p["yaw_rate_max"] * dt
+
+    def yaw_step(psi, target_bearing):
+        return float(np.clip(p["yaw_gain"] * wrap(target_bearing - psi), -lim, lim))
+
+    psi = np.zeros(H + 2)
+    psi[0] = psi_B
+    for n in range(H + 1):
+        psi[n + 1] = psi[n] + yaw_step(psi[n], bearing(x_T - x[n]))
+    w = fl["w"]
+    r = 0.5 * np.hypot(geo.l_B, w)
+
+    # §2.5 payload roll for w_B(1..Hp)
+    if roll is None:
+        phi, omega, roll_info = plan_roll(geo, p, float(state.phi), w[1 : Hp + 1])
+    else:
+        phi, omega = _np(roll[0]), _np(roll[1])
+        roll_info = {
+            "objective": float(
+                p["roll_w1"] * np.sum(phi[1:] ** 2) + p["roll_w2"] * np.sum(omega**2)
+            ),
+            "max_violation": float("nan"),
+            "feasible": None,
+        }
+
+    # §2.6–2.8 regions, elbow field, formation MPC per robot
+    n_f = Hr + 1
+    phi_f = np.array([phi[min(j, Hp)] for j in range(1, n_f + 1)])
+    f_k = elbow_field(p, _np(state.elbows), mask)
+    x_k0 = _np(state.x_k)
+    u_k = np.zeros((K, n_f, 2))
+    x_k_plan = np.tile(x_k0[:, None, :], (1, n_f, 1))
+    reg_lo, reg_hi = np.zeros((K, n_f, 2)), np.zeros((K, n_f, 2))
+    x_ref = np.zeros((K, n_f, 2))
+    reg_ok = np.ones((K, n_f), bool)
+    u_max_k = np.zeros(K)
+    form_status = np.zeros(K, int)
+    for k in range(K):
+        # "halved when ‖f_k‖ > 0" (§2.8); symmetric pushes cancel to rounding
+        # noise, which is not a field.
+        u_max_k[k] = p["base_u_max"] * (0.5 if np.linalg.norm(f_k[k]) > FIELD_ZERO else 1.0)
+        # The QP lives in the frame of the DVB's next yaw psi(1) (formation.py
+        # legend): the base's controls are boxed per axis of that frame, and
+        # the region of step n (rotated by psi(n) − psi(1) there) is replaced
+        # by the largest box with its centre and aspect inside it.
+        E1 = rot2(psi[1])
+        normals = np.tile(E1.T[None], (n_f, 1, 1))  # rows: the frame's axes
+        lo_w, hi_w = np.zeros((n_f, 2)), np.zeros((n_f, 2))
+        for j in range(n_f):
+            lo, hi, _, _, ok = region(p, geo, k, w[j + 1], phi_f[j])
+            reg_lo[k, j], reg_hi[k, j], reg_ok[k, j] = lo, hi, ok
+            Rj = rot2(psi[j + 1])
+            x_ref[k, j] = x[j + 1] + Rj @ (0.5 * (lo + hi))
+            a, b = 0.5 * (hi - lo)
+            dpsi = float(wrap(psi[j + 1] - psi[1]))
+            c, sn = abs(math.cos(dpsi)), abs(math.sin(dpsi))
+            # corners (±s a, ±s b) of the inner box, seen from the region's
+            # own axes, must stay within (a, b)
+            scale = min(1.0, a / (a * c + b * sn), b / (a * sn + b * c)) if a > 0 and b > 0 else 0.0
+            centre = E1.T @ x_ref[k, j]
+            lo_w[j], hi_w[j] = centre - scale * np.array([a, b]), centre + scale * np.array([a, b])
+        if not mask[k]:
+            continue
+        fk = np.tile(f_k[k], (n_f, 1))
+        u, form_status[k] = mpc_solve(
+            dt,
+            p["form_w_u"],
+            p["form_w_x"],
+            x_k0[k],
+            x_ref[k],
+            fk,
+            u_max_k[k],
+            p["workspace"],
+            rows=(normals, lo_w, hi_w),
+            u_frame=E1,
+        )
+        u_k[k] = np.clip(u @ E1, -u_max_k[k], u_max_k[k]) @ E1.T  # clipped in that frame
+        x_k_plan[k] = rollout(x_k0[k], u_k[k], fk, dt)
+
+    # Execute (docs/model.md "Executed motion")
+    x_B_new = x_B + p["position_gain"] * (x[1] - x_B)
+    psi_new = float(wrap(psi_B + yaw_step(psi_B, psi_TB)))
+    w_new, phi_new = w[1], phi[1]
+    x_k_new = x_k0.copy()
+    psi_k_new = _np(state.psi_k).copy()
+    for k in range(K):
+        if mask[k]:
+            x_k_new[k] = x_k0[k] + dt * (u_k[k, 0] + f_k[k])
+            psi_k_new[k] = psi_new
+
+    # §2.9 IK at the executed pose
+    R = payload_R(psi_new, phi_new)
+    centre = np.array([x_B_new[0], x_B_new[1], p["payload_height"]])
+    grasp = centre[None, :] + geo.grasp @ R.T
+    theta = np.zeros((K, 6))
+    reachable = np.ones(K, bool)
+    elbows = np.zeros((K, 3))
+    th_prev = _np(state.theta)[:, 0]
+    for k in range(K):
+        th, reach = inverse_kinematics(p, x_k_new[k], psi_new, grasp[k], centre, R, th_prev[k])
+        elbows[k] = forward_kinematics(p, x_k_new[k], psi_new, th)[0]
+        if mask[k]:
+            theta[k], reachable[k] = th, reach
+
+    n_dvb = H + 1
+    new_state = State(
+        x_B=x_B_new,
+        psi_B=np.float64(psi_new),
+        w_B=np.float64(w_new),
+        phi=np.float64(phi_new),
+        plan_x_B=x[1:].copy(),
+        f_prev=np.vstack([fl["f"][1:], fl["f"][-1:]]),
+        x_k=x_k_new,
+        psi_k=psi_k_new,
+        theta=theta,
+        elbows=elbows,
+        dvb_warm=QPWarm(np.zeros(2 * n_dvb), np.zeros(4 * n_dvb), np.zeros(4 * n_dvb)),
+        form_warm=QPWarm(np.zeros((K, 2 * n_f)), np.zeros((K, 4 * n_f)), np.zeros((K, 4 * n_f))),
+        step=np.int32(int(np.asarray(state.step)) + 1),
+    )
+    record = dict(
+        x_Bd=x_Bd,
+        psi_TB=psi_TB,
+        dvb_x=x,
+        dvb_u=u_B,
+        f=fl["f"],
+        f_dyn=fl["f_dyn"],
+        f_sta=fl["f_sta"],
+        f_ang=fl["f_ang"],
+        f_e=fl["f_e"],
+        w=w,
+        r=r,
+        psi=psi,
+        phi=phi,
+        omega=omega,
+        roll_info=roll_info,
+        u_k=u_k,
+        x_k_plan=x_k_plan,
+        region_lo=reg_lo,
+        region_hi=reg_hi,
+        x_ref=x_ref,
+        region_ok=reg_ok,
+        f_k=f_k,
+        u_max_k=u_max_k,
+        grasp=grasp,
+        theta=theta,
+        reachable=reachable,
+        elbows=elbows,
+        dvb_status=dvb_status,
+        form_status=form_status,
+        w_min=geo.w_min,
+        r_min=geo.r_min,
+        r_max=geo.r_max,
+        d_des=geo.d_des,
+    )
+    return new_state, record

@@ -1,0 +1,297 @@
+"""mmpt_jax.qp against OSQP, finite differences, a Python loop and itself under jit."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import osqp
+import pytest
+from scipy import sparse
+
+from mmpt_jax import bench_qp as bq
+from mmpt_jax import qp as Q
+
+FAMILY_SIZE = 4096
+
+
+@pytest.fixture
+def x64():
+    """float64 inside the test only (other modules run float32)."""
+    with jax.enable_x64(True):
+        yield
+
+
+def osqp_reference(P, q, A, l, u, eps=1e-8):
+    solver = osqp.OSQP()
+    solver.setup(
+        P=sparse.csc_matrix(np.triu(P)),
+        q=q,
+        A=sparse.csc_matrix(A),
+        l=l,
+        u=u,
+        eps_abs=eps,
+        eps_rel=eps,
+        polishing=True,
+        verbose=False,
+        max_iter=200_000,
+    )
+    return solver.solve(raise_error=False)
+
+
+def random_qp(rng, n, m, n_eq, n_free):
+    M = rng.normal(size=(n, n))
+    P = M @ M.T / n + 0.1 * np.eye(n)
+    A = rng.normal(size=(m, n))
+    centre = A @ rng.normal(size=n)  # a feasible point's image
+    l = centre - rng.uniform(0.1, 1.0, m)
+    u = centre + rng.uniform(0.1, 1.0, m)
+    u[:n_eq] = l[:n_eq] = centre[:n_eq]
+    l[n_eq : n_eq + n_free], u[n_eq : n_eq + n_free] = -np.inf, np.inf
+    return P, rng.normal(size=n) * 3, A, l, u
+
+
+@pytest.mark.parametrize(
+    "n,m,n_eq,n_free", [(5, 8, 1, 1), (12, 20, 3, 2), (25, 50, 4, 5), (40, 80, 2, 6)]
+)
+def test_random_dense_matches_osqp(x64, n, m, n_eq, n_free):
+    rng = np.random.default_rng(n)
+    settings = Q.Settings(iters=3000, rho=0.5, scaling=10, eps_abs=1e-9, eps_rel=1e-9)
+    solve = jax.jit(lambda qp: Q.solve(qp, settings))
+    for _ in range(3):
+        data = random_qp(rng, n, m, n_eq, n_free)
+        ref = osqp_reference(*data)
+        assert ref.info.status_val == Q.SOLVED
+        sol = solve(Q.QP(*map(jnp.asarray, data)))
+        assert int(sol.info.status) == Q.SOLVED
+        np.testing.assert_allclose(np.asarray(sol.x), ref.x, atol=1e-5)
+        l, u = data[3], data[4]
+        assert np.all((np.asarray(sol.z) >= l) & (np.asarray(sol.z) <= u))
+
+
+# ----------------------------------------------------------------------------- MPC families
+
+
+@pytest.fixture(scope="module")
+def dvb():
+    fam = bq.dvb_family(FAMILY_SIZE)
+    return fam, bq.osqp_reference(fam)
+
+
+@pytest.fixture(scope="module")
+def formation():
+    fam = bq.formation_family(FAMILY_SIZE)
+    return fam, bq.osqp_reference(fam)
+
+
+def active_rows(fam, x, rows):
+    Ax = x @ fam.A.T if fam.shared_A else np.einsum("bmn,bn->bm", fam.A, x)
+    hit = (Ax - fam.l < 1e-6) | (fam.u - Ax < 1e-6)
+    return hit[:, rows].any(axis=1)
+
+
+def check_family(fam, ref):
+    x_ref, status_ref = ref
+    sol = bq.batched_solver(fam, Q.Settings())(bq.as_qp(fam))
+    x, status = np.asarray(sol.x), np.asarray(sol.info.status)
+    ok = status_ref == Q.SOLVED
+    err = np.max(np.abs(x - x_ref), axis=1)
+    A = fam.A.astype(float)
+    Ax = x.astype(float) @ A.T if fam.shared_A else np.einsum("bmn,bn->bm", A, x)
+    viol = np.maximum(np.maximum(Ax - fam.u, fam.l - Ax), 0).max(axis=1)
+    good = (err <= 1e-3) & (viol <= 1e-4)
+    assert good[ok].mean() >= 0.999, (err[ok].max(), np.sort(err[ok])[-10:])
+    assert not np.any(status[ok] == Q.PRIMAL_INFEASIBLE)  # feasible never infeasible
+    assert np.asarray(sol.info.iter).max() <= Q.Settings().iters
+    return x_ref, ok
+
+
+def test_dvb_family(dvb):
+    fam, ref = dvb
+    x_ref, ok = check_family(fam, ref)
+    n = fam.P.shape[0]
+    assert active_rows(fam, x_ref[ok], slice(0, n)).mean() > 0.5  # control bounds
+    assert active_rows(fam, x_ref[ok], slice(n, 2 * n)).sum() >= 20  # state bounds
+
+
+def test_formation_family(formation):
+    fam, ref = formation
+    x_ref, ok = check_family(fam, ref)
+    n = fam.P.shape[0]
+    assert active_rows(fam, x_ref[ok], slice(2 * n, None)).sum() >= 2  # regional rows
+
+
+def test_infeasible_reported(dvb):
+    """A field pushing out of the workspace faster than u can pull back."""
+    fam, _ = dvb
+    from mmpt_jax import mpc as M
+
+    c = bq.DVB
+    mpc = M.condensed_mpc(c["n_steps"], c["dt"], c["w_u"], c["w_x"])
+    N = c["n_steps"]
+    rng = np.random.default_rng(3)
+    x0 = np.stack([rng.uniform(29.5, 29.9, 16), rng.uniform(-20, 20, 16)], -1)
+    f = np.zeros((16, N, 2))
+    f[..., 0] = 2.5
+    x_ref = np.repeat(x0[:, None], N, axis=1)
+
+    def one(a, r, g):
+        return Q.solve(M.mpc_qp(mpc, a, r, g, -2.0, 2.0, -30.0, 30.0))
+
+    sol = jax.jit(jax.vmap(one))(*(jnp.asarray(v, jnp.float32) for v in (x0, x_ref, f)))
+    assert np.all(np.asarray(sol.info.status) == Q.PRIMAL_INFEASIBLE)
+    qp0 = M.mpc_qp(mpc, x0[0], x_ref[0], f[0], -2.0, 2.0, -30.0, 30.0)
+    ref = osqp_reference(*(np.asarray(v, float) for v in (qp0.P, qp0.q, qp0.A, qp0.l, qp0.u)))
+    assert ref.info.status_val == Q.PRIMAL_INFEASIBLE
+
+
+# ----------------------------------------------------------------------------- transformations
+
+
+def test_vmap_equals_loop(dvb, formation):
+    for fam, _ in (dvb, formation):
+        small = fam.take(8)
+        batched = bq.batched_solver(small, Q.Settings())(bq.as_qp(small))
+        one = jax.jit(lambda qp: Q.solve(qp, Q.Settings()))
+        for i in range(8):
+            sol = one(Q.QP(*map(jnp.asarray, small.instance(i))))
+            np.testing.assert_allclose(batched.x[i], sol.x, atol=2e-5)
+            np.testing.assert_allclose(batched.y[i], sol.y, atol=2e-4)
+            assert int(batched.info.status[i]) == int(sol.info.status)
+
+
+def test_vmap_mixed_row_types_equals_loop(x64):
+    """Equality rows in some instances only: per-instance ρ, still equal to a loop."""
+    rng = np.random.default_rng(7)
+    P, q, A, l, u = random_qp(rng, 6, 9, 0, 0)
+    ls, us = np.repeat(l[None], 4, 0), np.repeat(u[None], 4, 0)
+    ls[1, 0] = us[1, 0]  # instance 1: row 0 an equality
+    ls[2, 1], us[2, 1] = -np.inf, np.inf  # instance 2: row 1 free
+    qs = q[None] + rng.normal(size=(4, 6))
+    s = Q.Settings(iters=200)
+    one = jax.jit(lambda q_, l_, u_: Q.solve(Q.QP(P, q_, A, l_, u_), s))
+    batch = jax.jit(jax.vmap(one))(qs, ls, us)
+    for i in range(4):
+        sol = one(qs[i], ls[i], us[i])
+        np.testing.assert_allclose(batch.x[i], sol.x, atol=1e-10)
+
+
+def _cholesky_shapes(jaxpr) -> list[tuple]:
+    shapes = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "cholesky":
+            shapes.append(tuple(eqn.invars[0].aval.shape))
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, tuple | list) else (value,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    shapes += _cholesky_shapes(inner)
+    return shapes
+
+
+def test_shared_factorisation(dvb):
+    """Shared P, A, l, u and batched q: one (n, n) Cholesky for the batch."""
+    fam, _ = dvb
+    small = fam.take(16)
+    P, A, l, u = (jnp.asarray(v) for v in (small.P, small.A, small.l[0], small.u[0]))
+    fn = jax.vmap(lambda q: Q.solve(Q.QP(P, q, A, l, u)))
+    shapes = _cholesky_shapes(jax.make_jaxpr(fn)(jnp.asarray(small.q)).jaxpr)
+    assert shapes and all(len(s) == 2 for s in shapes)
+    # batched bounds: the shared branch exists (the cond picks it at run time)
+    fn = jax.vmap(lambda q, l_, u_: Q.solve(Q.QP(P, q, A, l_, u_)))
+    args = (jnp.asarray(small.q), jnp.asarray(small.l), jnp.asarray(small.u))
+    shapes = _cholesky_shapes(jax.make_jaxpr(fn)(*args).jaxpr)
+    assert any(len(s) == 2 for s in shapes)
+
+
+def test_jit_equals_eager_and_no_recompile(dvb):
+    fam, _ = dvb
+    traces = []
+
+    def run(qp):
+        traces.append(1)
+        return Q.solve(qp)
+
+    jitted = jax.jit(run)
+    for i in range(3):
+        qp = Q.QP(*map(jnp.asarray, fam.instance(i)))
+        sol = jitted(qp)
+    eager = Q.solve(qp)
+    np.testing.assert_allclose(sol.x, eager.x, atol=1e-5)
+    assert len(traces) == 1
+    # traced settings: a new ρ does not recompile either
+    jitted_s = jax.jit(lambda qp, s: (traces.append(1), Q.solve(qp, s))[1])
+    jitted_s(qp, Q.Settings(rho=2.0))
+    jitted_s(qp, Q.Settings(rho=3.0))
+    assert len(traces) == 2
+
+
+def test_warm_start_converges_immediately(x64):
+    data = random_qp(np.random.default_rng(4), 8, 12, 1, 1)
+    qp = Q.QP(*map(jnp.asarray, data))
+    s = Q.Settings(iters=3000, rho=0.5, check_every=1, eps_abs=1e-7, eps_rel=1e-7)
+    cold = Q.solve(qp, s)
+    warm = Q.solve(qp, s, warm_start=cold)
+    assert int(warm.info.iter) <= 2 < int(cold.info.iter)
+    np.testing.assert_allclose(warm.x, cold.x, atol=1e-7)
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+def _grad_problem():
+    rng = np.random.default_rng(11)
+    n, m = 5, 8
+    M = rng.normal(size=(n, n))
+    A = rng.normal(size=(m, n))
+    q0 = rng.normal(size=n) * 4
+    l0 = -rng.uniform(0.2, 1.0, m)
+    u0 = rng.uniform(0.2, 1.0, m)
+    w = rng.normal(size=n)
+
+    def loss(theta, settings):
+        P = M @ M.T / n + (1.0 + theta["p"]) * jnp.eye(n)
+        qp = Q.QP(P, q0 + theta["q"], A * (1.0 + theta["a"]), l0 + theta["l"], u0 + theta["u"])
+        sol = Q.solve(qp, settings)
+        return jnp.dot(w, sol.x) + 0.3 * jnp.sum(sol.y**2)
+
+    theta = dict(p=0.1, q=np.zeros(n), a=0.05, l=np.zeros(m), u=np.zeros(m))
+    return loss, jax.tree_util.tree_map(jnp.asarray, theta)
+
+
+def _central_fd(f, theta, h=1e-6):
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+    grad = np.zeros(flat.shape)
+    for i in range(flat.size):
+        e = np.zeros(flat.shape)
+        e[i] = h
+        grad[i] = (f(unravel(flat + e)) - f(unravel(flat - e))) / (2 * h)
+    return grad
+
+
+@pytest.mark.parametrize("implicit", [False, True])
+def test_gradients_match_finite_differences(x64, implicit):
+    import jax.flatten_util  # noqa: F401
+
+    loss, theta = _grad_problem()
+    s = Q.Settings(iters=5000, rho=1.0, eps_abs=1e-12, eps_rel=1e-12, implicit_diff=implicit)
+    f = jax.jit(lambda t: loss(t, s))
+    g = jax.flatten_util.ravel_pytree(jax.jit(jax.grad(lambda t: loss(t, s)))(theta))[0]
+    fd = _central_fd(f, theta)
+    assert np.all(np.isfinite(g))
+    np.testing.assert_allclose(np.asarray(g), fd, atol=2e-5, rtol=1e-4)
+
+
+def test_gradients_finite_in_float32(dvb):
+    """Batched float32 gradient through an MPC solve: finite, both modes."""
+    fam, _ = dvb
+    small = fam.take(32)
+    for implicit in (False, True):
+        s = Q.Settings(implicit_diff=implicit)
+
+        def loss(q, s=s):
+            qp = Q.QP(jnp.asarray(small.P), q, jnp.asarray(small.A), small.l[0], small.u[0])
+            return jnp.sum(Q.solve(qp, s).x[:2])
+
+        g = jax.jit(jax.vmap(jax.grad(loss, argnums=0)))(jnp.asarray(small.q))
+        assert np.all(np.isfinite(np.asarray(g)))

@@ -1,0 +1,384 @@
+"""The JAX planner against the plain NumPy / OSQP / SciPy reference (issue 3).
+
+Both planners are run from the same states for 50 steps on four scenarios:
+at every step the JAX planner's current state is fed to both, their one-step
+outputs are compared layer by layer, and the run advances with the JAX state.
+
+Each layer is compared on the same upstream data, so that a difference points
+at the layer that made it:
+
+* DVB (§2.1–2.4): target point, field parts, widths, predicted yaw, the MPC's
+  controls and states: both planners from the same state;
+* roll (§2.5): the reference's SLSQP on the *JAX planner's* widths. The roll
+  is discontinuous in the widths near full width (a level payload fits a
+  full-width DVB, a slightly rolled one does not: the cuboid's half width
+  ``(W/2)cos phi + (T/2)sin phi`` first grows), so float32 width noise of
+  1e-7 m could flip the optimal interval and the comparison would test
+  rounding, not the planner;
+* formation (§2.6–2.8): regions, elbow field, control limit and base controls
+  with the JAX roll passed to the reference (``reference_step(..., roll=)``);
+* kinematics (§2.9): the reference's IK at the JAX planner's executed pose,
+  tightly, and the whole step's joint angles loosely.
+
+Tolerances. The reference solves in float64 to 1e-8 (OSQP, polished) and
+SLSQP to 1e-14; the JAX planner runs in float32 with fixed-iteration solvers.
+Most tolerances below are about 10× the largest difference measured on these
+scenarios (quoted in brackets); those of the base controls are 1.5–2.5×,
+because the formation ADMM's own accuracy (25 iterations, its status)
+leaves no more room, and robot-steps where it reports MAX_ITER are counted,
+not compared. Each is well below the effect of a small change of one
+parameter on one side (``test_a_perturbed_parameter_is_caught``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpt_jax import planner, reference
+from mmpt_jax.params import Params
+from mmpt_jax.types import make_env
+
+STEPS = 50
+SOLVED, SOLVED_INACCURATE, MAX_ITER = 1, 2, 7
+
+# name: (env description, start position, start yaw)
+SCENARIOS = {
+    # two static obstacles forming a gap, one dynamic obstacle (K = 6): the
+    # DVB shrinks and the payload rolls to pass.
+    "gap": (
+        dict(
+            target=(12.0, 0.0),
+            n_robots=6,
+            static=[((6.0, 2.6), 0.6), ((6.0, -2.6), 0.6)],
+            dynamic=[((10.0, 5.0), (0.0, -0.5), 0.4)],
+        ),
+        (0.0, 0.0),
+        0.0,
+    ),
+    # dynamic obstacles crossing the path (K = 4).
+    "crossing": (
+        dict(
+            target=(10.0, 1.0),
+            n_robots=4,
+            static=[],
+            dynamic=[((3.0, -3.5), (0.2, 1.0), 0.5), ((5.0, 4.0), (0.0, -1.0), 0.4)],
+        ),
+        (0.0, 0.0),
+        0.3,
+    ),
+    # one static obstacle between the DVB and the target: the approach-angle
+    # force acts; odd K = 5 (one empty cell); full shrink, roll to phi_max.
+    "approach_angle": (
+        dict(target=(9.0, 0.0), n_robots=5, static=[((4.5, 0.6), 0.5)], dynamic=[]),
+        (0.0, 0.0),
+        0.0,
+    ),
+    # the target close behind the DVB (K = 4): the target's own field pushes
+    # the DVB away while it turns round.
+    "target_behind": (dict(target=(-2.5, 0.8), n_robots=4, static=[], dynamic=[]), (0.0, 0.0), 0.0),
+}
+
+# --- tolerances (measured maximum over the four scenarios in brackets) -------
+TOL_FIELD = 2e-5  # m/s: f, f_dyn, f_sta, f_ang, f_e, elbow field f_k  [4.7e-6, float32]
+TOL_GEOM = 2e-5  # m, rad: x_Bd, psi_TB, w_B, r_B, predicted yaw, regions, grasp  [4.8e-6]
+TOL_DVB_U = 1e-3  # m/s: DVB controls (ADMM, 25 iterations)  [1.2e-4]
+TOL_DVB_X = 2e-4  # m: DVB states  [1.8e-5]
+TOL_PHI = 2e-5  # rad: roll plan  [1.0e-6]
+TOL_OMEGA = 2e-4  # rad/s: roll rates (phi differences / dt)  [1.8e-5]
+TOL_ROLL_OBJ = 1e-3  # relative roll objective (issue 3's bar)  [5.2e-5]
+# Base controls: the formation ADMM runs 25 iterations; its accuracy follows
+# its own status (SPEC §2.8: the DMPC "matches OSQP" within solver tolerance).
+# Per status: the largest difference, and the mean over a scenario's
+# robot-steps (which sees a systematic difference that ADMM noise hides).
+# Where the JAX solver reports MAX_ITER it says itself that it has not
+# converged: those robot-steps are counted, not compared (at most
+# MAX_ITER_SHARE of a scenario's robot-steps).
+TOL_U_K = {SOLVED: 5e-3, SOLVED_INACCURATE: 8e-2}  # [1.9e-3, 3.9e-2]
+TOL_U_K_MEAN = {SOLVED: 1.5e-3, SOLVED_INACCURATE: 8e-3}  # [7.4e-4, 3.9e-3]
+MAX_ITER_SHARE = 0.15  # [0.09]
+# (A 5 % change of a formation weight moves these means to several 1e-3 on
+# "approach_angle"; smaller weight errors are below the ADMM's noise.)
+TOL_IK = 1e-4  # rad: IK at the same pose (float32 near wrist singularities)  [1.8e-5]
+# Whole-step joint angles: differ through the executed base positions
+# (dt × control error ≤ 1e-3 m) amplified near the wrist singularity
+# (theta5 → 0 or π) and below the grasp point (theta1 ∝ 1/rho).  [3.7e-3, earlier 1.0e-2]
+TOL_THETA_STEP = 5e-2
+# An elbow field this close to zero is rounding noise of cancelling pushes:
+# whether it halves the control range (§2.8) is a coin toss between float32
+# and float64, so such robots' controls are not compared.
+AMBIGUOUS_FIELD = (1e-7, 1e-5)
+
+_step = jax.jit(planner.plan_step)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return Params().as_arrays()
+
+
+def _env(params, desc):
+    return make_env(params.dims, desc["target"], desc["n_robots"], desc["static"], desc["dynamic"])
+
+
+def _wrapdiff(a, b):
+    return np.abs((np.asarray(a, float) - np.asarray(b, float) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _diff(a, b):
+    return np.abs(np.asarray(a, float) - np.asarray(b, float))
+
+
+class Compare:
+    """Collects per-quantity maximum errors and the failures against tolerances."""
+
+    def __init__(self):
+        self.max = {}
+        self.fail = []
+        self.u_errors = []
+        self.skipped = {
+            "ambiguous_halving": 0,
+            "reference_infeasible": 0,
+            "jax_max_iter": 0,
+            "theta1_hold_ambiguous": 0,
+        }
+
+    def check(self, name, err, tol, step):
+        err = float(np.max(err)) if np.size(err) else 0.0
+        self.max[name] = max(self.max.get(name, 0.0), err)
+        if not err <= tol:
+            self.fail.append(f"step {step}: {name} differs by {err:.3g} > {tol:.3g}")
+
+    def require(self, name, ok, step, what=""):
+        if not ok:
+            self.fail.append(f"step {step}: {name} {what}")
+
+    def finish(self, min_samples=10):
+        """Mean base-control differences per JAX solver status."""
+        for st, tol in TOL_U_K_MEAN.items():
+            e = [x for s, x in self.u_errors if s == st]
+            if len(e) >= min_samples:
+                self.max[f"u_k mean[status {st}]"] = float(np.mean(e))
+                if not np.mean(e) <= tol:
+                    self.fail.append(
+                        f"u_k mean[status {st}] over {len(e)} robot-steps: "
+                        f"{np.mean(e):.3g} > {tol:.3g}"
+                    )
+        return self
+
+
+def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None):
+    """Compare one JAX step (new, rec) from ``state`` with the reference."""
+    ref_params = params if ref_params is None else ref_params
+    mask = np.asarray(env.robot_mask)
+    d = params.dims
+    phi_j, om_j = np.asarray(rec.phi, float), np.asarray(rec.omega, float)
+    rs, rr = reference.reference_step(ref_params, env, state, roll=(phi_j, om_j))
+    dv = rec.dvb
+    # DVB layer
+    cmp.check("x_Bd", _diff(dv.x_Bd, rr["x_Bd"]), TOL_GEOM, i)
+    cmp.check("psi_TB", _wrapdiff(dv.psi_TB, rr["psi_TB"]), TOL_GEOM, i)
+    for k in ("f", "f_dyn", "f_sta", "f_ang", "f_e"):
+        cmp.check(k, _diff(getattr(dv, k), rr[k]), TOL_FIELD, i)
+    cmp.check("w", _diff(dv.w, rr["w"]), TOL_GEOM, i)
+    cmp.check("r", _diff(dv.r, rr["r"]), TOL_GEOM, i)
+    cmp.check("psi", _wrapdiff(dv.psi, rr["psi"]), TOL_GEOM, i)
+    cmp.check("dvb_u", _diff(dv.u, rr["dvb_u"]), TOL_DVB_U, i)
+    cmp.check("dvb_x", _diff(dv.x, rr["dvb_x"]), TOL_DVB_X, i)
+    j_ok = int(dv.info.status) in (SOLVED, SOLVED_INACCURATE)
+    cmp.require(
+        "dvb_status",
+        j_ok == (rr["dvb_status"] == SOLVED),
+        i,
+        f"JAX {int(dv.info.status)} vs OSQP {rr['dvb_status']}",
+    )
+    # Roll, on the JAX widths
+    pp = reference._p(ref_params)
+    geo = reference.Geometry(pp, int(mask.sum()), mask.shape[0])
+    w_j = np.asarray(dv.w, float)[1 : d.payload_horizon + 1]
+    phi_r, om_r, info = reference.plan_roll(geo, pp, float(state.phi), w_j)
+    cmp.check("phi", _diff(phi_j, phi_r), TOL_PHI, i)
+    cmp.check("omega", _diff(om_j, om_r), TOL_OMEGA, i)
+    obj_j, obj_r = float(rec.roll_info.objective), info["objective"]
+    cmp.check("roll_objective(rel)", abs(obj_j - obj_r) / max(obj_r, 1e-3), TOL_ROLL_OBJ, i)
+    cmp.require("roll_feasible", bool(rec.roll_info.feasible) == info["feasible"], i)
+    # Formation layer (same roll)
+    for name, a, b in (
+        ("region_lo", rec.regions.lo, rr["region_lo"]),
+        ("region_hi", rec.regions.hi, rr["region_hi"]),
+        ("x_ref", rec.regions.x_ref, rr["x_ref"]),
+    ):
+        cmp.check(name, _diff(a, b)[mask], TOL_GEOM, i)
+    cmp.check("f_k", _diff(rec.f_k, rr["f_k"]), TOL_FIELD, i)
+    status = np.asarray(rec.form_info.status)
+    fk_norm = np.linalg.norm(rr["f_k"], axis=1)
+    for k in np.nonzero(mask)[0]:
+        if np.asarray(rec.u_max_k)[k] != rr["u_max_k"][k]:
+            if AMBIGUOUS_FIELD[0] <= fk_norm[k] <= AMBIGUOUS_FIELD[1]:
+                cmp.skipped["ambiguous_halving"] += 1
+                continue
+            cmp.require(
+                "u_max_k",
+                False,
+                i,
+                f"robot {k}: {float(rec.u_max_k[k])} vs "
+                f"{rr['u_max_k'][k]} (|f_k| = {fk_norm[k]:.3g})",
+            )
+            continue
+        if rr["form_status"][k] != SOLVED:
+            # Infeasible (a region outruns the base): least-violation answers
+            # are defined differently; the JAX solver must not claim success.
+            cmp.skipped["reference_infeasible"] += 1
+            cmp.require(
+                "form_status",
+                int(status[k]) != SOLVED,
+                i,
+                f"robot {k}: JAX solved, OSQP status {rr['form_status'][k]}",
+            )
+            continue
+        if int(status[k]) == MAX_ITER:
+            cmp.skipped["jax_max_iter"] += 1
+            continue
+        tol = TOL_U_K.get(int(status[k]))
+        cmp.require(
+            "form_status",
+            tol is not None,
+            i,
+            f"robot {k}: JAX status {int(status[k])}, OSQP solved",
+        )
+        err = float(_diff(rec.u_k[k], rr["u_k"][k]).max())
+        cmp.u_errors.append((int(status[k]), err))
+        cmp.check(f"u_k[status {int(status[k])}]", err, tol or 0.0, i)
+        cmp.check("x_k", _diff(new.x_k[k], rs.x_k[k]), params.dt * (tol or 0.0), i)
+        v = rr["grasp"][k, :2] - rs.x_k[k]
+        if np.hypot(*v) > reference.RHO_HOLD:  # (see the hold rule below)
+            cmp.check("theta(step)", _wrapdiff(rec.theta[k], rr["theta"][k]), TOL_THETA_STEP, i)
+    # Kinematics at the JAX planner's executed pose
+    R = reference.payload_R(float(new.psi_B), float(new.phi))
+    centre = np.array([*np.asarray(new.x_B, float), pp["payload_height"]])
+    grasp = centre + geo.grasp @ R.T
+    cmp.check("grasp", _diff(rec.grasp, grasp)[mask], TOL_GEOM, i)
+    for k in np.nonzero(mask)[0]:
+        x_k, th1_prev = np.asarray(new.x_k[k], float), float(state.theta[k, 0])
+        th, ok = reference.inverse_kinematics(
+            pp, x_k, float(new.psi_B), grasp[k], centre, R, th1_prev
+        )
+        err = _wrapdiff(rec.theta[k], th)
+        # Within RHO_HOLD of the shoulder singularity theta1 blends from its
+        # previous value towards the raw azimuth, the shorter way round; with
+        # the raw azimuth opposite to it (the base passed under its grasp
+        # point) the way round is decided by rounding, and theta1 and the
+        # wrist angles with it. Compare the elbow plane only there.
+        v = grasp[k, :2] - x_k
+        rho = float(np.hypot(*v))
+        raw = np.arctan2(v[1], v[0]) - float(new.psi_B)
+        if rho < reference.RHO_HOLD and np.pi - _wrapdiff(raw, th1_prev) < 1e-5 / max(rho, 1e-9):
+            cmp.skipped["theta1_hold_ambiguous"] += 1
+            err = err[1:3]
+        cmp.check("theta(IK)", err, TOL_IK, i)
+        cmp.require("reachable", ok == bool(rec.reachable[k]), i, f"robot {k}")
+    return rr
+
+
+def run_scenario(params, scenario, steps=STEPS, ref_params=None):
+    """Both planners along the JAX planner's run of ``scenario`` (a SCENARIOS value)."""
+    desc, x0, psi0 = scenario
+    env = _env(params, desc)
+    state = planner.initial_state(params, env, jnp.asarray(x0), psi0)
+    cmp = Compare()
+    cover = {"f_dyn": 0.0, "f_sta": 0.0, "f_ang": 0.0, "f_k": 0.0, "phi": 0.0, "shrink": 0.0}
+    for i in range(steps):
+        new, rec = _step(params, env, state)
+        compare_step(cmp, i, params, env, state, new, rec, ref_params)
+        for k in ("f_dyn", "f_sta", "f_ang"):
+            cover[k] = max(cover[k], float(jnp.abs(getattr(rec.dvb, k)).max()))
+        cover["f_k"] = max(cover["f_k"], float(jnp.abs(rec.f_k).max()))
+        cover["phi"] = max(cover["phi"], float(new.phi))
+        cover["shrink"] = max(cover["shrink"], float(rec.dvb.w[0] - rec.dvb.w.min()))
+        state = new
+    return cmp.finish(), cover
+
+
+# What each scenario must exercise (so that a comparison is not vacuous).
+COVERAGE = {
+    "gap": {"f_sta": 0.5, "f_k": 0.01, "phi": 0.5, "shrink": 0.5},
+    "crossing": {"f_dyn": 1.0, "phi": 0.3},
+    "approach_angle": {"f_ang": 0.5, "f_k": 0.01, "phi": 1.0},
+    "target_behind": {"f_sta": 1.0, "phi": 0.2},
+}
+
+
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_planner_matches_reference(params, name):
+    cmp, cover = run_scenario(params, SCENARIOS[name])
+    for k, lo in COVERAGE[name].items():
+        assert cover[k] >= lo, f"{name} does not exercise {k}: {cover[k]:.3g} < {lo}"
+    assert not cmp.fail, f"{name}: {len(cmp.fail)} mismatches, e.g.\n" + "\n".join(cmp.fail[:15])
+    # Most robot-steps are compared, not skipped.
+    n_robot_steps = STEPS * SCENARIOS[name][0]["n_robots"]
+    assert len(cmp.u_errors) >= 0.8 * n_robot_steps, (cmp.skipped, len(cmp.u_errors))
+    assert cmp.skipped["jax_max_iter"] <= MAX_ITER_SHARE * n_robot_steps, cmp.skipped
+
+
+# A one-sided change of one parameter by a few per cent, and the quantity
+# whose comparison must then fail, on the first 24 steps of a scenario where
+# that layer is active ("approach_angle" has every field and the full roll,
+# but its squeezed regions pin the bases, so the formation weights are
+# checked on "gap").
+PERTURBATIONS = [
+    ("approach_angle", "k_s", 1.05, "w"),
+    ("approach_angle", "dvb_w_x", 1.05, "dvb_u"),
+    ("approach_angle", "k_ang", 1.05, "f_ang"),
+    ("approach_angle", "kappa", 1.05, "f"),
+    ("approach_angle", "yaw_gain", 1.05, "psi"),
+    ("approach_angle", "roll_w2", 1.05, "roll_objective"),
+    ("approach_angle", "phi_max", 0.99, "phi"),
+    ("approach_angle", "base_u_max", 0.95, "u_max_k"),
+    ("approach_angle", "outboard_min", 1.05, "region_"),
+    ("approach_angle", "link_radius", 1.2, "f_k"),
+    ("approach_angle", "l3", 1.001, "theta(IK)"),
+    ("gap", "form_w_x", 1.05, "u_k"),
+    ("gap", "form_w_u", 1.05, "u_k"),
+]
+
+
+def test_a_perturbed_parameter_is_caught(params):
+    """The tolerances are tight enough to see a small modelling difference."""
+    runs = {}
+    for name in {p[0] for p in PERTURBATIONS}:
+        desc, x0, psi0 = SCENARIOS[name]
+        env = _env(params, desc)
+        states, outs = [planner.initial_state(params, env, jnp.asarray(x0), psi0)], []
+        for _ in range(24):
+            new, rec = _step(params, env, states[-1])
+            outs.append((new, rec))
+            states.append(new)
+        runs[name] = (env, states, outs)
+    for name, pname, factor, expect in PERTURBATIONS:
+        env, states, outs = runs[name]
+        ref_params = params.with_overrides(**{pname: getattr(params, pname) * factor})
+        cmp = Compare()
+        for i in range(0, 24, 3):
+            compare_step(cmp, i, params, env, states[i], *outs[i], ref_params=ref_params)
+        cmp.finish(min_samples=5)
+        assert any(expect in f for f in cmp.fail), (name, pname, cmp.fail[:5])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "known: with the target close behind a K = 6 team the formation ADMM "
+        "(Dims.formation_iters = 25) stops at MAX_ITER on about a third of the "
+        "robot-steps whose QP OSQP solves; executed controls then differ by up to ~1 m/s"
+    ),
+)
+def test_formation_admm_converges_where_osqp_does(params):
+    hard_turn = (
+        dict(target=(-2.0, 1.5), n_robots=6, static=[((3.0, 3.0), 0.5)], dynamic=[]),
+        (0.0, 0.0),
+        0.0,
+    )
+    cmp, _ = run_scenario(params, hard_turn, steps=20)
+    assert cmp.skipped["jax_max_iter"] <= MAX_ITER_SHARE * 20 * 6, cmp.skipped
