@@ -274,6 +274,148 @@ def _sharded_solver(fam: Family, settings):
     return fn, put
 
 
+# ----------------------------------------------------------------------------- planner QPs
+
+
+@dataclass(frozen=True)
+class PlannerQPs:
+    """QPs dumped from real planning steps, with the planner's warm starts and answers.
+
+    ``family`` holds the instances (shared P and A); ``warm`` the warm start
+    ``(x, z, y)`` the planner passed, each (B, ·); ``u`` (B, n) the planner's own
+    answer (the clipped solution, in the QP's variables); ``step`` (B,) the
+    planning step each came from.
+    """
+
+    family: Family
+    warm: tuple
+    u: np.ndarray
+    step: np.ndarray
+
+
+def random_envs(count: int, dims, seed: int = 0, k_range=(2, None)):
+    """Random environments around a DVB at the origin (as tests/test_planner.py)."""
+    from mmpt_jax.types import make_env
+
+    rng = np.random.default_rng(seed)
+    k_hi = k_range[1] or dims.k_max
+    envs, starts = [], []
+    for _ in range(count):
+        k = int(rng.integers(k_range[0], k_hi + 1))
+        target = rng.uniform(-8, 8, 2)
+        static = [
+            (tuple(rng.uniform(-10, 10, 2)), float(rng.uniform(0.2, 1.0)))
+            for _ in range(rng.integers(0, dims.n_static + 1))
+        ]
+        static = [(c, r) for c, r in static if np.hypot(*c) > 2.2 + r + 0.3]
+        dynamic = [
+            (tuple(rng.uniform(-10, 10, 2)), tuple(rng.uniform(-1, 1, 2)), 0.4)
+            for _ in range(rng.integers(0, dims.n_dynamic + 1))
+        ]
+        envs.append(make_env(dims, target, k, static, dynamic))
+        starts.append(float(rng.uniform(-np.pi, np.pi)))
+    return envs, starts
+
+
+def _planner_qp_builders():
+    """jit(vmap) builders of the DVB and formation QPs exactly as plan_step makes them."""
+    import jax
+    import jax.numpy as jnp
+
+    from mmpt_jax import dvb, formation
+    from mmpt_jax.system import make_system, rot2
+
+    def dvb_one(p, env, st, rec):
+        sys = make_system(p, env.robot_mask)
+        problem = dvb.dvb_qp(p, p.dims.horizon, st.x_B, rec.dvb.x_Bd, rec.dvb.f, sys.r_max)
+        return problem, (st.dvb_warm.x, st.dvb_warm.z, st.dvb_warm.y), rec.dvb.u.reshape(-1)
+
+    def form_one(p, env, st, rec):
+        n = p.dims.formation_horizon + 1
+        x_B, psi = rec.dvb.x[1 : n + 1], rec.dvb.psi[1 : n + 1]
+        R1 = rot2(psi[0])
+
+        def robot(x0, fk, active, reg, u_max, u_world):
+            ref, lo, hi = formation.body_frame_bounds(x_B, psi, reg, psi[0])
+            problem = formation.formation_qp(
+                p, n, R1.T @ x0, R1.T @ fk, ref, lo, hi, u_max, active
+            )
+            return problem, (u_world @ R1).reshape(-1)
+
+        problems, u = jax.vmap(robot)(
+            st.x_k, rec.f_k, env.robot_mask, rec.regions, rec.u_max_k, rec.u_k
+        )
+        w = st.form_warm
+        return problems, (w.x, w.z, w.y), u
+
+    axes = (None, 0, 0, 0)
+    return jax.jit(jax.vmap(dvb_one, in_axes=axes)), jax.jit(jax.vmap(form_one, in_axes=axes))
+
+
+def planner_qps(count: int = 64, steps: int = 20, seed: int = 0, params=None, k_range=(2, None)):
+    """Run ``planner.plan_step`` on ``count`` random environments for ``steps``
+    steps and dump every DVB QP and every present robot's formation QP as the
+    planner built them, with its warm starts and answers: ``(dvb, formation)``
+    as :class:`PlannerQPs`."""
+    import jax
+    import jax.numpy as jnp
+
+    from mmpt_jax import planner
+    from mmpt_jax.params import Params
+    from mmpt_jax.qp import QP
+
+    p = params if params is not None else Params().as_arrays()
+    envs, starts = random_envs(count, p.dims, seed, k_range)
+    env = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *envs)
+    init = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
+    state = init(p, env, jnp.zeros(2), jnp.asarray(starts))
+    step = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
+    build_dvb, build_form = _planner_qp_builders()
+    dumps = {"dvb": [], "formation": []}
+    mask = np.asarray(env.robot_mask)
+    for k in range(steps):
+        new, rec = step(p, env, state)
+        for name, build in (("dvb", build_dvb), ("formation", build_form)):
+            problem, warm, u = jax.tree_util.tree_map(np.asarray, build(p, env, state, rec))
+            if name == "formation":  # present robots only: (B, K, ...) -> (b, ...)
+                problem, warm, u = jax.tree_util.tree_map(lambda a: a[mask], (problem, warm, u))
+            dumps[name].append((problem, warm, u, np.full(u.shape[0], k)))
+        state = new
+
+    def gather(parts):
+        cat = lambda *a: np.concatenate(a)
+        problem, warm, u, k = jax.tree_util.tree_map(cat, *parts)
+        fam = _to_family("planner", QP(*(problem.P, problem.q, problem.A, problem.l, problem.u)))
+        return PlannerQPs(fam, tuple(np.float32(w) for w in warm), np.float32(u), k)
+
+    return gather(dumps["dvb"]), gather(dumps["formation"])
+
+
+def solve_dumped(dump: PlannerQPs, settings, warm: bool = True):
+    """Re-solve dumped instances with ``settings`` (vmapped, shared P and A)."""
+    import jax
+    import jax.numpy as jnp
+
+    from mmpt_jax import qp as Q
+
+    fam = dump.family
+
+    def one(problem, w):
+        start = Q.Solution(*w, None) if warm else None
+        return Q.solve(problem, settings, warm_start=start)
+
+    fn = jax.jit(jax.vmap(one, in_axes=(qp_axes(fam), 0)))
+    return fn(as_qp(fam), tuple(jnp.asarray(w) for w in dump.warm))
+
+
+def violation(fam: Family, x: np.ndarray) -> np.ndarray:
+    """Per-instance max constraint violation of x."""
+    A = fam.A.astype(float)
+    Ax = x.astype(float) @ A.T if fam.shared_A else np.einsum("bmn,bn->bm", A, x)
+    finite = lambda b: np.where(np.abs(b) >= 1e19, np.sign(b) * np.inf, b)
+    return np.maximum(np.maximum(Ax - finite(fam.u), finite(fam.l) - Ax), 0.0).max(axis=1)
+
+
 # ----------------------------------------------------------------------------- report
 
 

@@ -151,7 +151,22 @@ def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0) -> qp.QP:
     m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
     ref = jnp.broadcast_to(x_Bd, (n, 2))
     ws = params.workspace - margin
-    return mpc.mpc_qp(m, x0, ref, f, -params.dvb_u_max, params.dvb_u_max, -ws, ws)
+    u_lo, u_hi = control_bounds(params, f)
+    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, -ws, ws)
+
+
+def control_bounds(params: Params, f):
+    """Bounds on u_B(n): the SPEC's box, and |u_B + f| ≤ dvb_v_max per axis.
+
+    The second keeps the executed DVB velocity within what the bases can
+    follow (their control range is halved while the elbow field acts), so a
+    strong field deflects the DVB rather than flinging it ahead of its team.
+    The bounds never cross: where the field alone exceeds the velocity limit
+    by more than the control can take back, the control saturates against it.
+    """
+    lo = jnp.maximum(-params.dvb_u_max, -params.dvb_v_max - f)
+    hi = jnp.minimum(params.dvb_u_max, params.dvb_v_max - f)
+    return jnp.minimum(lo, hi), jnp.maximum(lo, hi)
 
 
 def solve_dvb(
@@ -161,7 +176,8 @@ def solve_dvb(
     H = dims.horizon
     problem = dvb_qp(params, H, x0, x_Bd, f, margin)
     sol = qp.solve(problem, settings, warm_start=_warm(warm))
-    u = jnp.clip(sol.x.reshape(H + 1, 2), -params.dvb_u_max, params.dvb_u_max)
+    u_lo, u_hi = control_bounds(params, f)
+    u = jnp.clip(sol.x.reshape(H + 1, 2), u_lo, u_hi)
     m = mpc.condensed_mpc(H + 1, params.dt, params.dvb_w_u, params.dvb_w_x)
     x = mpc.mpc_states(m, x0, u, f)
     return u, x, sol

@@ -30,6 +30,10 @@ from mmpt_jax.types import QPWarm
 
 Array = Any
 
+# m/s: the elbow field counts as "non-zero" (§2.8: control range halved) above
+# this, so that rounding noise of nearly cancelling pushes decides nothing.
+ELBOW_FIELD_ACTIVE = 1e-3
+
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
@@ -179,7 +183,7 @@ def solve_robot(params: Params, n: int, x0, f_k, bounds, psi_1, active, warm: QP
     ref, lo, hi = bounds
     R1 = rot2(psi_1)
     x0_b, f_b = R1.T @ x0, R1.T @ f_k
-    u_max = jnp.where(safe.norm(f_k) > 0.0, 0.5, 1.0) * params.base_u_max
+    u_max = jnp.where(safe.norm(f_k) > ELBOW_FIELD_ACTIVE, 0.5, 1.0) * params.base_u_max
     problem = formation_qp(params, n, x0_b, f_b, ref, lo, hi, u_max, active)
     sol = qp.solve(problem, settings, warm_start=qp.Solution(warm.x, warm.z, warm.y, None))
     u_b = jnp.clip(sol.x.reshape(n, 2), -u_max, u_max)

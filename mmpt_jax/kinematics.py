@@ -12,8 +12,12 @@ the arm direction is ``a = [cos(psi + theta1), sin(psi + theta1), 0]``;
 forearm's angle relative to the upper arm, both about the horizontal axis
 ``a × e_z`` (positive raises the link), so the forearm's elevation is
 ``theta2 + theta3``. The SPEC §2.9 formula for ``theta2`` is used verbatim with
-``theta3 = −acos(c) ∈ [−π, 0]``: that is the elbow-up branch (elbow above
-the shoulder–wrist line; ``theta3 = +acos(c)`` would put it below). The
+``theta3 = −acos(c) ∈ [−π, 0]``: with the arm plane facing g that is the
+elbow-up branch (elbow above the shoulder–wrist line; ``theta3 = +acos(c)``
+would put it below). Given the previous ``theta1`` the plane keeps its
+orientation instead of facing g (``_theta1``): the elbow then stays behind
+the arm plane's facing direction, so that an elbow started outboard stays
+outboard when the grasp point passes over the base. The
 forearm frame ``F`` has x along the forearm, y = ``e_z × a`` (horizontal),
 z = x × y. The wrist is roll–yaw–roll about the forearm frame:
 ``R_w = Rx(theta4) Rz(theta5) Rx(theta6)``, so ``theta5`` is the polar angle of
@@ -36,6 +40,7 @@ from jax.typing import ArrayLike
 from mmpt_jax import safe
 
 RHO_HOLD = 0.01  # m: below this horizontal reach theta1 blends to theta1_prev (§2.9)
+THETA5_HOLD = 0.05  # rad: below this |theta5| theta4 blends to its previous value
 REACH_TOL = 1e-5  # m: a returned pose that misses g by more is "not reachable"
 
 # tool axes (x, y, z) -> wrist axes (y, z, x): the tool's z is the approach axis
@@ -81,9 +86,22 @@ def _smoothstep(t: Array) -> Array:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _theta1(v_xy: Array, psi: ArrayLike, theta1_prev: ArrayLike, rho: Array) -> Array:
-    """SPEC §2.9 theta1 = wrap(atan2(v_y, v_x) − psi), held at theta1_prev as ρ → 0."""
+def _theta1(v_xy: Array, psi: ArrayLike, theta1_prev, rho: Array) -> Array:
+    """SPEC §2.9 theta1 = wrap(atan2(v_y, v_x) − psi), held at theta1_prev as ρ → 0.
+
+    With ``theta1_prev`` given, the arm plane keeps its orientation: of the
+    two azimuths whose vertical plane contains g (``raw`` and ``raw + π``, the
+    latter with a negative signed reach) the one nearer ``theta1_prev`` is
+    taken. So when g passes over the base the joints move continuously and
+    the elbow stays on the side it started on, instead of theta1 jumping by π
+    and the elbow swinging to the other side (towards the neighbouring arm).
+    """
     raw = safe.wrap(safe.atan2(v_xy[1], v_xy[0]) - psi)
+    if theta1_prev is None:
+        return raw
+    alt = safe.wrap(raw + jnp.pi)
+    near = jnp.abs(safe.wrap(raw - theta1_prev)) <= jnp.abs(safe.wrap(alt - theta1_prev))
+    raw = jnp.where(near, raw, alt)
     w = _smoothstep(rho / RHO_HOLD)  # 0 at ρ = 0, 1 for ρ ≥ RHO_HOLD
     return safe.wrap(theta1_prev + w * safe.wrap(raw - theta1_prev))
 
@@ -112,11 +130,23 @@ def _miss(v: Array, az: Array, p: Array, l2: ArrayLike, l3: ArrayLike) -> Array:
     return safe.norm(jnp.stack([lateral, radial]))
 
 
-def _wrist_angles(F: Array, e: Array, x_ref: Array):
-    """theta4, theta5 (spherical angles of e in F) and theta6 (tool x towards x_ref)."""
+def _wrist_angles(F: Array, e: Array, x_ref: Array, theta4_prev=None):
+    """theta4, theta5 (spherical angles of e in F) and theta6 (tool x towards x_ref).
+
+    With ``theta4_prev`` the wrist stays on the branch nearer it ((θ4, θ5) and
+    (θ4 + π, −θ5) give the same approach), and near the wrist singularity
+    (|θ5| < ``THETA5_HOLD``, where θ4 is undefined) θ4 blends to its previous
+    value and θ6 takes up the twist, so the wrist does not spin.
+    """
     e_f = F.T @ e
     theta5 = safe.atan2(safe.norm(e_f[1:]), e_f[0])
     theta4 = safe.atan2(e_f[2], e_f[1])
+    if theta4_prev is not None:
+        alt = safe.wrap(theta4 + jnp.pi)
+        near = jnp.abs(safe.wrap(theta4 - theta4_prev)) <= jnp.abs(safe.wrap(alt - theta4_prev))
+        theta4, theta5 = jnp.where(near, theta4, alt), jnp.where(near, theta5, -theta5)
+        w = _smoothstep(jnp.abs(theta5) / THETA5_HOLD)
+        theta4 = safe.wrap(theta4_prev + w * safe.wrap(theta4 - theta4_prev))
     R45 = F @ _rot_x(theta4) @ _rot_z(theta5)
     theta6 = safe.atan2(x_ref @ R45[:, 2], x_ref @ R45[:, 1])
     return theta4, theta5, theta6
@@ -139,14 +169,17 @@ def inverse_kinematics(
     l2: ArrayLike,
     l3: ArrayLike,
     shoulder_height: ArrayLike,
-    theta1_prev: ArrayLike = 0.0,
+    theta1_prev: ArrayLike | None = None,
+    theta4_prev: ArrayLike | None = None,
 ) -> tuple[Array, Array]:
     """SPEC §2.9 joint angles (6,) reaching g, and whether that pose reaches it.
 
     Unreachable g (outside ``|l2 − l3| ≤ ‖g − m1‖ ≤ l2 + l3``): the cosine is
-    clamped and the arm points stretched / folded towards g. Below
-    ``RHO_HOLD`` of horizontal reach theta1 blends towards ``theta1_prev``
-    (exactly it at ρ = 0) and the arm reaches the nearest point of its plane;
+    clamped and the arm points stretched / folded towards g. With
+    ``theta1_prev`` (the previous step's theta1) the arm plane keeps its
+    orientation (see ``_theta1``; the signed reach may then be negative), and
+    below ``RHO_HOLD`` of horizontal reach theta1 blends towards it (exactly
+    it at ρ = 0) and the arm reaches the nearest point of its plane;
     ``reachable`` is False whenever the returned pose misses g by more than
     ``REACH_TOL`` (computed analytically: out-of-plane and radial miss).
     """
@@ -158,7 +191,7 @@ def inverse_kinematics(
     theta2, theta3 = _planar(p, v[2], l2, l3)
     F = _arm_frame(psi, theta1, theta2 + theta3)
     e = safe.normalize(payload_centre - g)
-    theta4, theta5, theta6 = _wrist_angles(F, e, _tool_x(e, payload_R))
+    theta4, theta5, theta6 = _wrist_angles(F, e, _tool_x(e, payload_R), theta4_prev)
     theta = jnp.stack([theta1, theta2, theta3, theta4, theta5, theta6])
     return theta, _miss(v, az, p, l2, l3) <= REACH_TOL
 

@@ -68,6 +68,7 @@ class Params:
     dvb_w_u: float = _p(0.5, "DVB MPC control weight Omega_u")
     dvb_w_x: float = _p(1.0, "DVB MPC state weight Omega_x")
     dvb_u_max: float = _p(2.0, "DVB control limit per axis (m/s)")
+    dvb_v_max: float = _p(1.5, "DVB executed velocity limit |u_B + f| per axis (m/s)")
     workspace: float = _p(30.0, "workspace half-size: [-w, w]^2 (m)")
     position_gain: float = _p(1.0, "executed DVB position P-gain (1/step)")
     yaw_gain: float = _p(0.5, "executed DVB yaw P-gain (1/step)")

@@ -141,28 +141,62 @@ def _refine(excess, phi, active):
     return jnp.where(active, phi0 - step + jax.lax.stop_gradient(step), phi)
 
 
-def _intervals(vertices, mask, width, offset_y, phi_max):
-    """One step's feasible set: top interval [b, phi_max], bottom [0, a] if has_low.
+def _arcs(vertices, mask, offset_y):
+    """The lateral constraints as ``r_k cos(phi + alpha_k) ≤ bound_k(w)`` (k = 2V).
+
+    ``o_y + v_y cos phi − v_z sin phi = o_y + r cos(phi + alpha)`` with
+    ``r = |(v_y, v_z)|``, ``alpha = atan2(v_z, v_y)``; the lower side
+    ``−lateral ≤ w/2`` is the same sinusoid shifted by pi. Returns r, alpha,
+    the offset sign per constraint (bound = w/2 + tol − sign·o_y) and the mask.
+    """
+    r = jnp.hypot(vertices[:, 1], vertices[:, 2])
+    alpha = jnp.arctan2(vertices[:, 2], vertices[:, 1])
+    r2 = jnp.concatenate([r, r])
+    alpha2 = jnp.concatenate([alpha, alpha + math.pi])
+    sign = jnp.concatenate([jnp.ones_like(r), -jnp.ones_like(r)])
+    return r2, alpha2, sign * offset_y, jnp.concatenate([mask, mask])
+
+
+def _intervals(vertices, mask, widths, offset_y, phi_max):
+    """Each step's feasible set: top interval [b, phi_max], bottom [0, a] if has_low.
+
+    Closed form (exact up to rounding): constraint k is violated exactly on
+    the open arcs where ``cos(phi + alpha_k) > c_k``, i.e. ``phi`` within
+    ``beta_k = acos(c_k)`` of ``−alpha_k`` (mod 2 pi); ``a`` is the first
+    violated roll after 0, ``b`` the last before phi_max (the three copies
+    m = −1, 0, 1 of each arc cover [0, phi_max] for phi_max ≤ 2 pi). A vertex
+    exactly on the DVB edge (within _GRID_TOL) counts as inside.
 
     If the whole range fits, a = phi_max and b = 0. If not even phi_max fits
-    (width below D3's w_min), b is the least-violation roll on the grid.
+    (width below D3's w_min), b is the least-violation roll on a grid (the
+    grid's half extent does not depend on the width, so it is computed once).
     """
-    excess = lambda p: _excess(vertices, mask, p, width, offset_y)
+    r, alpha, oy, cmask = _arcs(vertices, mask, offset_y)
+    bound = 0.5 * widths[:, None] + _GRID_TOL - oy  # (H, 2V)
+    never = (~cmask) | (bound >= r)
+    sin_b = jnp.sqrt(jnp.maximum(0.0, (r - bound) * (r + bound)))  # r sin(beta)
+    beta = jnp.arctan2(jax.lax.stop_gradient(sin_b), jax.lax.stop_gradient(bound))
+    # d beta / d bound = −1 / (r sin beta), the implicit-function derivative
+    # of r cos(phi + alpha) = bound at an arc end (the value is untouched)
+    beta = beta - safe.divide(bound - jax.lax.stop_gradient(bound), jax.lax.stop_gradient(sin_b))
+    start = -alpha - beta  # the arc (start, start + 2 beta), mod 2 pi
+    two_pi = 2.0 * math.pi
+    start = start - two_pi * jax.lax.stop_gradient(jnp.floor((start + math.pi) / two_pi))
+    first, last = phi_max, 0.0
+    for m in (-two_pi, 0.0, two_pi):  # copies that can meet [0, phi_max]
+        s = start + m
+        e = s + 2.0 * beta
+        hit = (~never) & (s < phi_max) & (e > 0.0)
+        first = jnp.minimum(first, jnp.min(jnp.where(hit, jnp.maximum(s, 0.0), phi_max), axis=1))
+        last = jnp.maximum(last, jnp.max(jnp.where(hit, jnp.minimum(e, phi_max), 0.0), axis=1))
+
+    excess = jax.vmap(lambda p, w: _excess(vertices, mask, p, w, offset_y))
+    has_low = excess(jnp.zeros_like(widths), widths) <= _GRID_TOL
+    top_bad = excess(jnp.full_like(widths, phi_max), widths) > _GRID_TOL
     grid = jnp.linspace(0.0, 1.0, _GRID) * phi_max
-    ex = jax.vmap(excess)(grid)
-    ok = ex <= _GRID_TOL
-    idx = jnp.arange(_GRID)
-    last_bad = jnp.max(jnp.where(ok, -1, idx))  # -1: everything fits
-    first_bad = jnp.min(jnp.where(ok, idx, _GRID))  # _GRID: everything fits
-    top_bad = last_bad >= _GRID - 1
-    lb = jnp.clip(last_bad, 0, _GRID - 2)
-    b = _bisect(excess, grid[lb + 1], grid[lb])
-    b = _refine(excess, b, (last_bad >= 0) & ~top_bad)
-    b = jnp.where(last_bad < 0, 0.0, jnp.where(top_bad, grid[jnp.argmin(ex)], b))
-    fb = jnp.clip(first_bad, 1, _GRID - 1)
-    a = _refine(excess, _bisect(excess, grid[fb - 1], grid[fb]), first_bad < _GRID)
-    has_low = ok[0]
-    a = jnp.where(first_bad >= _GRID, phi_max, jnp.where(has_low, a, 0.0))
+    he = jax.vmap(lambda p: _half_extent(vertices, mask, p, offset_y))(grid)
+    b = jnp.where(top_bad, grid[jnp.argmin(he)], last)
+    a = jnp.where(has_low, first, 0.0)
     return b, has_low, a
 
 
@@ -236,19 +270,25 @@ def _al_pg(phi0, omega, lo, hi, w1, w2, omega_max, dt, iters: int):
         g_phi = 2.0 * w1 * phi - m_lo + m_hi
         return 2.0 * w2 * om + dt * _cumsum(g_phi[::-1])[::-1], m_lo, m_hi
 
-    def body(k, s):
-        om, y, t, lam_lo, lam_hi = s
-        om_new = jnp.clip(y - step * grad(y, lam_lo, lam_hi)[0], -omega_max, omega_max)
-        t_new = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * t * t))
-        y = om_new + (t - 1.0) / t_new * (om_new - om)
-        update = (k % _AL_INNER) == _AL_INNER - 1
-        _, m_lo, m_hi = grad(om_new, lam_lo, lam_hi)
-        lam_lo = jnp.where(update, m_lo, lam_lo)
-        lam_hi = jnp.where(update, m_hi, lam_hi)
-        return om_new, jnp.where(update, om_new, y), jnp.where(update, 1.0, t_new), lam_lo, lam_hi
+    def fista(om, lam_lo, lam_hi, steps):
+        y, t = om, 1.0
+        for _ in range(steps):
+            om_new = jnp.clip(y - step * grad(y, lam_lo, lam_hi)[0], -omega_max, omega_max)
+            t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+            y = om_new + (t - 1.0) / t_new * (om_new - om)
+            om, t = om_new, t_new
+        return om
+
+    def outer(_, s):  # _AL_INNER momentum steps, then the multiplier update
+        om, lam_lo, lam_hi = s
+        om = fista(om, lam_lo, lam_hi, _AL_INNER)
+        _, lam_lo, lam_hi = grad(om, lam_lo, lam_hi)
+        return om, lam_lo, lam_hi
 
     zero = jnp.zeros_like(lo)
-    om, _, _, lam_lo, lam_hi = jax.lax.fori_loop(0, iters, body, (omega, omega, 1.0, zero, zero))
+    rounds, rest = divmod(iters, _AL_INNER)
+    om, lam_lo, lam_hi = jax.lax.fori_loop(0, rounds, outer, (omega, zero, zero))
+    om = fista(om, lam_lo, lam_hi, rest)
     g, m_lo, m_hi = grad(om, lam_lo, lam_hi)
     nu = jnp.where(jnp.abs(om) >= omega_max, -g, 0.0)  # box multipliers: the pushing gradient
     return om, m_hi - m_lo, nu
@@ -257,27 +297,77 @@ def _al_pg(phi0, omega, lo, hi, w1, w2, omega_max, dt, iters: int):
 def _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt):
     """Equality QP: phi(n) = tgt_phi where act_phi, omega(n) = tgt_om where act_om.
 
-    KKT system [[P, Aᵀ], [A, −E]] with E = I on inactive rows (their
-    multipliers vanish) and E = eps·I on active ones: quasi-definite, so it
-    is always solvable, and dependent constraint pairs do no harm.
+    Exact and O(H), by dynamic programming along the chain: in the rolls
+    ``x(n) = phi(n)`` the objective is ``Σ w1 x(n)² + kappa (x(n) − x(n−1))²``
+    (``kappa = w2/dt²``, tridiagonal Hessian), an active roll row pins a
+    node, an active rate row fixes the step ``x(n+1) − x(n) = dt·tgt_om``.
+    The backward pass carries each node's cost-to-go ``A x² + B x`` (or the
+    value it is pinned to), the forward pass picks the minimisers. The rows
+    must be independent (:func:`_independent`): no chain of fixed steps joins
+    two pinned nodes. Returns omega and the multipliers ``mu`` (roll rows)
+    and ``nu`` (rate rows) of ``grad f + (dt·cum)ᵀ mu + nu = 0``.
     """
     h = tgt_phi.shape[0]
-    cum = jnp.tril(jnp.ones((h, h), tgt_phi.dtype))
-    eye = jnp.eye(h, dtype=tgt_phi.dtype)
-    p_mat = 2.0 * w2 * eye + 2.0 * w1 * dt**2 * cum.T @ cum
-    q = 2.0 * w1 * dt * phi0 * jnp.sum(cum, axis=0)
-    s, r = act_phi.astype(p_mat.dtype), act_om.astype(p_mat.dtype)
-    zero = jnp.zeros_like(eye)
-    kkt = jnp.block(
-        [
-            [p_mat, dt * cum.T, eye],
-            [s[:, None] * dt * cum, -jnp.diag(1.0 - s + _KKT_EPS * s), zero],
-            [jnp.diag(r), zero, -jnp.diag(1.0 - r + _KKT_EPS * r)],
-        ]
-    )
-    rhs = jnp.concatenate([-q, s * (tgt_phi - phi0), r * tgt_om])
-    sol = jnp.linalg.solve(kkt, rhs)
-    return sol[:h], sol[h : 2 * h], sol[2 * h :]
+    kap = w2 / dt**2
+    shift = dt * tgt_om
+    zero = jnp.zeros_like(phi0)
+    # backward: V_n(x) = A_n x² + B_n x, or pinned at F_n
+    quad_a, quad_b, pin, pin_at = [None] * h, [None] * h, [None] * h, [None] * h
+    for n in range(h - 1, -1, -1):  # node x(n+1); edge n+1 leads on to x(n+2)
+        if n == h - 1:
+            wa, wb, wpin, wf = zero, zero, jnp.zeros_like(act_phi[0]), zero
+        else:
+            na, nb, npin, nf = quad_a[n + 1], quad_b[n + 1], pin[n + 1], pin_at[n + 1]
+            s = shift[n + 1]
+            den = kap + na
+            free_a = jnp.where(npin, kap, kap * na / den)
+            free_b = jnp.where(npin, -2.0 * kap * nf, kap * nb / den)
+            fixed = act_om[n + 1]
+            wa = jnp.where(fixed, na, free_a)
+            wb = jnp.where(fixed, 2.0 * na * s + nb, free_b)
+            wpin = fixed & npin
+            wf = nf - s
+        quad_a[n], quad_b[n] = w1 + wa, wb
+        pin[n] = act_phi[n] | wpin
+        pin_at[n] = jnp.where(act_phi[n], tgt_phi[n], wf)
+    # forward: the minimisers
+    xs, prev = [], phi0
+    for n in range(h):
+        free = (2.0 * kap * prev - quad_b[n]) / (2.0 * (kap + quad_a[n]))
+        x = jnp.where(act_om[n], prev + shift[n], jnp.where(pin[n], pin_at[n], free))
+        xs.append(x)
+        prev = x
+    # multipliers: node n stationarity G_n + mu_n + nu'_{n-1} − nu'_n = 0,
+    # nu' = nu/dt; each fixed-step chain has one free end to start from
+    ext = [phi0, *xs]
+    grad = [
+        2.0 * w1 * ext[n] + 2.0 * kap * (ext[n] - ext[n - 1])
+        - (2.0 * kap * (ext[n + 1] - ext[n]) if n < h else 0.0)
+        for n in range(1, h + 1)
+    ]  # fmt: skip
+    fwd_ok, fwd = [None] * h, [None] * h  # edge k from its left node x(k)
+    for k in range(h):
+        if k == 0:
+            fwd_ok[k], fwd[k] = jnp.zeros_like(act_om[0]), zero
+        else:
+            chain = act_om[k - 1]
+            fwd_ok[k] = act_om[k] & ~act_phi[k - 1] & (~chain | fwd_ok[k - 1])
+            fwd[k] = grad[k - 1] + jnp.where(chain, fwd[k - 1], 0.0)
+    nu_s = [None] * h
+    bwd_ok, bwd = jnp.ones_like(act_om[0]), zero  # from the right node x(k+1)
+    for k in range(h - 1, -1, -1):
+        nxt = act_om[k + 1] if k < h - 1 else jnp.zeros_like(act_om[0])
+        bwd_val = jnp.where(nxt, bwd, 0.0) - grad[k]
+        bwd_ok = act_om[k] & ~act_phi[k] & (~nxt | bwd_ok)
+        bwd = bwd_val
+        nu_s[k] = jnp.where(act_om[k], jnp.where(fwd_ok[k], fwd[k], jnp.where(bwd_ok, bwd, 0.0)), 0.0)
+    mu = [
+        jnp.where(act_phi[n], (nu_s[n + 1] if n < h - 1 else 0.0) - nu_s[n] - grad[n], 0.0)
+        for n in range(h)
+    ]
+    x = jnp.stack(xs)
+    omega = jnp.where(act_om, tgt_om, jnp.diff(x, prepend=phi0[None]) / dt)
+    return omega, jnp.stack(mu), dt * jnp.stack(nu_s)
 
 
 def _independent(act_phi, act_om):
@@ -400,7 +490,7 @@ def plan_roll(
     phi0 = jnp.clip(jnp.asarray(phi0, dtype), 0.0, phi_max)
     o_x, o_y = centre_offset
     delta = dt * omega_max
-    b, has_low, a = jax.vmap(lambda w: _intervals(vertices, mask, w, o_y, phi_max))(widths)
+    b, has_low, a = _intervals(vertices, mask, widths, o_y, phi_max)
 
     # (1): projected gradient on the relaxed problem (both intervals merged).
     relaxed = _boxes(phi0, jnp.where(has_low, 0.0, b), jnp.full_like(b, phi_max), delta)

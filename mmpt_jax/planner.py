@@ -22,7 +22,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mmpt_jax import dvb, formation, kinematics, payload, qp
+from mmpt_jax import dvb, formation, kinematics, payload, qp, safe
 from mmpt_jax.params import Params
 from mmpt_jax.system import System, grasp_world, make_system, payload_rotation
 from mmpt_jax.types import Env, QPWarm, State
@@ -117,18 +117,22 @@ def plan_formation(params: Params, sys: System, env: Env, state: State, plan, ph
     return f_k, jax.vmap(robot)(k, state.x_k, f_k, env.robot_mask, state.form_warm)
 
 
-def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta1_prev, mask):
-    """§2.9: grasp points at the executed pose and every arm's IK."""
+def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta_prev, mask):
+    """§2.9: grasp points at the executed pose and every arm's IK.
+
+    ``theta_prev`` (K, 6) are the previous joint angles: the arm plane and the
+    wrist keep their branches (kinematics._theta1, _wrist_angles)."""
     g = grasp_world(sys, x_B, psi_B, phi, params.payload_height)
     centre = jnp.concatenate([x_B, params.payload_height[None]])
     R = payload_rotation(psi_B, phi)
 
-    def one(xk, g_k, t1):
+    def one(xk, g_k, prev):
         return kinematics.inverse_kinematics(
-            xk, psi_B, g_k, centre, R, params.l2, params.l3, params.shoulder_height, t1
+            xk, psi_B, g_k, centre, R, params.l2, params.l3, params.shoulder_height,
+            prev[0], prev[3],
         )
 
-    theta, reachable = jax.vmap(one)(x_k, g, theta1_prev)
+    theta, reachable = jax.vmap(one)(x_k, g, theta_prev)
     elbows = jax.vmap(
         lambda xk, th: kinematics.forward_kinematics(
             xk, psi_B, th, params.l2, params.l3, params.shoulder_height
@@ -150,7 +154,7 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
     x_k = jnp.where(mask[:, None], state.x_k + params.dt * (u_k[:, 0] + f_k), state.x_k)
     psi_k = jnp.where(mask, psi_B, state.psi_k)
     g, theta, reachable, elbows = arm_poses(
-        params, sys, x_B, psi_B, phi[1], x_k, state.theta[:, 0], mask
+        params, sys, x_B, psi_B, phi[1], x_k, state.theta, mask
     )
     new = State(
         x_B=x_B, psi_B=psi_B, w_B=w_B, phi=phi[1],
@@ -186,9 +190,11 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
     x_k = jax.vmap(start)(jnp.arange(K))
     x_k = jnp.where(env.robot_mask[:, None], x_k, x_B0)
     psi_k = jnp.full((K,), psi_B0)
-    _, theta, _, elbows = arm_poses(
-        params, sys, x_B0, psi_B0, zero, x_k, jnp.zeros((K,), dtype), env.robot_mask
-    )
+    # Each arm plane starts facing inboard (towards the DVB's centre line), so
+    # the elbows start, and by continuity stay, outboard (kinematics._theta1).
+    inboard = jax.vmap(lambda xk: _inboard_azimuth(x_B0, psi_B0, xk))(x_k)
+    prev = jnp.zeros((K, 6), dtype).at[:, 0].set(inboard)
+    _, theta, _, elbows = arm_poses(params, sys, x_B0, psi_B0, zero, x_k, prev, env.robot_mask)
     n_dvb, n_form = d.horizon + 1, d.formation_horizon + 1
     return State(
         x_B=x_B0, psi_B=psi_B0, w_B=sys.w_max, phi=zero,
@@ -201,6 +207,15 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
         ),
         step=jnp.zeros((), jnp.int32),
     )
+
+
+def _inboard_azimuth(x_B, psi_B, x_k):
+    """Azimuth (relative to the base yaw) of the direction across the DVB
+    from base k towards the DVB's longitudinal centre line."""
+    lateral = jnp.array([-jnp.sin(psi_B), jnp.cos(psi_B)])
+    side = jnp.sign(jnp.dot(x_k - x_B, lateral))
+    side = jnp.where(side == 0.0, 1.0, side)
+    return safe.wrap(jnp.where(side > 0, -0.5 * jnp.pi, 0.5 * jnp.pi))
 
 
 def _zero_warm(n: int, m: int, dtype) -> QPWarm:

@@ -208,8 +208,12 @@ def _ruiz(P: Array, A: Array, iters: int) -> _Scaling:
 
 def _row_rho(l_s: Array, u_s: Array, rho: Array, per_row: bool = True) -> Array:
     """OSQP's per-row ρ from the scaled bounds (§5.2); uniform if not per_row."""
+    rho = jnp.asarray(rho, jnp.result_type(l_s, rho))
+    if rho.ndim == 1:  # one ρ per row: rows first, batch (if any) last
+        rho = rho.reshape(rho.shape + (1,) * (l_s.ndim - 1))
+    rho = jnp.broadcast_to(rho, l_s.shape)
     if not per_row:
-        return jnp.full(l_s.shape, rho, jnp.result_type(l_s, rho))
+        return rho
     free = (l_s <= -INF) & (u_s >= INF)
     eq = (u_s - l_s) < RHO_TOL
     return jnp.where(free, RHO_MIN, jnp.where(eq, RHO_EQ_OVER_RHO_INEQ * rho, rho))

@@ -111,7 +111,8 @@ def test_fk_of_ik_reproduces_grasp_point_and_frame():
 def test_elbow_up_branch():
     rng = np.random.default_rng(1)
     cases = _cases(rng, N_SMALL, abs(L2 - L3) + 0.05, L2 + L3 - 0.05)
-    theta, ok, pose = round_trip(*cases)
+    # Without a previous theta1 the arm plane faces g (SPEC formula): elbow up.
+    theta, ok, pose = jax.vmap(lambda *a: _round_trip(*a[:5], None))(*cases[:5])
     s = np.asarray(pose.shoulder, np.float64)
     w = np.asarray(pose.wrist, np.float64) - s
     m = np.asarray(pose.elbow, np.float64) - s
@@ -258,3 +259,24 @@ def test_vmap_equals_loop():
 @pytest.mark.parametrize("K", range(1, 65))
 def test_grubler_is_six(K):
     assert kinematics.grubler(K) == 6
+
+
+def test_arm_plane_keeps_its_side_when_the_grasp_passes_over_the_base():
+    """With theta1_prev, g crossing over the base moves the joints continuously
+    and the elbow stays on its side (no π flip of theta1, no elbow swing)."""
+    R, psi = jnp.eye(3), 0.0
+    ys = jnp.linspace(-0.3, 0.3, 61)
+    c = jnp.array([0.0, 0.0, 2.5])
+    prev, elbows, thetas = jnp.pi / 2, [], []
+    for y in ys:
+        g = jnp.array([0.0, float(y), 2.0])
+        theta, ok = ik_one(jnp.zeros(2), psi, g, c, R, prev)
+        assert bool(ok)
+        arm = fk_one(jnp.zeros(2), psi, theta)
+        np.testing.assert_allclose(np.asarray(arm.wrist), np.asarray(g), atol=1e-5)
+        elbows.append(np.asarray(arm.elbow))
+        thetas.append(np.asarray(theta))
+        prev = theta[0]
+    elbows, thetas = np.asarray(elbows), np.asarray(thetas)
+    assert np.all(elbows[:, 1] < 0.0)  # the plane faces +y: the elbow stays at −y
+    assert np.max(np.abs(np.diff(thetas[:, :3], axis=0))) < 0.1
