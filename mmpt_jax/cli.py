@@ -26,6 +26,12 @@ def _bench(args: argparse.Namespace, rest: list[str]) -> int:
     raise UsageError(f"unknown benchmark {args.what!r} (choose qp or step)")
 
 
+def _simulate(args: argparse.Namespace, rest: list[str]) -> int:
+    from mmpt_jax import simulate
+
+    return simulate.main(rest)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mmpt",
@@ -41,6 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("what", choices=["qp", "step"])
     b.set_defaults(func=_bench)
+    s = sub.add_parser(
+        "simulate",
+        help="run a scenario in closed loop and write summary, trajectory and pictures; "
+        "run 'mmpt simulate --help' for options",
+        add_help=False,
+    )
+    s.set_defaults(func=_simulate)
     return p
 
 

@@ -100,8 +100,15 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
         )
         f_sta = fields.obstacle_field(x_n, sc, sr, sm, r_n, params.delta, params.F_max)
         f_ang = fields.approach_angle_field(
-            x_n, env.target, env.static_c, env.static_r, env.static_mask, r_n,
-            params.delta_ang, params.k_ang, params.F_max,
+            x_n,
+            env.target,
+            env.static_c,
+            env.static_r,
+            env.static_mask,
+            r_n,
+            params.delta_ang,
+            params.k_ang,
+            params.F_max,
         )
         f_rep = fields.total_field(f_dyn, f_sta, f_ang, params.F_max)
         f = fields.smooth(f_rep, fp_n, params.kappa, params.F_max)
@@ -110,9 +117,7 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
         w_next = jnp.clip(w_next, sys.w_min, sys.w_max)
         return w_next, (f, f_dyn, f_sta, f_ang, f_e, w_next)
 
-    _, (f, f_dyn, f_sta, f_ang, f_e, w_next) = jax.lax.scan(
-        body, w0, (x_plan, f_prev, times)
-    )
+    _, (f, f_dyn, f_sta, f_ang, f_e, w_next) = jax.lax.scan(body, w0, (x_plan, f_prev, times))
     w = jnp.concatenate([w0[None], w_next])
     return f, f_dyn, f_sta, f_ang, f_e, w
 

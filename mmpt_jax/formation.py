@@ -9,8 +9,8 @@ reach around its grasp point ``g_k(n)`` and kept outboard of the grasp point
 where the cell leaves room (away from the shoulder singularity). Regions are
 axis-aligned boxes in the DVB frame, i.e. four half-planes in the world. The
 QP is written in the frame of the DVB's next yaw, where they become plain
-state bounds (``body_frame_bounds``). ``x_ref,k(n)`` is the region's centre. The formation MPC of robot
-k (§2.8) tracks it under ``x_k(n+1) = x_k(n) + dt (u_k(n) + f_k)`` with the
+state bounds (``body_frame_bounds``). ``x_ref,k(n)`` is the region's centre.
+The formation MPC of robot k (§2.8) tracks it under ``x_k(n+1) = x_k(n) + dt (u_k(n) + f_k)`` with the
 elbow repulsion ``f_k`` (§2.7) held constant; its control box is halved while
 ``f_k`` is non-zero. Everything is written for one robot and vmapped over k.
 """
@@ -140,9 +140,7 @@ def body_frame_bounds(x_B, psi, reg: Regions, psi_1):
         d = safe.wrap(psi_n - psi_1)
         cd, sd = jnp.abs(jnp.cos(d)), jnp.abs(jnp.sin(d))
         a, b = half[0], half[1]
-        s = jnp.minimum(
-            safe.divide(a, a * cd + b * sd), safe.divide(b, a * sd + b * cd)
-        )
+        s = jnp.minimum(safe.divide(a, a * cd + b * sd), safe.divide(b, a * sd + b * cd))
         s = jnp.where((a > 0) & (b > 0), jnp.minimum(s, 1.0), 0.0)
         return centre, centre - s * half, centre + s * half
 
@@ -152,7 +150,12 @@ def body_frame_bounds(x_B, psi, reg: Regions, psi_1):
 def elbow_field(params: Params, elbows, robot_mask):
     """Inter-manipulator repulsion f_k from the shared elbows (§2.7)."""
     return fields.elbow_repulsion(
-        elbows, robot_mask, params.link_radius, params.l2, params.l3, params.F_max,
+        elbows,
+        robot_mask,
+        params.link_radius,
+        params.l2,
+        params.l3,
+        params.F_max,
         params.base_u_max,
     )
 

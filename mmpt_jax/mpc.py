@@ -112,4 +112,7 @@ def mpc_qp(
         rows, lo, hi = _halfplane_rows(mpc, free, halfplanes)
         A = jnp.concatenate([A, rows], axis=0)
         l, u = jnp.concatenate([l, lo]), jnp.concatenate([u, hi])
-    return QP(P=mpc.P, q=q, A=A, l=l, u=u)
+        return QP(P=mpc.P, q=q, A=A, l=l, u=u)
+    # Without half-planes the two axes are independent, identical 1-D problems
+    # (variables and rows interleaved x, y): the solver halves its work.
+    return QP(P=mpc.P, q=q, A=A, l=l, u=u, blocks=2)

@@ -132,6 +132,4 @@ class Params:
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), self)
 
 
-jax.tree_util.register_dataclass(
-    Params, data_fields=Params.names(), meta_fields=["dims"]
-)
+jax.tree_util.register_dataclass(Params, data_fields=Params.names(), meta_fields=["dims"])

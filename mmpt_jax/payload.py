@@ -141,6 +141,24 @@ def _refine(excess, phi, active):
     return jnp.where(active, phi0 - step + jax.lax.stop_gradient(step), phi)
 
 
+def _angle(y, x):
+    """atan2(y, x) for y ≥ 0, in [0, pi]: the Cephes atanf polynomial (≈ 1e-7 rad).
+
+    XLA's atan2 is a scalar library call on CPU, ten times slower than this,
+    and the interval ends need one per step and constraint.
+    """
+    ax = jnp.abs(x)
+    big, small = jnp.maximum(ax, y), jnp.minimum(ax, y)
+    t = small / jnp.where(big > 0.0, big, 1.0)  # in [0, 1]
+    reduce = t > 0.41421356237309503  # tan(pi/8)
+    z = jnp.where(reduce, (t - 1.0) / (t + 1.0), t)
+    p = z * z
+    poly = ((8.05374449538e-2 * p - 1.38776856032e-1) * p + 1.99777106478e-1) * p
+    ang = jnp.where(reduce, 0.25 * math.pi, 0.0) + z + z * (poly - 3.33329491539e-1) * p
+    ang = jnp.where(y > ax, 0.5 * math.pi - ang, ang)
+    return jnp.where(x < 0.0, math.pi - ang, ang)
+
+
 def _arcs(vertices, mask, offset_y):
     """The lateral constraints as ``r_k cos(phi + alpha_k) ≤ bound_k(w)`` (k = 2V).
 
@@ -175,7 +193,7 @@ def _intervals(vertices, mask, widths, offset_y, phi_max):
     bound = 0.5 * widths[:, None] + _GRID_TOL - oy  # (H, 2V)
     never = (~cmask) | (bound >= r)
     sin_b = jnp.sqrt(jnp.maximum(0.0, (r - bound) * (r + bound)))  # r sin(beta)
-    beta = jnp.arctan2(jax.lax.stop_gradient(sin_b), jax.lax.stop_gradient(bound))
+    beta = _angle(jax.lax.stop_gradient(sin_b), jax.lax.stop_gradient(bound))
     # d beta / d bound = −1 / (r sin beta), the implicit-function derivative
     # of r cos(phi + alpha) = bound at an arc end (the value is untouched)
     beta = beta - safe.divide(bound - jax.lax.stop_gradient(bound), jax.lax.stop_gradient(sin_b))
@@ -201,6 +219,16 @@ def _intervals(vertices, mask, widths, offset_y, phi_max):
 
 
 # --- the convex QP on interval boxes -----------------------------------------
+
+
+def _scan(f, init, xs, reverse=False):
+    """``lax.scan`` unrolled in Python: the horizon is a handful of steps, and
+    under vmap a loop of tiny strided slices costs more than the work."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    carry, ys = init, [None] * n
+    for i in reversed(range(n)) if reverse else range(n):
+        carry, ys[i] = f(carry, jax.tree_util.tree_map(lambda x: x[i], xs))
+    return carry, jax.tree_util.tree_map(lambda *y: jnp.stack(y), *ys)
 
 
 def _cumsum(x):

@@ -91,8 +91,16 @@ def plan_roll(params: Params, sys: System, phi0, widths):
     """§2.5 for the first Hp DVB widths w_B(1..Hp)."""
     d = params.dims
     return payload.plan_roll(
-        phi0, widths[: d.payload_horizon], sys.l_B, sys.vertices, sys.vertex_mask,
-        params.roll_w1, params.roll_w2, params.phi_max, params.omega_max, params.dt,
+        phi0,
+        widths[: d.payload_horizon],
+        sys.l_B,
+        sys.vertices,
+        sys.vertex_mask,
+        params.roll_w1,
+        params.roll_w2,
+        params.phi_max,
+        params.omega_max,
+        params.dt,
         d.roll_iters,
     )
 
@@ -128,15 +136,25 @@ def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta_prev, mas
 
     def one(xk, g_k, prev):
         return kinematics.inverse_kinematics(
-            xk, psi_B, g_k, centre, R, params.l2, params.l3, params.shoulder_height,
-            prev[0], prev[3],
+            xk,
+            psi_B,
+            g_k,
+            centre,
+            R,
+            params.l2,
+            params.l3,
+            params.shoulder_height,
+            prev[0],
+            prev[3],
         )
 
     theta, reachable = jax.vmap(one)(x_k, g, theta_prev)
     elbows = jax.vmap(
-        lambda xk, th: kinematics.forward_kinematics(
-            xk, psi_B, th, params.l2, params.l3, params.shoulder_height
-        ).elbow
+        lambda xk, th: (
+            kinematics.forward_kinematics(
+                xk, psi_B, th, params.l2, params.l3, params.shoulder_height
+            ).elbow
+        )
     )(x_k, theta)
     theta = jnp.where(mask[:, None], theta, 0.0)
     return g, theta, reachable | ~mask, elbows
@@ -153,20 +171,41 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
     mask = env.robot_mask
     x_k = jnp.where(mask[:, None], state.x_k + params.dt * (u_k[:, 0] + f_k), state.x_k)
     psi_k = jnp.where(mask, psi_B, state.psi_k)
-    g, theta, reachable, elbows = arm_poses(
-        params, sys, x_B, psi_B, phi[1], x_k, state.theta, mask
-    )
+    g, theta, reachable, elbows = arm_poses(params, sys, x_B, psi_B, phi[1], x_k, state.theta, mask)
     new = State(
-        x_B=x_B, psi_B=psi_B, w_B=w_B, phi=phi[1],
+        x_B=x_B,
+        psi_B=psi_B,
+        w_B=w_B,
+        phi=phi[1],
         plan_x_B=plan.x[1:],
         f_prev=jnp.concatenate([plan.f[1:], plan.f[-1:]]),
-        x_k=x_k, psi_k=psi_k, theta=theta, elbows=elbows,
-        dvb_warm=dvb_warm, form_warm=QPWarm(sol.x, sol.z, sol.y),
+        x_k=x_k,
+        psi_k=psi_k,
+        theta=theta,
+        elbows=elbows,
+        dvb_warm=dvb_warm,
+        form_warm=QPWarm(sol.x, sol.z, sol.y),
         step=state.step + 1,
     )
     record = Record(
-        plan, phi, omega, roll_info, reg, f_k, u_k, x_plan, u_max, sol.info, g, theta,
-        reachable, mask, sys.w_min, sys.r_min, sys.r_max, sys.d_des,
+        plan,
+        phi,
+        omega,
+        roll_info,
+        reg,
+        f_k,
+        u_k,
+        x_plan,
+        u_max,
+        sol.info,
+        g,
+        theta,
+        reachable,
+        mask,
+        sys.w_min,
+        sys.r_min,
+        sys.r_max,
+        sys.d_des,
     )
     return new, record
 
@@ -197,14 +236,18 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
     _, theta, _, elbows = arm_poses(params, sys, x_B0, psi_B0, zero, x_k, prev, env.robot_mask)
     n_dvb, n_form = d.horizon + 1, d.formation_horizon + 1
     return State(
-        x_B=x_B0, psi_B=psi_B0, w_B=sys.w_max, phi=zero,
+        x_B=x_B0,
+        psi_B=psi_B0,
+        w_B=sys.w_max,
+        phi=zero,
         plan_x_B=jnp.broadcast_to(x_B0, (n_dvb, 2)),
         f_prev=jnp.zeros((n_dvb, 2), dtype),
-        x_k=x_k, psi_k=psi_k, theta=theta, elbows=elbows,
+        x_k=x_k,
+        psi_k=psi_k,
+        theta=theta,
+        elbows=elbows,
         dvb_warm=_zero_warm(2 * n_dvb, 4 * n_dvb, dtype),
-        form_warm=jax.vmap(lambda _: _zero_warm(2 * n_form, 4 * n_form, dtype))(
-            jnp.arange(K)
-        ),
+        form_warm=jax.vmap(lambda _: _zero_warm(2 * n_form, 4 * n_form, dtype))(jnp.arange(K)),
         step=jnp.zeros((), jnp.int32),
     )
 

@@ -61,6 +61,15 @@ class QP:
     | q     | (n,)   | linear cost                                          |
     | A     | (m, n) | constraint matrix                                    |
     | l, u  | (m,)   | bounds; ±inf (or |b| ≥ 1e20) inactive, l = u equality |
+
+    ``blocks`` (static, default 1): a promise by the builder that the problem
+    is ``blocks`` identical, independent sub-problems interleaved: variable j
+    and row i belong to sub-problem ``j % blocks`` and ``i % blocks``, P and A
+    couple nothing across sub-problems, and every sub-problem has the same
+    ``P[b::blocks, b::blocks]`` and ``A[b::blocks, b::blocks]`` (the planar MPC
+    with per-axis bounds: ``blocks = 2``, one 1-D problem per axis). The solver
+    then solves the sub-problems as a batch of half the size: a block-diagonal
+    KKT inverse, half the flops. Not checked (P and A are traced).
     """
 
     P: Array
@@ -68,6 +77,7 @@ class QP:
     A: Array
     l: Array
     u: Array
+    blocks: int = 1
 
 
 @dataclass(frozen=True)
@@ -128,7 +138,9 @@ class Solution:
     info: Info
 
 
-jax.tree_util.register_dataclass(QP, data_fields=["P", "q", "A", "l", "u"], meta_fields=[])
+jax.tree_util.register_dataclass(
+    QP, data_fields=["P", "q", "A", "l", "u"], meta_fields=["blocks"]
+)
 jax.tree_util.register_dataclass(
     Settings,
     data_fields=[
@@ -404,17 +416,53 @@ def _to_batch_last(v: Array, batched: bool) -> Array:
     return jnp.moveaxis(v, 0, -1) if batched else v[..., None]
 
 
-def _solve_shared(qp_bl: QP, s: Settings, warm_bl, batch: int) -> Solution:
-    """Batch-last fast path: one factorisation for the batch (rows of ρ uniform)."""
-    P = 0.5 * (qp_bl.P + qp_bl.P.T)
-    sc = _ruiz(P, qp_bl.A, s.scaling)
-    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho, s.row_rho)
-    rho_vec = rho_all[:, :1]
+def _shared_bl(P: Array, A: Array, q: Array, l: Array, u: Array, warm, s: Settings) -> Solution:
+    """Batch-last solve with shared P, A: q, l, u and the warm start are (·, B)
+    or (·, 1) (broadcast); one factorisation for the batch (rows of ρ uniform:
+    the classes of the first instance are used). Returns a batch-last Solution."""
+    batch = max(a.shape[-1] for a in (q, l, u, *warm))
+    P = 0.5 * (P + P.T)
+    sc = _ruiz(P, A, s.scaling)
+    rho_vec = _row_rho(sc.E[:, None] * l, sc.E[:, None] * u, s.rho, s.row_rho)[:, :1]
     Kinv = _kkt_inverse(sc, rho_vec[:, 0], s.sigma)
-    x_box = _box_bounds(qp_bl.A, qp_bl.l, qp_bl.u, P.shape[0])
+    x_box = _box_bounds(A, l, u, P.shape[0])
     sc = replace(sc, D=_column(sc.D), E=_column(sc.E))
-    sol = _core(replace(qp_bl, P=P), sc, Kinv, rho_vec, s, warm_bl, batch, x_box)
-    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), sol)
+    return _core(QP(P, q, A, l, u), sc, Kinv, rho_vec, s, tuple(warm), batch, x_box)
+
+
+def _fold_rule(axis_size: int, in_batched, P, A, q, l, u, warm, s):
+    """custom_vmap rule of ``_shared_bl``: a vmap around a batch-last solve
+    folds its axis into the batch axis, so nested vmaps (robots inside
+    environments) become one batch-last solve of the whole product with one
+    factorisation, whatever the nesting depth."""
+    Pb, Ab, qb, lb, ub, wb, sb = in_batched
+    args = (P, A, q, l, u, warm, s)
+    if Pb or Ab or any(jax.tree_util.tree_leaves(sb)):  # per-instance matrices or settings
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, tuple(in_batched))
+        out = jax.vmap(_shared_bl, in_axes=axes)(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+    V = axis_size
+    B = max(a.shape[-1] for a in (q, l, u, *warm))
+
+    def fold(a: Array, batched: bool) -> Array:
+        if batched:  # (V, ..., b) -> (..., V·B), instance (v, j) at v·B + j
+            a = jnp.broadcast_to(a, a.shape[:-1] + (B,))
+            return jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (V * B,))
+        if a.shape[-1] == 1:
+            return a
+        return jnp.broadcast_to(a[..., None, :], a.shape[:-1] + (V, B)).reshape(
+            a.shape[:-1] + (V * B,)
+        )
+
+    w = tuple(fold(a, b) for a, b in zip(warm, wb, strict=True))
+    sol = _shared_fast(P, A, fold(q, qb), fold(l, lb), fold(u, ub), w, s)
+    unfold = lambda a: jnp.moveaxis(a.reshape(a.shape[:-1] + (V, B)), -2, 0)
+    out = jax.tree_util.tree_map(unfold, sol)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+_shared_fast = custom_vmap(_shared_bl)
+_shared_fast.def_vmap(_fold_rule)
 
 
 def _batch_rule(axis_size: int, in_batched, qp: QP, s: Settings, warm):
@@ -436,24 +484,63 @@ def _batch_rule(axis_size: int, in_batched, qp: QP, s: Settings, warm):
     warm_bl = tuple(_to_batch_last(w, b) for w, b in zip(warm, wb, strict=True))
     if qb.P or qb.A:  # per-instance matrices: per-instance factorisations
         return per_instance(), sol_batched
-    qp_bl = QP(
-        P=qp.P,
-        q=_to_batch_last(qp.q, qb.q),
-        A=qp.A,
-        l=_to_batch_last(qp.l, qb.l),
-        u=_to_batch_last(qp.u, qb.u),
-    )
-    shared = lambda: _solve_shared(qp_bl, s, warm_bl, axis_size)
+    bl = [_to_batch_last(v, b) for v, b in ((qp.q, qb.q), (qp.l, qb.l), (qp.u, qb.u))]
+
+    def shared():
+        sol = _shared_fast(qp.P, qp.A, *bl, warm_bl, s)
+        sol = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:-1] + (axis_size,)), sol)
+        return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), sol)
+
     if not (qb.l or qb.u) or not s.row_rho:
         return shared(), sol_batched
     sc = _ruiz(0.5 * (qp.P + qp.P.T), qp.A, s.scaling)
-    rho_all = _row_rho(sc.E[:, None] * qp_bl.l, sc.E[:, None] * qp_bl.u, s.rho, s.row_rho)
+    rho_all = _row_rho(sc.E[:, None] * bl[1], sc.E[:, None] * bl[2], s.rho, s.row_rho)
     uniform = jnp.all(rho_all == rho_all[:, :1])
     return lax.cond(uniform, shared, per_instance), sol_batched
 
 
-_solve_fast = custom_vmap(_solve_one)
-_solve_fast.def_vmap(_batch_rule)
+_solve_2d = custom_vmap(_solve_one)
+_solve_2d.def_vmap(_batch_rule)
+
+_STATUS_RANK = (SOLVED, SOLVED_INACCURATE, MAX_ITER_REACHED, DUAL_INFEASIBLE, PRIMAL_INFEASIBLE)
+
+
+def _worst_status(status: Array) -> Array:
+    """Combine the sub-problems' statuses (last axis): the worst one."""
+    rank = sum(jnp.where(status == v, i, 0) for i, v in enumerate(_STATUS_RANK))
+    return jnp.asarray(_STATUS_RANK, jnp.int32)[jnp.max(rank, axis=-1)]
+
+
+def _solve_blocks(qp: QP, s: Settings, warm, shared) -> Solution:
+    """``qp.blocks`` interleaved identical sub-problems as one batch-last solve."""
+    b = qp.blocks
+    split = lambda v: v.reshape(-1, b)  # column j: sub-problem j
+    P1, A1 = qp.P[::b, ::b], qp.A[::b, ::b]
+    sol = shared(P1, A1, split(qp.q), split(qp.l), split(qp.u), tuple(map(split, warm)), s)
+    merge = lambda v: jnp.broadcast_to(v, v.shape[:-1] + (b,)).reshape(-1)
+    i = sol.info
+    info = Info(
+        status=_worst_status(i.status),
+        iter=jnp.max(i.iter, axis=-1),
+        obj_val=jnp.sum(i.obj_val, axis=-1),
+        prim_res=jnp.max(i.prim_res, axis=-1),
+        dual_res=jnp.max(i.dual_res, axis=-1),
+    )
+    return Solution(x=merge(sol.x), z=merge(sol.z), y=merge(sol.y), info=info)
+
+
+def _solve_fast(qp: QP, s: Settings, warm) -> Solution:
+    """The forward solve: custom batching rules (shared factorisation, folding)."""
+    if qp.blocks > 1:
+        return _solve_blocks(qp, s, warm, _shared_fast)
+    return _solve_2d(qp, s, warm)
+
+
+def _solve_plain(qp: QP, s: Settings, warm) -> Solution:
+    """The same solve without custom batching (differentiable)."""
+    if qp.blocks > 1:
+        return _solve_blocks(qp, s, warm, _shared_bl)
+    return _solve_one(qp, s, warm)
 
 
 # ----------------------------------------------------------------------------- gradients
@@ -466,7 +553,7 @@ def _solve_unrolled(qp: QP, s: Settings, warm) -> Solution:
 
 def _unrolled_fwd(qp, s, warm):
     # custom_vmap has no transpose rule: differentiate the plain path instead.
-    sol, vjp = jax.vjp(_solve_one, qp, s, warm)
+    sol, vjp = jax.vjp(_solve_plain, qp, s, warm)
     return sol, vjp
 
 
@@ -527,6 +614,7 @@ def _implicit_bwd(res, g: Solution):
         A=-(jnp.outer(y_act, wx) + jnp.outer(wy, sol.x)) + jnp.outer(gz_free, sol.x),
         l=jnp.where(lower, gb, 0.0),
         u=jnp.where(upper, gb, 0.0),
+        blocks=qp.blocks,
     )
     zeros = lambda t: jax.tree_util.tree_map(jnp.zeros_like, t)
     return g_qp, zeros(s), zeros(warm)

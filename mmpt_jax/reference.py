@@ -18,7 +18,11 @@ purpose solvers instead of the planner's fixed-iteration ones:
   the region of a later step n, rotated by psi(n) − psi(1) in that frame, is
   replaced by the largest box of the same centre and aspect inside it
   (``formation`` legend, ``body_frame_bounds``). The SPEC's workspace bound
-  on the bases is kept (it is redundant when the DVB's holds);
+  on the bases is kept (it is redundant when the DVB's holds). The DVB's
+  controls are limited per axis by the SPEC's box and by the executed
+  velocity ``|u_B(n) + f(n)| ≤ dvb_v_max`` (``dvb.control_bounds``; where
+  the two cross the bounds are swapped); a base's control range is halved
+  when its elbow field exceeds ``ELBOW_FIELD_ACTIVE``;
 * the payload roll (§2.5) is ``scipy.optimize.minimize(method="SLSQP")`` on
   the exact vertex-containment constraints, from several starts, keeping the
   best feasible plan; if no plan is feasible, each step's containment
@@ -26,9 +30,14 @@ purpose solvers instead of the planner's fixed-iteration ones:
   and the objective is then minimised under those violations (the planner's
   least-violation rule);
 * the inverse kinematics (§2.9) is the closed form with the conventions of
-  the legend of ``mmpt_jax/kinematics.py`` (elbow-up θ3 = −acos(c), wrist
-  roll–yaw–roll about the forearm frame, θ1 held near the shoulder
-  singularity); reachability is checked by forward kinematics.
+  the legend of ``mmpt_jax/kinematics.py`` (θ3 = −acos(c), wrist
+  roll–yaw–roll about the forearm frame); given the previous joint angles
+  the arm plane keeps its orientation (of the azimuths raw and raw + π, the
+  one nearer the previous θ1, then held near the shoulder singularity) and
+  the wrist its branch (of (θ4, θ5) and (θ4 + π, −θ5), the one nearer the
+  previous θ4, then held near the wrist singularity); reachability is
+  checked by forward kinematics. :func:`initial_state` starts every arm
+  plane facing inboard (across the DVB towards its centre line).
 
 Nothing here calls a numerical module of ``mmpt_jax``; only the parameter
 values (``Params``) and the containers (``Env``, ``State``, ``QPWarm``) are
@@ -56,7 +65,8 @@ OSQP_EPS = 1e-8
 RHO_HOLD = 0.01  # m, theta1 held below this horizontal reach (kinematics legend)
 REACH_TOL = 1e-5  # m, an arm pose missing its grasp point by more is unreachable
 ROLL_TOL = 1e-7  # m: a vertex this close outside the DVB edge counts as inside
-FIELD_ZERO = 1e-6  # m/s: an elbow field below this (cancelling pushes) counts as zero
+THETA5_HOLD = 0.05  # rad, theta4 held below this |theta5| (kinematics legend)
+ELBOW_FIELD_ACTIVE = 1e-3  # m/s: an elbow field above this halves the control range
 SLACK_WEIGHT = 1e6  # penalty on the slacks of a least-violation QP
 
 
@@ -206,7 +216,8 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
 
     Variables [u(0..N-1), x(1..N)] (4N), world frame. x(n+1) = x(n) + dt (u(n)
     + f(n)). Cost Σ w_u‖u(n)‖² + w_x‖x(n+1) − x_ref(n)‖². |Eᵀu| ≤ u_max per
-    axis of the frame ``u_frame`` (E, 2×2 rotation; default the world),
+    axis of the frame ``u_frame`` (E, 2×2 rotation; default the world); or,
+    with ``u_max = (lo, hi)`` (each (N, 2)), lo(n) ≤ Eᵀu(n) ≤ hi(n).
     |x| ≤ ws, and optional rows ``(a (N,R,2), lo (N,R), hi (N,R))``:
     lo ≤ a·x(n+1) ≤ hi.
     Returns (u (N,2), status). An infeasible problem is re-solved with slacks
@@ -215,6 +226,11 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
     N = x_ref.shape[0]
     nu = 2 * N
     nv = 4 * N
+    if isinstance(u_max, tuple):
+        u_lo = np.asarray(u_max[0], float).reshape(-1)
+        u_hi = np.asarray(u_max[1], float).reshape(-1)
+    else:
+        u_lo, u_hi = np.full(nu, -float(u_max)), np.full(nu, float(u_max))
     P = np.diag(np.concatenate([np.full(nu, 2 * w_u), np.full(nu, 2 * w_x)]))
     q = np.concatenate([np.zeros(nu), -2 * w_x * x_ref.reshape(-1)])
     # dynamics: x(n+1) − x(n) − dt u(n) = dt f(n) (+ x0 for n = 0)
@@ -247,8 +263,8 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
     big = 1e30
     ls, us = np.clip(ls, -big, big), np.clip(us, -big, big)
     A = np.vstack([Aeq, Au, As])
-    l = np.concatenate([beq, np.full(nu, -u_max), ls])
-    u = np.concatenate([beq, np.full(nu, u_max), us])
+    l = np.concatenate([beq, u_lo, ls])
+    u = np.concatenate([beq, u_hi, us])
     z, status = _osqp(P, q, A, l, u)
     if status in (SOLVED, SOLVED_INACCURATE) and z is not None and np.all(np.isfinite(z)):
         return z[:nu].reshape(N, 2), status
@@ -267,10 +283,27 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
             [np.zeros((ns, nv)), np.eye(ns)],
         ]
     )
-    l2 = np.concatenate([beq, np.full(nu, -u_max), ls, np.full(ns, -big), np.zeros(ns)])
-    u2 = np.concatenate([beq, np.full(nu, u_max), np.full(ns, big), us, np.full(ns, big)])
+    l2 = np.concatenate([beq, u_lo, ls, np.full(ns, -big), np.zeros(ns)])
+    u2 = np.concatenate([beq, u_hi, np.full(ns, big), us, np.full(ns, big)])
     z2, _ = _osqp(P2, q2, A2, l2, u2)
     return z2[:nu].reshape(N, 2), status
+
+
+def dvb_control_bounds(p: dict, f):
+    """Per-step, per-axis bounds (lo, hi) on the DVB's controls u_B(n).
+
+    |u_B| ≤ dvb_u_max (SPEC §2.4) and |u_B + f| ≤ dvb_v_max (the executed
+    velocity). Where the field alone is too strong for both, the two
+    intervals are disjoint, and the control lies between their near ends.
+    """
+    f = np.asarray(f, float)
+    lo, hi = np.empty_like(f), np.empty_like(f)
+    for n in range(f.shape[0]):
+        for i in range(2):
+            a = max(-p["dvb_u_max"], -p["dvb_v_max"] - f[n, i])
+            b = min(p["dvb_u_max"], p["dvb_v_max"] - f[n, i])
+            lo[n, i], hi[n, i] = (a, b) if a <= b else (b, a)
+    return lo, hi
 
 
 def rollout(x0, u, f, dt):
@@ -564,26 +597,54 @@ def forward_kinematics(p: dict, x_k, psi, theta):
     return elbow, wrist
 
 
-def inverse_kinematics(p: dict, x_k, psi, g, centre, R, theta1_prev):
-    """SPEC §2.9 closed form; returns (theta (6,), reachable)."""
+def _smoothstep(t):
+    t = min(max(t, 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _nearer(a, alt, prev):
+    """a, unless alt is strictly nearer prev (angles)."""
+    return a if abs(float(wrap(a - prev))) <= abs(float(wrap(alt - prev))) else alt
+
+
+def inverse_kinematics(p: dict, x_k, psi, g, centre, R, theta1_prev=None, theta4_prev=None):
+    """SPEC §2.9 closed form; returns (theta (6,), reachable).
+
+    Without previous angles: θ1 faces g (the SPEC formula) and θ4 is the
+    spherical angle of the approach in the forearm frame (θ5 ∈ [0, π]). With
+    ``theta1_prev`` the arm plane keeps its orientation: θ1 is whichever of
+    the azimuth of g and its opposite (then the reach in the plane is
+    negative) lies nearer ``theta1_prev``, and below RHO_HOLD of horizontal
+    reach it blends (smoothstep) to ``theta1_prev``. With ``theta4_prev`` the
+    wrist takes whichever of (θ4, θ5) and (θ4 + π, −θ5) has θ4 nearer it, and
+    below |θ5| = THETA5_HOLD θ4 blends to ``theta4_prev``; θ6 then follows
+    from the chosen θ4, θ5.
+    """
     l2, l3 = p["l2"], p["l3"]
     v = g - np.array([x_k[0], x_k[1], p["shoulder_height"]])
     rho = math.hypot(v[0], v[1])
-    raw = float(wrap(bearing(v[:2]) - psi))
-    t = min(max(rho / RHO_HOLD, 0.0), 1.0)
-    blend = t * t * (3.0 - 2.0 * t)
-    th1 = float(wrap(theta1_prev + blend * float(wrap(raw - theta1_prev))))
+    th1 = float(wrap(bearing(v[:2]) - psi))
+    if theta1_prev is not None:
+        th1 = _nearer(th1, float(wrap(th1 + math.pi)), theta1_prev)
+        blend = _smoothstep(rho / RHO_HOLD)
+        th1 = float(wrap(theta1_prev + blend * float(wrap(th1 - theta1_prev))))
     az = psi + th1
     pr = v[0] * math.cos(az) + v[1] * math.sin(az)  # signed reach in the arm plane
     z = v[2]
     c = min(max((pr * pr + z * z - l2 * l2 - l3 * l3) / (2 * l2 * l3), -1.0), 1.0)
-    th3 = -math.acos(c)  # elbow up
+    th3 = -math.acos(c)
     th2 = float(wrap(math.atan2(z, pr) - math.atan2(l3 * math.sin(th3), l2 + l3 * math.cos(th3))))
     F = _arm_frame(az, th2 + th3)
     e = unit(centre - g)
     eF = F.T @ e
     th5 = math.atan2(math.hypot(eF[1], eF[2]), eF[0])
     th4 = bearing(np.array([eF[1], eF[2]]))
+    if theta4_prev is not None:
+        flipped = float(wrap(th4 + math.pi))
+        if _nearer(th4, flipped, theta4_prev) != th4:
+            th4, th5 = flipped, -th5
+        blend = _smoothstep(abs(th5) / THETA5_HOLD)
+        th4 = float(wrap(theta4_prev + blend * float(wrap(th4 - theta4_prev))))
     # theta6: the tool's x (wrist y after the roll) along the payload's local x
     # projected perpendicular to e (its local y where x ∥ e).
     px, py = R[:, 0], R[:, 1]
@@ -599,6 +660,72 @@ def inverse_kinematics(p: dict, x_k, psi, g, centre, R, theta1_prev):
     theta = np.array([th1, th2, th3, th4, th5, th6])
     _, wrist = forward_kinematics(p, x_k, psi, theta)
     return theta, bool(np.linalg.norm(wrist - g) <= REACH_TOL)
+
+
+def arm_poses(p: dict, geo: Geometry, x_B, psi, phi, x_k, theta_prev, mask):
+    """§2.9 at a DVB pose: (grasp (K,3), theta (K,6), reachable (K,), elbows (K,3)).
+
+    Absent robots: theta 0, reachable, elbow of their (unused) IK pose."""
+    R = payload_R(psi, phi)
+    centre = np.array([x_B[0], x_B[1], p["payload_height"]])
+    grasp = centre[None, :] + geo.grasp @ R.T
+    K = len(mask)
+    theta, reachable, elbows = np.zeros((K, 6)), np.ones(K, bool), np.zeros((K, 3))
+    for k in range(K):
+        th, reach = inverse_kinematics(
+            p, x_k[k], psi, grasp[k], centre, R, float(theta_prev[k, 0]), float(theta_prev[k, 3])
+        )
+        elbows[k] = forward_kinematics(p, x_k[k], psi, th)[0]
+        if mask[k]:
+            theta[k], reachable[k] = th, reach
+    return grasp, theta, reachable, elbows
+
+
+def _zero_warms(K, n_dvb, n_f):
+    return (
+        QPWarm(np.zeros(2 * n_dvb), np.zeros(4 * n_dvb), np.zeros(4 * n_dvb)),
+        QPWarm(np.zeros((K, 2 * n_f)), np.zeros((K, 4 * n_f)), np.zeros((K, 4 * n_f))),
+    )
+
+
+def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
+    """The system at rest (as ``planner.initial_state``): full width, level
+    payload, each base at its region's centre, each arm plane facing inboard
+    (across the DVB, towards its longitudinal centre line) with θ4 = 0 as the
+    previous angles of the first IK."""
+    d = params.dims
+    p = _p(params)
+    mask = np.asarray(env.robot_mask).astype(bool)
+    K = mask.shape[0]
+    geo = Geometry(p, int(mask.sum()), K)
+    x_B0, psi0 = _np(x_B0), float(psi_B0)
+    Rz = rot2(psi0)
+    x_k = np.tile(x_B0, (K, 1))
+    prev = np.zeros((K, 6))
+    for k in range(K):
+        if mask[k]:
+            lo, hi, _, _, _ = region(p, geo, k, geo.w_max, 0.0)
+            x_k[k] = x_B0 + Rz @ (0.5 * (lo + hi))
+        lateral = (Rz.T @ (x_k[k] - x_B0))[1]  # DVB-frame y of the base
+        prev[k, 0] = -0.5 * math.pi if lateral >= 0.0 else 0.5 * math.pi
+    _, theta, _, elbows = arm_poses(p, geo, x_B0, psi0, 0.0, x_k, prev, mask)
+    n_dvb, n_f = d.horizon + 1, d.formation_horizon + 1
+    dvb_warm, form_warm = _zero_warms(K, n_dvb, n_f)
+    return State(
+        x_B=x_B0,
+        psi_B=np.float64(psi0),
+        w_B=np.float64(geo.w_max),
+        phi=np.float64(0.0),
+        plan_x_B=np.tile(x_B0, (n_dvb, 1)),
+        f_prev=np.zeros((n_dvb, 2)),
+        x_k=x_k,
+        psi_k=np.full(K, psi0),
+        theta=theta,
+        elbows=elbows,
+        dvb_warm=dvb_warm,
+        form_warm=form_warm,
+        step=np.int32(0),
+    )
 
 
 # ----------------------------------------------------------------------------- the step
@@ -650,6 +777,8 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
     ref = np.tile(x_Bd, (H + 1, 1))
     # The centroid keeps r_max from the workspace edge, so that the whole DVB
     # (and every base's region) stays inside (dvb.py, dvb_qp).
+    # Controls: |u_B| ≤ dvb_u_max and the executed velocity |u_B + f| ≤ dvb_v_max.
+    u_lo, u_hi = dvb_control_bounds(p, fl["f"])
     u_B, dvb_status = mpc_solve(
         dt,
         p["dvb_w_u"],
@@ -657,10 +786,10 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
         x_B,
         ref,
         fl["f"],
-        p["dvb_u_max"],
+        (u_lo, u_hi),
         p["workspace"] - geo.r_max,
     )
-    u_B = np.clip(u_B, -p["dvb_u_max"], p["dvb_u_max"])
+    u_B = np.clip(u_B, u_lo, u_hi)
     x = np.vstack([x_B, rollout(x_B, u_B, fl["f"], dt)])  # x_B(0..H+1)
 
     # predicted yaw over the horizon (docs/model.md)
@@ -702,9 +831,11 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
     u_max_k = np.zeros(K)
     form_status = np.zeros(K, int)
     for k in range(K):
-        # "halved when ‖f_k‖ > 0" (§2.8); symmetric pushes cancel to rounding
-        # noise, which is not a field.
-        u_max_k[k] = p["base_u_max"] * (0.5 if np.linalg.norm(f_k[k]) > FIELD_ZERO else 1.0)
+        # "halved when ‖f_k‖ > 0" (§2.8), "non-zero" meaning above
+        # ELBOW_FIELD_ACTIVE (symmetric pushes cancel to rounding noise).
+        u_max_k[k] = (
+            p["base_u_max"] * (0.5 if np.linalg.norm(f_k[k]) > ELBOW_FIELD_ACTIVE else 1.0)
+        )
         # The QP lives in the frame of the DVB's next yaw psi(1) (formation.py
         # legend): the base's controls are boxed per axis of that frame, and
         # the region of step n (rotated by psi(n) − psi(1) there) is replaced
@@ -754,21 +885,12 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
             x_k_new[k] = x_k0[k] + dt * (u_k[k, 0] + f_k[k])
             psi_k_new[k] = psi_new
 
-    # §2.9 IK at the executed pose
-    R = payload_R(psi_new, phi_new)
-    centre = np.array([x_B_new[0], x_B_new[1], p["payload_height"]])
-    grasp = centre[None, :] + geo.grasp @ R.T
-    theta = np.zeros((K, 6))
-    reachable = np.ones(K, bool)
-    elbows = np.zeros((K, 3))
-    th_prev = _np(state.theta)[:, 0]
-    for k in range(K):
-        th, reach = inverse_kinematics(p, x_k_new[k], psi_new, grasp[k], centre, R, th_prev[k])
-        elbows[k] = forward_kinematics(p, x_k_new[k], psi_new, th)[0]
-        if mask[k]:
-            theta[k], reachable[k] = th, reach
+    # §2.9 IK at the executed pose, the arms keeping their branches
+    grasp, theta, reachable, elbows = arm_poses(
+        p, geo, x_B_new, psi_new, phi_new, x_k_new, _np(state.theta), mask
+    )
 
-    n_dvb = H + 1
+    dvb_warm, form_warm = _zero_warms(K, H + 1, n_f)
     new_state = State(
         x_B=x_B_new,
         psi_B=np.float64(psi_new),
@@ -780,8 +902,8 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
         psi_k=psi_k_new,
         theta=theta,
         elbows=elbows,
-        dvb_warm=QPWarm(np.zeros(2 * n_dvb), np.zeros(4 * n_dvb), np.zeros(4 * n_dvb)),
-        form_warm=QPWarm(np.zeros((K, 2 * n_f)), np.zeros((K, 4 * n_f)), np.zeros((K, 4 * n_f))),
+        dvb_warm=dvb_warm,
+        form_warm=form_warm,
         step=np.int32(int(np.asarray(state.step)) + 1),
     )
     record = dict(

@@ -116,8 +116,21 @@ def make_system(params: Params, robot_mask: Array) -> System:
     r_min, r_max = half_diagonal(L, w_min), half_diagonal(L, W)
     d_des = r_max + params.target_radius + params.delta + params.d_des_margin
     return System(
-        n_robots, n_rows, n_cols, col, row, outboard, vertices, vertex_mask,
-        grasp, L, W, w_min, r_min, r_max, d_des,
+        n_robots,
+        n_rows,
+        n_cols,
+        col,
+        row,
+        outboard,
+        vertices,
+        vertex_mask,
+        grasp,
+        L,
+        W,
+        w_min,
+        r_min,
+        r_max,
+        d_des,
     )
 
 

@@ -139,9 +139,13 @@ def make_env(
     for i, (p, v, r) in enumerate(dynamic):
         dp[i], dv[i], dr[i], dm[i] = p, v, r, True
     return Env(
-        static_c=jnp.asarray(sc, dtype), static_r=jnp.asarray(sr, dtype),
-        static_mask=jnp.asarray(sm), dyn_p=jnp.asarray(dp, dtype),
-        dyn_v=jnp.asarray(dv, dtype), dyn_r=jnp.asarray(dr, dtype),
-        dyn_mask=jnp.asarray(dm), target=jnp.asarray(target, dtype),
+        static_c=jnp.asarray(sc, dtype),
+        static_r=jnp.asarray(sr, dtype),
+        static_mask=jnp.asarray(sm),
+        dyn_p=jnp.asarray(dp, dtype),
+        dyn_v=jnp.asarray(dv, dtype),
+        dyn_r=jnp.asarray(dr, dtype),
+        dyn_mask=jnp.asarray(dm),
+        target=jnp.asarray(target, dtype),
         robot_mask=jnp.arange(K) < n_robots,
     )

@@ -8,35 +8,10 @@ import numpy as np
 import pytest
 
 from mmpt_jax import planner
-from mmpt_jax.params import Dims, Params
+from mmpt_jax.benchtools import random_envs, stack
+from mmpt_jax.params import Params
 from mmpt_jax.system import make_system
 from mmpt_jax.types import make_env
-
-
-def random_envs(n: int, dims: Dims, seed: int = 0, k_range=(2, None)):
-    """n random environments around a DVB at the origin (NumPy, seeded)."""
-    rng = np.random.default_rng(seed)
-    k_hi = k_range[1] or dims.k_max
-    envs, starts = [], []
-    for _ in range(n):
-        k = int(rng.integers(k_range[0], k_hi + 1))
-        target = rng.uniform(-8, 8, 2)
-        static = [
-            (tuple(rng.uniform(-10, 10, 2)), float(rng.uniform(0.2, 1.0)))
-            for _ in range(rng.integers(0, dims.n_static + 1))
-        ]
-        static = [(c, r) for c, r in static if np.hypot(*c) > 2.2 + r + 0.3]
-        dynamic = [
-            (tuple(rng.uniform(-10, 10, 2)), tuple(rng.uniform(-1, 1, 2)), 0.4)
-            for _ in range(rng.integers(0, dims.n_dynamic + 1))
-        ]
-        envs.append(make_env(dims, target, k, static, dynamic))
-        starts.append(float(rng.uniform(-np.pi, np.pi)))
-    return envs, starts
-
-
-def stack(trees):
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +68,9 @@ def test_vmap_equals_a_loop(params):
         s_i = jax.tree_util.tree_map(lambda x, i=i: x[i], state)
         one, _ = step_1(params, env, s_i)
         got = jax.tree_util.tree_map(lambda x, i=i: x[i], batched)
-        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got)):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got), strict=True
+        ):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
 
 

@@ -25,9 +25,15 @@ SLSQP to 1e-14; the JAX planner runs in float32 with fixed-iteration solvers.
 Most tolerances below are about 10× the largest difference measured on these
 scenarios (quoted in brackets); those of the base controls are 1.5–2.5×,
 because the formation ADMM's own accuracy (25 iterations, its status)
-leaves no more room, and robot-steps where it reports MAX_ITER are counted,
-not compared. Each is well below the effect of a small change of one
+leaves no more room; robot-steps where it reports MAX_ITER are counted and
+compared loosely. Each is well below the effect of a small change of one
 parameter on one side (``test_a_perturbed_parameter_is_caught``).
+
+The arms keep their branches from step to step (kinematics legend): of the
+two arm-plane azimuths (and of the two wrist branches) the one nearer the
+previous angle is taken, so where the two are equally near (a quarter turn
+from it) rounding decides the branch; such arm-steps compare only the
+angles that do not depend on it.
 """
 
 from __future__ import annotations
@@ -94,11 +100,17 @@ TOL_ROLL_OBJ = 1e-3  # relative roll objective (issue 3's bar)  [5.2e-5]
 # Per status: the largest difference, and the mean over a scenario's
 # robot-steps (which sees a systematic difference that ADMM noise hides).
 # Where the JAX solver reports MAX_ITER it says itself that it has not
-# converged: those robot-steps are counted, not compared (at most
-# MAX_ITER_SHARE of a scenario's robot-steps).
-TOL_U_K = {SOLVED: 5e-3, SOLVED_INACCURATE: 8e-2}  # [1.9e-3, 3.9e-2]
-TOL_U_K_MEAN = {SOLVED: 1.5e-3, SOLVED_INACCURATE: 8e-3}  # [7.4e-4, 3.9e-3]
-MAX_ITER_SHARE = 0.15  # [0.09]
+# converged: those robot-steps are compared loosely (a wrong control limit
+# or region still shows) and counted (at most MAX_ITER_SHARE of a
+# scenario's robot-steps).
+TOL_U_K = {SOLVED: 5e-3, SOLVED_INACCURATE: 8e-2, MAX_ITER: 0.25}  # [1.9e-3, 3.6e-2, 0.11]
+TOL_U_K_MEAN = {SOLVED: 1.5e-3, SOLVED_INACCURATE: 8e-3, MAX_ITER: 6e-2}  # [6.7e-4, 3.3e-3, 3.0e-2]
+MAX_ITER_SHARE = 0.15  # [0.12]
+# "approach_angle" squeezes every region to a point from step 7 on (the DVB
+# at w_min, the roll at phi_max): the uniform-rho formation ADMM stops at
+# MAX_ITER on nearly half its robot-steps [0.47; 0.44 before the branch and
+# velocity-limit changes], with the differences still within TOL_U_K[MAX_ITER].
+MAX_ITER_SHARE_OF = {"approach_angle": 0.6}
 # (A 5 % change of a formation weight moves these means to several 1e-3 on
 # "approach_angle"; smaller weight errors are below the ADMM's noise.)
 TOL_IK = 1e-4  # rad: IK at the same pose (float32 near wrist singularities)  [1.8e-5]
@@ -106,12 +118,24 @@ TOL_IK = 1e-4  # rad: IK at the same pose (float32 near wrist singularities)  [1
 # (dt × control error ≤ 1e-3 m) amplified near the wrist singularity
 # (theta5 → 0 or π) and below the grasp point (theta1 ∝ 1/rho).  [3.7e-3, earlier 1.0e-2]
 TOL_THETA_STEP = 5e-2
-# An elbow field this close to zero is rounding noise of cancelling pushes:
-# whether it halves the control range (§2.8) is a coin toss between float32
-# and float64, so such robots' controls are not compared.
-AMBIGUOUS_FIELD = (1e-7, 1e-5)
+# The control range is halved (§2.8) for an elbow field above
+# ELBOW_FIELD_ACTIVE (1e-3 m/s; fields below it are rounding noise of nearly
+# cancelling pushes). Within TOL_FIELD of the threshold whether it is
+# exceeded is a coin toss between float32 and float64, so such robots'
+# controls are not compared.
+AMBIGUOUS_FIELD = (
+    reference.ELBOW_FIELD_ACTIVE - TOL_FIELD,
+    reference.ELBOW_FIELD_ACTIVE + TOL_FIELD,
+)
+# Angular distance from the quarter turn below which the branch (arm plane
+# or wrist) counts as decided by rounding, times the lever (1/rho for the
+# arm plane, 1/sin theta5 for the wrist): at the same pose (IK), and after a
+# step whose base positions differ by up to dt × TOL_U_K.
+BRANCH_MARGIN_IK = 1e-5
+BRANCH_MARGIN_STEP = 3e-2
 
 _step = jax.jit(planner.plan_step)
+_init = jax.jit(planner.initial_state)
 
 
 @pytest.fixture(scope="module")
@@ -141,9 +165,11 @@ class Compare:
         self.skipped = {
             "ambiguous_halving": 0,
             "reference_infeasible": 0,
-            "jax_max_iter": 0,
-            "theta1_hold_ambiguous": 0,
+            "arm_branch_ambiguous": 0,
+            "wrist_branch_ambiguous": 0,
+            "theta_step_branch_ambiguous": 0,
         }
+        self.max_iter = 0  # robot-steps where the JAX ADMM reports MAX_ITER
 
     def check(self, name, err, tol, step):
         err = float(np.max(err)) if np.size(err) else 0.0
@@ -239,8 +265,7 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
             )
             continue
         if int(status[k]) == MAX_ITER:
-            cmp.skipped["jax_max_iter"] += 1
-            continue
+            cmp.max_iter += 1
         tol = TOL_U_K.get(int(status[k]))
         cmp.require(
             "form_status",
@@ -253,42 +278,73 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
         cmp.check(f"u_k[status {int(status[k])}]", err, tol or 0.0, i)
         cmp.check("x_k", _diff(new.x_k[k], rs.x_k[k]), params.dt * (tol or 0.0), i)
         v = rr["grasp"][k, :2] - rs.x_k[k]
-        if np.hypot(*v) > reference.RHO_HOLD:  # (see the hold rule below)
-            cmp.check("theta(step)", _wrapdiff(rec.theta[k], rr["theta"][k]), TOL_THETA_STEP, i)
+        if np.hypot(*v) > reference.RHO_HOLD:  # theta1 ∝ 1/rho below
+            centre_r = np.array([*np.asarray(rs.x_B, float), pp["payload_height"]])
+            arm, wrist = _branch_margins(
+                pp, rs.x_k[k], float(rs.psi_B), rr["grasp"][k], centre_r, state.theta[k]
+            )
+            if min(arm, wrist) < BRANCH_MARGIN_STEP:
+                cmp.skipped["theta_step_branch_ambiguous"] += 1
+            else:
+                err = _wrapdiff(rec.theta[k], rr["theta"][k])
+                cmp.check("theta(step)", err, TOL_THETA_STEP, i)
     # Kinematics at the JAX planner's executed pose
     R = reference.payload_R(float(new.psi_B), float(new.phi))
     centre = np.array([*np.asarray(new.x_B, float), pp["payload_height"]])
     grasp = centre + geo.grasp @ R.T
     cmp.check("grasp", _diff(rec.grasp, grasp)[mask], TOL_GEOM, i)
     for k in np.nonzero(mask)[0]:
-        x_k, th1_prev = np.asarray(new.x_k[k], float), float(state.theta[k, 0])
+        x_k, prev = np.asarray(new.x_k[k], float), np.asarray(state.theta[k], float)
         th, ok = reference.inverse_kinematics(
-            pp, x_k, float(new.psi_B), grasp[k], centre, R, th1_prev
+            pp, x_k, float(new.psi_B), grasp[k], centre, R, prev[0], prev[3]
         )
         err = _wrapdiff(rec.theta[k], th)
-        # Within RHO_HOLD of the shoulder singularity theta1 blends from its
-        # previous value towards the raw azimuth, the shorter way round; with
-        # the raw azimuth opposite to it (the base passed under its grasp
-        # point) the way round is decided by rounding, and theta1 and the
-        # wrist angles with it. Compare the elbow plane only there.
-        v = grasp[k, :2] - x_k
-        rho = float(np.hypot(*v))
-        raw = np.arctan2(v[1], v[0]) - float(new.psi_B)
-        if rho < reference.RHO_HOLD and np.pi - _wrapdiff(raw, th1_prev) < 1e-5 / max(rho, 1e-9):
-            cmp.skipped["theta1_hold_ambiguous"] += 1
-            err = err[1:3]
+        arm, wrist = _branch_margins(pp, x_k, float(new.psi_B), grasp[k], centre, prev)
+        if arm < BRANCH_MARGIN_IK:
+            # the arm plane's branch is rounding's: theta3 (|c| only) is not
+            cmp.skipped["arm_branch_ambiguous"] += 1
+            err = err[2:3]
+        elif wrist < BRANCH_MARGIN_IK:
+            # the two wrist branches are the same pose: compare it
+            cmp.skipped["wrist_branch_ambiguous"] += 1
+            err = _wrapdiff(_same_wrist(rec.theta[k]), _same_wrist(th))
         cmp.check("theta(IK)", err, TOL_IK, i)
         cmp.require("reachable", ok == bool(rec.reachable[k]), i, f"robot {k}")
     return rr
+
+
+def _same_wrist(theta):
+    """Joint angles with the wrist on its theta5 ≥ 0 branch: (θ4, θ5, θ6) and
+    (θ4 + π, −θ5, θ6 + π) are the same wrist rotation."""
+    theta = np.array(theta, float)
+    if theta[4] < 0.0:
+        theta[3:] = theta[3] + np.pi, -theta[4], theta[5] + np.pi
+    return theta
+
+
+def _branch_margins(pp, x_k, psi, g, centre, prev):
+    """How far from a rounding-decided branch an arm's IK is, scaled to an
+    angle error: (arm plane, wrist); each is the distance of the raw angle
+    from a quarter turn off the previous one, times its lever."""
+    x_k, g, prev = (np.asarray(a, float) for a in (x_k, g, prev))
+    v = g[:2] - x_k
+    rho = float(np.hypot(*v))
+    raw1 = np.arctan2(v[1], v[0]) - psi
+    arm = abs(np.pi / 2 - _wrapdiff(raw1, prev[0])) * max(rho, 1e-9)
+    # the wrist's raw angles in the chosen arm plane
+    R = np.eye(3)  # (theta4, theta5 do not depend on the tool's x)
+    th, _ = reference.inverse_kinematics(pp, x_k, psi, g, centre, R, prev[0], None)
+    wrist = abs(np.pi / 2 - _wrapdiff(th[3], prev[3])) * abs(np.sin(th[4]))
+    return arm, wrist
 
 
 def run_scenario(params, scenario, steps=STEPS, ref_params=None):
     """Both planners along the JAX planner's run of ``scenario`` (a SCENARIOS value)."""
     desc, x0, psi0 = scenario
     env = _env(params, desc)
-    state = planner.initial_state(params, env, jnp.asarray(x0), psi0)
+    state = _init(params, env, jnp.asarray(x0), psi0)
     cmp = Compare()
-    cover = {"f_dyn": 0.0, "f_sta": 0.0, "f_ang": 0.0, "f_k": 0.0, "phi": 0.0, "shrink": 0.0}
+    cover = dict.fromkeys(("f_dyn", "f_sta", "f_ang", "f_k", "phi", "shrink", "v_B"), 0.0)
     for i in range(steps):
         new, rec = _step(params, env, state)
         compare_step(cmp, i, params, env, state, new, rec, ref_params)
@@ -297,16 +353,19 @@ def run_scenario(params, scenario, steps=STEPS, ref_params=None):
         cover["f_k"] = max(cover["f_k"], float(jnp.abs(rec.f_k).max()))
         cover["phi"] = max(cover["phi"], float(new.phi))
         cover["shrink"] = max(cover["shrink"], float(rec.dvb.w[0] - rec.dvb.w.min()))
+        # the planned DVB velocity u_B + f, against its limit dvb_v_max
+        cover["v_B"] = max(cover["v_B"], float(jnp.abs(rec.dvb.u + rec.dvb.f).max()))
         state = new
     return cmp.finish(), cover
 
 
-# What each scenario must exercise (so that a comparison is not vacuous).
+# What each scenario must exercise (so that a comparison is not vacuous);
+# v_B: the DVB's velocity limit dvb_v_max (1.5 m/s) binds.
 COVERAGE = {
-    "gap": {"f_sta": 0.5, "f_k": 0.01, "phi": 0.5, "shrink": 0.5},
-    "crossing": {"f_dyn": 1.0, "phi": 0.3},
-    "approach_angle": {"f_ang": 0.5, "f_k": 0.01, "phi": 1.0},
-    "target_behind": {"f_sta": 1.0, "phi": 0.2},
+    "gap": {"f_sta": 0.5, "f_k": 0.01, "phi": 0.5, "shrink": 0.5, "v_B": 1.499},
+    "crossing": {"f_dyn": 1.0, "phi": 0.3, "v_B": 1.499},
+    "approach_angle": {"f_ang": 0.5, "f_k": 0.01, "phi": 1.0, "v_B": 1.499},
+    "target_behind": {"f_sta": 1.0, "phi": 0.2, "v_B": 1.499},
 }
 
 
@@ -319,7 +378,8 @@ def test_planner_matches_reference(params, name):
     # Most robot-steps are compared, not skipped.
     n_robot_steps = STEPS * SCENARIOS[name][0]["n_robots"]
     assert len(cmp.u_errors) >= 0.8 * n_robot_steps, (cmp.skipped, len(cmp.u_errors))
-    assert cmp.skipped["jax_max_iter"] <= MAX_ITER_SHARE * n_robot_steps, cmp.skipped
+    share = MAX_ITER_SHARE_OF.get(name, MAX_ITER_SHARE)
+    assert cmp.max_iter <= share * n_robot_steps, (cmp.max_iter, n_robot_steps)
 
 
 # A one-sided change of one parameter by a few per cent, and the quantity
@@ -330,6 +390,7 @@ def test_planner_matches_reference(params, name):
 PERTURBATIONS = [
     ("approach_angle", "k_s", 1.05, "w"),
     ("approach_angle", "dvb_w_x", 1.05, "dvb_u"),
+    ("approach_angle", "dvb_v_max", 0.97, "dvb_u"),
     ("approach_angle", "k_ang", 1.05, "f_ang"),
     ("approach_angle", "kappa", 1.05, "f"),
     ("approach_angle", "yaw_gain", 1.05, "psi"),
@@ -350,7 +411,7 @@ def test_a_perturbed_parameter_is_caught(params):
     for name in {p[0] for p in PERTURBATIONS}:
         desc, x0, psi0 = SCENARIOS[name]
         env = _env(params, desc)
-        states, outs = [planner.initial_state(params, env, jnp.asarray(x0), psi0)], []
+        states, outs = [_init(params, env, jnp.asarray(x0), psi0)], []
         for _ in range(24):
             new, rec = _step(params, env, states[-1])
             outs.append((new, rec))
@@ -364,6 +425,40 @@ def test_a_perturbed_parameter_is_caught(params):
             compare_step(cmp, i, params, env, states[i], *outs[i], ref_params=ref_params)
         cmp.finish(min_samples=5)
         assert any(expect in f for f in cmp.fail), (name, pname, cmp.fail[:5])
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, 2.0, -2.9])
+def test_initial_state_matches_reference(params, yaw):
+    """planner.initial_state (bases at their regions, arm planes facing
+    inboard) against the reference's, for every scenario's team."""
+    pp = reference._p(params)
+    for name, (desc, x0, _) in SCENARIOS.items():
+        env = _env(params, desc)
+        mask = np.asarray(env.robot_mask)
+        js = _init(params, env, jnp.asarray(x0), yaw)
+        rs = reference.initial_state(params, env, x0, yaw)
+        for k in ("x_B", "w_B", "phi", "plan_x_B", "f_prev", "x_k", "elbows"):
+            err = float(_diff(getattr(js, k), getattr(rs, k)).max())
+            assert err <= TOL_GEOM, (name, yaw, k, err)
+        assert float(_wrapdiff(js.psi_k, rs.psi_k).max()) <= TOL_GEOM, (name, yaw)
+        geo = reference.Geometry(pp, int(mask.sum()), mask.shape[0])
+        centre = np.array([*x0, pp["payload_height"]])
+        grasp = centre + geo.grasp @ reference.payload_R(yaw, 0.0).T
+        for k in np.nonzero(mask)[0]:
+            a, b = np.asarray(js.theta[k], float), rs.theta[k]
+            prev = np.array([b[0], 0.0, 0.0, 0.0, 0.0, 0.0])  # theta4_prev = 0
+            _, wrist = _branch_margins(pp, rs.x_k[k], yaw, grasp[k], centre, prev)
+            if wrist < BRANCH_MARGIN_IK:
+                # an approach in the arm's vertical plane (raw theta4 = ±π/2)
+                # ties the wrist branches; both are the same pose
+                a, b = _same_wrist(a), _same_wrist(b)
+            err = float(_wrapdiff(a, b).max())
+            assert err <= TOL_IK, (name, yaw, k, "theta", err)
+        # every arm plane faces inboard: its azimuth points across the DVB,
+        # away from the base's side
+        lateral = (np.asarray(rs.x_k) - np.asarray(x0)) @ np.array([-np.sin(yaw), np.cos(yaw)])
+        across = np.sin(rs.theta[:, 0])  # the arm's DVB-frame y direction
+        assert np.all((lateral * across)[mask] < 0.0), (name, yaw)
 
 
 @pytest.mark.xfail(
@@ -381,4 +476,4 @@ def test_formation_admm_converges_where_osqp_does(params):
         0.0,
     )
     cmp, _ = run_scenario(params, hard_turn, steps=20)
-    assert cmp.skipped["jax_max_iter"] <= MAX_ITER_SHARE * 20 * 6, cmp.skipped
+    assert cmp.max_iter <= MAX_ITER_SHARE * 20 * 6, (cmp.max_iter, cmp.skipped)

@@ -1,0 +1,285 @@
+"""``mmpt bench step``: the planning step's speed, side by side (issue 3).
+
+One process, the paper's settings (K = 6, H = 12, H_p = 5, H_r = 5):
+
+* single-environment latency of the jitted step (p50, p99 over ``--calls``),
+  and the real-time factor dt / p50;
+* batched throughput (environment-steps per second) at batch 256, 1024 and
+  4096, on one device and sharded over the host devices;
+* the NumPy/OSQP/SciPy reference planner (``mmpt_jax.reference``), steps per
+  second, and every ratio against it;
+* time per robot-step at batch 1024 for K ∈ {2, 4, 6, 8, 16, 32, 64} (the
+  payload's length grows with K so that every cell holds a base);
+* where the time goes: each layer jitted and timed alone at batch 1024.
+
+Results go to ``results/bench_step.json`` and ``results/bench_step.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mmpt_jax.benchtools import markdown_table, use_host_devices, write_atomic
+
+
+def _inputs(params, batch: int, seed: int = 0, k: int | None = None):
+    import jax
+    import jax.numpy as jnp
+
+    from mmpt_jax import planner
+    from mmpt_jax.benchtools import random_envs, stack
+
+    envs, yaws = random_envs(batch, params.dims, seed, k_range=(k or 2, k))
+    env = stack(envs)
+    init = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
+    state = init(params, env, jnp.zeros(2), jnp.asarray(yaws))
+    step = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
+    for _ in range(3):  # leave the rest pose: warm starts, fields, shrink
+        state, _ = step(params, env, state)
+    return env, state, step
+
+
+def _latency(params, calls: int):
+    import jax
+
+    from mmpt_jax import planner
+
+    env, state, _ = _inputs(params, 8, seed=1)
+    take = lambda t, i: jax.tree_util.tree_map(lambda x: x[i], t)
+    e, s = take(env, 0), take(state, 0)
+    step = jax.jit(planner.plan_step)
+    t0 = time.perf_counter()
+    jax.block_until_ready(step(params, e, s))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        s2, _ = step(params, e, s)
+        jax.block_until_ready(s2)
+        times.append(time.perf_counter() - t0)
+    ms = np.asarray(times) * 1e3
+    return {
+        "p50_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "compile_s": compile_s,
+        "calls": calls,
+    }
+
+
+def _throughput(params, batch: int, shard: bool, repeats: int):
+    import jax
+
+    from mmpt_jax.benchtools import time_call
+    from mmpt_jax.rollout import _shard
+
+    env, state, step = _inputs(params, batch, seed=2, k=6)
+    n_dev = jax.local_device_count() if shard else 1
+    if n_dev > 1:
+        env, state = _shard((env, state), n_dev)
+    t0 = time.perf_counter()
+    jax.block_until_ready(step(params, env, state))
+    compile_s = time.perf_counter() - t0
+    sec = time_call(step, params, env, state, repeats=repeats)
+    return {
+        "batch": batch,
+        "devices": n_dev,
+        "env_steps_per_s": batch / sec,
+        "ms_per_batch": sec * 1e3,
+        "compile_s": compile_s,
+    }
+
+
+def _reference_rate(params, steps: int):
+    import jax
+
+    from mmpt_jax import reference
+
+    env, state, _ = _inputs(params, 1, seed=3, k=6)
+    take = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x[0]), t)
+    e, s = take(env), take(state)
+    reference.reference_step(params, e, s)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        reference.reference_step(params, e, s)
+    return steps / (time.perf_counter() - t0)
+
+
+def _per_robot(params, ks, batch: int, repeats: int):
+    from mmpt_jax.benchtools import time_call
+
+    rows = []
+    for k in ks:
+        cols = -(-k // 2)
+        p = params.with_dims(k_max=k).with_overrides(payload_length=max(3.0, 1.0 * cols))
+        p = p.as_arrays()
+        env, state, step = _inputs(p, batch, seed=4, k=k)
+        sec = time_call(step, p, env, state, repeats=repeats)
+        rows.append(
+            {
+                "K": k,
+                "payload_length": float(p.payload_length),
+                "batch": batch,
+                "env_steps_per_s": batch / sec,
+                "us_per_robot_step": sec / (batch * k) * 1e6,
+            }
+        )
+    base = next((r["us_per_robot_step"] for r in rows if r["K"] == 6), rows[0]["us_per_robot_step"])
+    for r in rows:
+        r["vs_K6"] = r["us_per_robot_step"] / base
+    return rows
+
+
+def _layers(params, batch: int, repeats: int):
+    """Each layer alone, jitted and vmapped, on states from real steps."""
+    import jax
+    import jax.numpy as jnp
+
+    from mmpt_jax import dvb, planner
+    from mmpt_jax.benchtools import time_call
+    from mmpt_jax.system import make_system
+
+    env, state, _ = _inputs(params, batch, seed=5, k=6)
+    V = lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0, 0)))
+    sysf = lambda p, e: make_system(p, e.robot_mask)
+    plan_fn = lambda p, e, s: dvb.plan_dvb(p, p.dims, sysf(p, e), e, s, planner.dvb_settings(p))[0]
+    plan = V(plan_fn)(params, env, state)
+
+    def roll(p, e, s):
+        return planner.plan_roll(p, sysf(p, e), s.phi, jnp.full(p.dims.horizon + 1, s.w_B))
+
+    def form(p, e, s, pl):
+        phi = jnp.full(p.dims.payload_horizon + 1, s.phi)
+        return planner.plan_formation(p, sysf(p, e), e, s, pl, phi)
+
+    def arms(p, e, s):
+        return planner.arm_poses(p, sysf(p, e), s.x_B, s.psi_B, s.phi, s.x_k, s.theta, e.robot_mask)
+
+    fns = {
+        "system geometry": (V(lambda p, e, s: sysf(p, e)), (params, env, state)),
+        "DVB (fields, deformation, QP)": (V(plan_fn), (params, env, state)),
+        "payload roll": (V(roll), (params, env, state)),
+        "formation (regions, QPs)": (
+            jax.jit(jax.vmap(form, in_axes=(None, 0, 0, 0))),
+            (params, env, state, plan),
+        ),
+        "inverse kinematics": (V(arms), (params, env, state)),
+        "whole step": (V(planner.plan_step), (params, env, state)),
+    }
+    rows = []
+    for name, (fn, args) in fns.items():
+        sec = time_call(fn, *args, repeats=repeats)
+        rows.append({"layer": name, "us_per_env": sec / batch * 1e6})
+    return rows
+
+
+def run(quick: bool = False, calls: int = 1000) -> dict:
+    import jax
+
+    from mmpt_jax.params import Params
+
+    params = Params().as_arrays()
+    repeats = 2 if quick else 5
+    batches = (64, 256) if quick else (256, 1024, 4096)
+    ks = (2, 6, 8) if quick else (2, 4, 6, 8, 16, 32, 64)
+    kb = 64 if quick else 1024
+    report = {
+        "machine": platform.processor() or platform.machine(),
+        "devices": jax.local_device_count(),
+        "quick": quick,
+    }
+    report["latency"] = _latency(params, 50 if quick else calls)
+    dt = float(params.dt)
+    report["latency"]["real_time_factor"] = dt / (report["latency"]["p50_ms"] / 1e3)
+    rows = []
+    for b in batches:
+        rows.append(_throughput(params, b, shard=False, repeats=repeats))
+        if jax.local_device_count() > 1:
+            rows.append(_throughput(params, b, shard=True, repeats=repeats))
+    ref = _reference_rate(params, 5 if quick else 30)
+    report["reference_steps_per_s"] = ref
+    report["latency"]["vs_reference"] = (1e3 / report["latency"]["p50_ms"]) / ref
+    for r in rows:
+        r["vs_reference"] = r["env_steps_per_s"] / ref
+    report["throughput"] = rows
+    report["per_robot"] = _per_robot(params, ks, kb, repeats)
+    report["layers"] = _layers(params, kb, repeats)
+    return report
+
+
+def markdown(rep: dict) -> str:
+    lat = rep["latency"]
+    out = [
+        "# `mmpt bench step`",
+        "",
+        f"Machine: {rep['machine']}, {rep['devices']} host device(s); "
+        f"paper settings (K = 6, H = 12, H_p = 5, H_r = 5), float32.",
+        "",
+        "## Single environment",
+        "",
+        f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms over {lat['calls']} calls "
+        f"(compile {lat['compile_s']:.1f} s); real-time factor dt/p50 = "
+        f"{lat['real_time_factor']:.0f}×; {lat['vs_reference']:.0f}× the reference planner "
+        f"({rep['reference_steps_per_s']:.0f} steps/s, NumPy + OSQP + SciPy).",
+        "",
+        "## Batched throughput",
+        "",
+        markdown_table(
+            rep["throughput"],
+            [
+                ("batch", "batch"),
+                ("devices", "devices"),
+                ("env_steps_per_s", "env-steps/s"),
+                ("ms_per_batch", "ms / batch step"),
+                ("vs_reference", "× reference"),
+                ("compile_s", "compile s"),
+            ],
+        ),
+        "",
+        "## Scaling with the number of robots (batch {})".format(rep["per_robot"][0]["batch"]),
+        "",
+        markdown_table(
+            rep["per_robot"],
+            [
+                ("K", "K"),
+                ("payload_length", "payload L (m)"),
+                ("env_steps_per_s", "env-steps/s"),
+                ("us_per_robot_step", "µs / robot-step"),
+                ("vs_K6", "÷ K=6"),
+            ],
+        ),
+        "",
+        "## Where the time goes (each layer alone, batch {})".format(rep["per_robot"][0]["batch"]),
+        "",
+        markdown_table(rep["layers"], [("layer", "layer"), ("us_per_env", "µs / env")]),
+        "",
+    ]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="mmpt bench step", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    ap.add_argument("--calls", type=int, default=1000, help="latency samples (default 1000)")
+    ap.add_argument("--devices", type=int, default=2, help="host devices to split batches over")
+    ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    args = ap.parse_args(argv)
+    if args.calls < 1 or args.devices < 1:
+        ap.error("--calls and --devices must be positive")
+    use_host_devices(args.devices)
+    rep = run(quick=args.quick, calls=args.calls)
+    md = markdown(rep)
+    write_atomic(args.out / "bench_step.json", json.dumps(rep, indent=2))
+    write_atomic(args.out / "bench_step.md", md)
+    print(md)
+    print(f"wrote {args.out / 'bench_step.json'} and {args.out / 'bench_step.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

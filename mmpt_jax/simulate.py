@@ -1,0 +1,235 @@
+"""``mmpt simulate``: run one scenario (or a batch of random variants of it)
+in closed loop and write its summary, trajectory and pictures.
+
+Outputs in ``--out`` (default ``results/simulate/<name>``): ``summary.json``
+(SPEC §3 metrics; with ``--batch``, distributions over environments),
+``trajectory.npz`` (every field of the executed state, world, metrics and,
+for a single run, the planner's record, flattened as ``group.field``) and the
+pictures of :mod:`mmpt_jax.plots`. Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mmpt_jax.benchtools import use_host_devices, write_atomic
+
+
+class SimulateError(Exception):
+    """Bad command-line input: one line, exit status 2."""
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mmpt simulate", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
+    ap.add_argument("--steps", type=_positive_int, help="steps to run (default: the scenario's)")
+    ap.add_argument("--seed", type=_int, help="PRNG seed (default: the scenario's)")
+    ap.add_argument("--out", type=Path, help="output folder (default results/simulate/<name>)")
+    ap.add_argument(
+        "--batch",
+        type=_positive_int,
+        default=1,
+        help="run B random variants of the scenario in one vmapped batch",
+    )
+    ap.add_argument(
+        "--jitter",
+        type=float,
+        default=0.5,
+        help="with --batch: obstacle position jitter of the variants (m, default 0.5)",
+    )
+    ap.add_argument("--no-pictures", action="store_true", help="skip the pictures")
+    ap.add_argument("--no-animation", action="store_true", help="skip the GIF/MP4")
+    return ap
+
+
+def variants(sc, count: int, seed: int, jitter: float):
+    """``count`` variants of ``sc``: obstacles moved by up to ``jitter`` metres
+    (a move that makes the scenario invalid is dropped), variant 0 unchanged."""
+    from mmpt_jax import scenarios
+
+    rng = np.random.default_rng(seed)
+    out = [sc]
+    for _ in range(count - 1):
+        v = sc
+        for i in range(len(sc.static_obstacles)):
+            o = v.static_obstacles[i]
+            moved = dataclasses.replace(
+                o, center=tuple(np.add(o.center, rng.uniform(-jitter, jitter, 2)))
+            )
+            cand = v.replace(
+                static_obstacles=v.static_obstacles[:i] + (moved,) + v.static_obstacles[i + 1 :]
+            )
+            try:
+                v = scenarios.validate(cand)
+            except scenarios.ScenarioError:
+                pass
+        dyn = tuple(
+            dataclasses.replace(
+                o, position=tuple(np.add(o.position, rng.uniform(-jitter, jitter, 2)))
+            )
+            for o in v.dynamic_obstacles
+        )
+        try:
+            v = scenarios.validate(v.replace(dynamic_obstacles=dyn))
+        except scenarios.ScenarioError:
+            pass
+        out.append(v)
+    return out
+
+
+def flatten(prefix: str, tree) -> dict[str, np.ndarray]:
+    """A nested dataclass pytree as ``{"prefix.field.sub": array}``."""
+    out = {}
+    if tree is None:
+        return out
+    if dataclasses.is_dataclass(tree):
+        for f in dataclasses.fields(tree):
+            out |= flatten(f"{prefix}.{f.name}", getattr(tree, f.name))
+        return out
+    if isinstance(tree, tuple | list):
+        for i, v in enumerate(tree):
+            out |= flatten(f"{prefix}.{i}", v)
+        return out
+    out[prefix] = np.asarray(tree)
+    return out
+
+
+def _save_npz(path: Path, arrays: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def summary_line(name: str, s: dict) -> str:
+    """One line a researcher can paste: collisions, clearance, tracking, scale, time."""
+    coll = s["collisions"]
+    if isinstance(coll.get("payload_static"), dict):  # a batch: report means / minima
+        c = {k: v["mean"] for k, v in coll.items()}
+        clear = [v["min"] for v in s["min_clearance"].values() if v["min"] is not None]
+        return (
+            f"{name}: {s['environments']} environments × {s['steps']} steps; mean collision "
+            f"steps {sum(c.values()):.2f}; worst clearance {min(clear):.3f} m; "
+            f"tracking error {s['tracking_error_mean']['mean']:.2f} m"
+        )
+    clear = s["min_clearance"]
+    worst = min((v, k) for k, v in clear.items() if v is not None)
+    return (
+        f"{name}: K={s['robots']}, {s['steps']} steps; collisions "
+        + ", ".join(f"{k}={v}" for k, v in coll.items())
+        + f"; min clearance {worst[0]:.3f} m ({worst[1]}); "
+        f"tracking {s['tracking_error_mean']:.2f} m, target lost {100 * s['target_lost_fraction']:.1f} %; r_B {s['r_B']['min']:.3f}–"
+        f"{s['r_B']['max']:.3f} m; unreachable steps {s['ik_unreachable_steps']}; "
+        f"max joint speed {s['max_joint_speed']:.2f} rad/s; "
+        f"plan p50 {s['plan_time_ms']['p50']:.2f} ms"
+    )
+
+
+def run(args: argparse.Namespace) -> dict:
+    import jax
+    from tqdm import tqdm
+
+    from mmpt_jax import metrics, rollout, scenarios, system
+
+    try:
+        sc = scenarios.get_scenario(args.scenario)
+    except scenarios.ScenarioError as e:
+        raise SimulateError(str(e)) from None
+    except FileNotFoundError:
+        raise SimulateError(f"scenario file not found: {args.scenario}") from None
+    steps = args.steps or sc.steps
+    seed = sc.seed if args.seed is None else args.seed
+    out = args.out or Path("results") / "simulate" / sc.name
+    batched = args.batch > 1
+    if batched:
+        scs = variants(sc, args.batch, seed, args.jitter)
+        init = scenarios.batch_arrays(scs)
+        p0 = jax.tree_util.tree_map(lambda x: x[0], init.params)
+        same = all(
+            bool(np.all(np.asarray(x) == np.asarray(x)[0]))
+            for x in jax.tree_util.tree_leaves(init.params)
+        )
+        init = init._replace(params=p0) if same else init
+        keys = jax.random.split(jax.random.key(seed), args.batch)
+    else:
+        init = scenarios.to_arrays(sc)
+        keys = jax.random.key(seed)
+    runner = rollout.Runner(chunk=min(100, steps))
+    with tqdm(total=steps, desc=f"{sc.name}", unit="step", file=sys.stderr) as bar:
+        trace = runner.run(init, keys, steps, records=not batched, progress=bar.update)
+    take0 = (lambda t: jax.tree_util.tree_map(lambda x: x[0], t)) if batched else (lambda t: t)
+    params0 = (
+        init.params if not (batched and jax.numpy.ndim(init.params.dt) == 1) else take0(init.params)
+    )
+    env0 = take0(init.env)
+    single = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], trace) if batched else trace
+    latency = rollout.plan_latency_ms(params0, env0, single, samples=min(200, steps))
+    dt = float(np.asarray(params0.dt))
+    if batched:
+        summary = metrics.summarize_batch(trace.metrics, dt, latency)
+    else:
+        summary = metrics.summarize(trace.metrics, dt, latency)
+    summary = {"scenario": sc.name, "seed": seed, "compile_s": runner.compile_s} | summary
+    if sc.notes:
+        summary["notes"] = list(sc.notes)
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2))
+    arrays = flatten("state", trace.state) | flatten("world", trace.world)
+    arrays |= flatten("metrics", trace.metrics) | flatten("record", trace.record)
+    _save_npz(out / "trajectory.npz", arrays)
+    written = [out / "summary.json", out / "trajectory.npz"]
+    if not args.no_pictures:
+        from mmpt_jax import plots
+
+        sys0 = system.make_system(params0, env0.robot_mask)
+        if batched:  # pictures of environment 0 need its record: rerun it alone
+            init0 = scenarios.to_arrays(scs[0])
+            single = rollout.Runner(chunk=min(100, steps)).run(init0, keys[0], steps, records=True)
+        written += plots.plot_all(single, env0, params0, sys0, out, animate=not args.no_animation)
+    print(summary_line(sc.name, summary))
+    for p in written:
+        print(f"  wrote {p}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    if not np.isfinite(args.jitter) or args.jitter < 0:
+        print(
+            "mmpt simulate: error: --jitter must be a finite non-negative number", file=sys.stderr
+        )
+        return 2
+    use_host_devices(2)
+    try:
+        run(args)
+    except SimulateError as e:
+        print(f"mmpt simulate: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
