@@ -57,6 +57,7 @@ _GRID_TOL = 1e-7  # m; a vertex exactly on the DVB edge counts as inside
 _AL_BETA = 4.0  # penalty = beta × the objective's curvature in phi
 _AL_INNER = 5  # projected-gradient steps between multiplier updates
 _POLISH = 5  # active-set rounds of the polish
+_CHOICES = ("near", "low", "top")  # interval choices polished where a step has two
 _KKT_EPS = 1e-9  # quasi-definite regularisation: the KKT matrix is never singular
 
 
@@ -528,7 +529,7 @@ def plan_roll(
     # (2)+(3): where a step has two intervals, try three choices (the one
     # nearer the relaxed roll, all bottom, all top), polish each, keep the best.
     near = _roll(phi0, omega, dt) <= 0.5 * (a + b)
-    choices = jnp.stack([near, jnp.ones_like(near), jnp.zeros_like(near)])
+    choices = {"near": near, "low": jnp.ones_like(near), "top": jnp.zeros_like(near)}
 
     def candidate(low):
         lo, hi = _choose(phi0, b, has_low, a, low, phi_max, delta)
@@ -536,7 +537,9 @@ def plan_roll(
         om = _polish(phi0, omega, mu, nu, bx, w1, w2, omega_max, phi_max, dt)[0]
         return om, _score(phi0, om, widths, vertices, mask, o_y, w1, w2, dt)
 
-    cands, scores = jax.vmap(candidate)(choices)
+    # a Python loop, not a vmap: batched candidates cost twice as much on CPU
+    out = [candidate(choices[c]) for c in _CHOICES]
+    cands, scores = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
     # least violation first (all feasible ones tie), then the cheapest
     best = jnp.lexsort((scores[0], jnp.maximum(scores[1], FEAS_TOL)))[0]
     omega = cands[best]

@@ -494,7 +494,7 @@ def validate(sc: Scenario) -> Scenario:
 
 def paper_scenario() -> Scenario:
     """The paper's headline run (SPEC §5): K = 6, 3 × 3 × 0.1 m payload, a gate of
-    two staggered obstacles, a third on the inside of a sharp left turn, four
+    two obstacles, a third on the inside of a sharp left turn, four
     randomly walking obstacles, target at 0.4 m/s (≈ 29 m of path)."""
     rw = lambda p, v: DynamicObstacle(p, v, 0.4, "random_walk")
     return validate(
@@ -505,10 +505,13 @@ def paper_scenario() -> Scenario:
             payload_size=(3.0, 3.0, 0.1),
             waypoints=((5.0, 0.0), (20.0, 0.0), (20.0, 14.0)),
             speed=0.4,
+            # A gate 5.2 m between centres (4 m between surfaces): the DVB
+            # (r_B ≥ 1.585 m) passes only narrowed; the third obstacle sits
+            # inside the left turn, so it narrows again there.
             static_obstacles=(
-                StaticObstacle((10.0, 2.0), 0.6),
-                StaticObstacle((12.0, -2.0), 0.6),
-                StaticObstacle((18.5, 2.2), 0.6),
+                StaticObstacle((10.0, 2.6), 0.6),
+                StaticObstacle((10.0, -2.6), 0.6),
+                StaticObstacle((18.3, 2.4), 0.6),
             ),
             dynamic_obstacles=(
                 rw((14.0, -6.0), (0.0, 0.4)),

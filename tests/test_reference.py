@@ -461,6 +461,55 @@ def test_initial_state_matches_reference(params, yaw):
         assert np.all((lateral * across)[mask] < 0.0), (name, yaw)
 
 
+def test_ik_branches_match_reference(params):
+    """kinematics.inverse_kinematics against the reference's IK where the
+    branch rules act, which the scenarios barely reach: the grasp point over
+    the base (theta1 held, either azimuth nearer theta1_prev) and the
+    approach near the forearm axis (|theta5| < THETA5_HOLD: theta4 held)."""
+    from mmpt_jax import kinematics
+
+    pp = reference._p(params)
+    ik = jax.jit(
+        lambda xk, psi, g, c, R, t1, t4: kinematics.inverse_kinematics(
+            xk, psi, g, c, R, params.l2, params.l3, params.shoulder_height, t1, t4
+        )[0]
+    )
+    rng = np.random.default_rng(3)
+    held = {"theta1": 0, "theta4": 0}
+    for i in range(300):
+        psi, t1_prev, t4_prev = rng.uniform(-np.pi, np.pi, 3)
+        x_k = rng.uniform(-1.0, 1.0, 2)
+        # grasp point: within 2 RHO_HOLD of the shoulder's vertical half the time
+        r = rng.uniform(0.0, 2 * reference.RHO_HOLD) if i % 2 else rng.uniform(0.3, 1.5)
+        a = rng.uniform(-np.pi, np.pi)
+        g = np.array([*(x_k + r * np.array([np.cos(a), np.sin(a)])), rng.uniform(1.2, 2.2)])
+        # approach: within 2 THETA5_HOLD of the forearm axis half the time
+        F = reference.inverse_kinematics(pp, x_k, psi, g, g, np.eye(3), t1_prev, None)[0]
+        fore = reference._arm_frame(psi + F[0], F[1] + F[2])[:, 0]
+        tilt = rng.uniform(0.0, 2 * reference.THETA5_HOLD) if i % 4 < 2 else rng.uniform(0.1, 3.0)
+        side = reference.unit(np.cross(fore, rng.normal(size=3)))
+        e = np.cos(tilt) * fore + np.sin(tilt) * side
+        centre = g + 0.8 * e
+        R = reference.payload_R(rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 1.0))
+        prev = np.array([t1_prev, 0.0, 0.0, t4_prev, 0.0, 0.0])
+        arm, wrist = _branch_margins(pp, x_k, psi, g, centre, prev)
+        if min(arm, wrist) < 1e-4:
+            continue
+        want, _ = reference.inverse_kinematics(pp, x_k, psi, g, centre, R, t1_prev, t4_prev)
+        f32 = lambda x: jnp.asarray(x, jnp.float32)
+        got = np.asarray(ik(*map(f32, (x_k, psi, g, centre, R, t1_prev, t4_prev))), float)
+        held["theta1"] += r < reference.RHO_HOLD
+        held["theta4"] += abs(want[4]) < reference.THETA5_HOLD
+        # float32 inputs: theta1 ∝ 1/rho near the shoulder's vertical, and
+        # theta4, theta6 ∝ 1/theta5 near the forearm axis (damped by the hold)
+        tol = TOL_IK * max(1.0, 1e-3 / max(r, 1e-6))
+        lever = 1.0 + reference.THETA5_HOLD / max(abs(want[4]), 1e-3)
+        tol = tol * np.array([1.0, 1.0, 1.0, lever, 1.0, lever])
+        err = _wrapdiff(got, want)
+        assert np.all(err <= tol), (i, r, tilt, got, want)
+    assert min(held.values()) >= 30, held
+
+
 @pytest.mark.xfail(
     strict=True,
     reason=(

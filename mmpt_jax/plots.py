@@ -1,0 +1,816 @@
+"""The paper's pictures of one closed-loop run (Figs. 4–6 of Tallamraju et al.).
+
+Legend. A :class:`mmpt_jax.rollout.Trace` of one environment (leading axis T,
+``records=True`` for the planner's horizon) is turned once into a
+:class:`Scene` of plain NumPy arrays: the executed DVB (centroid ``x_B``, yaw
+``psi_B``, width ``w_B``, scale ``r_B``), the payload roll ``phi`` and its rate
+``omega``, every real robot's base ``x_k``, joints ``theta_k``, arm links
+(shoulder, elbow, wrist by forward kinematics), the payload hull in the world,
+the obstacles and the target. Padded robots and obstacles (``robot_mask``,
+``static_mask``, ``dyn_mask``) are dropped there, so no drawing code sees them.
+
+Pictures (all with the Agg renderer, no display, no pyplot state):
+
+* :func:`top_view` — Fig. 4a: obstacles, target path, dynamic-obstacle tracks,
+  DVB snapshots and, at one highlighted instant, the DVB horizon, the regional
+  constraints, payload footprint, bases and arms;
+* :func:`iso_view` — Fig. 4b: 3-D snapshots (payload as a rolled cuboid,
+  obstacles and bases as cylinders, arms as thick lines);
+* :func:`time_series` — Fig. 5: DVB x, y, yaw, r_B, payload roll and rate;
+* :func:`robot_series` — Fig. 6: base positions, controls, joint angles;
+* :func:`animation` — the top view over time (GIF, and MP4 with ffmpeg);
+* :func:`plot_all` — all of them into one folder, each file written atomically.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+import numpy as np
+from matplotlib import animation as mpl_animation
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch, Polygon, Rectangle
+from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+from mmpt_jax import metrics
+
+Array = Any
+
+DPI = 150
+STYLE = {
+    "font.size": 9,
+    "axes.titlesize": 10,
+    "axes.labelsize": 9,
+    "legend.fontsize": 8,
+    "xtick.labelsize": 8,
+    "ytick.labelsize": 8,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "grid.linewidth": 0.5,
+    "lines.linewidth": 1.2,
+    "savefig.dpi": DPI,
+}
+# The paper's colour code (Fig. 4): pink static obstacles, black dynamic ones
+# with green tracks, red DVBs, a blue payload; robots get one colour each.
+C_STATIC, C_DYN, C_TRACK = "#e377c2", "0.15", "#2ca02c"
+C_DVB, C_PAYLOAD, C_TARGET, C_ARM, C_REGION = "#d62728", "#1f77b4", "black", "black", "#f7b6d2"
+ROBOT_CMAP = "tab10"
+OBSTACLE_HEIGHT = 2.4  # m: how tall obstacles are drawn in 3-D (they are infinite)
+
+
+def robot_colours(n: int) -> list:
+    """One fixed colour per robot, the same in every picture."""
+    cmap = matplotlib.colormaps[ROBOT_CMAP]
+    return [cmap(i % 10) for i in range(n)]
+
+
+# --- the scene: everything drawn, as NumPy, padding removed ----------------------
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One run's drawable geometry (T steps, K real robots, M/N real obstacles).
+
+    | field              | shape          | meaning                                  |
+    |--------------------|----------------|------------------------------------------|
+    | t                  | (T,)           | time after each step (s)                 |
+    | x_B, psi_B, w_B, r_B | (T,2),(T,)…  | executed DVB                             |
+    | phi, omega         | (T,)           | payload roll and roll rate               |
+    | x_k, u_k           | (T, K, 2)      | bases; their controls u_k(0) (or None)   |
+    | theta              | (T, K, 6)      | joint angles                             |
+    | shoulder, elbow, wrist | (T, K, 3)  | arm joints by forward kinematics         |
+    | payload            | (T, 8, 3)      | payload hull vertices in the world       |
+    | static_c, static_r | (M, 2), (M,)   | static obstacles                         |
+    | dyn_p, dyn_r       | (T, N, 2), (N,)| dynamic obstacles                        |
+    | target, waypoints  | (T, 2), (W, 2) | target and its path                      |
+    | plan_x, plan_w, plan_psi | (T, H+2, …) | DVB horizon (None without records)    |
+    | reg_lo, reg_hi     | (T, K, Hr+1, 2)| regions in the DVB frame of x_B(n)       |
+    | clearance          | (T,) or None   | least payload/base–obstacle clearance    |
+    | const              | dict           | l_B, w_max, r_min, r_max, phi_max, …     |
+    """
+
+    t: np.ndarray
+    x_B: np.ndarray
+    psi_B: np.ndarray
+    w_B: np.ndarray
+    r_B: np.ndarray
+    phi: np.ndarray
+    omega: np.ndarray
+    x_k: np.ndarray
+    u_k: np.ndarray | None
+    theta: np.ndarray
+    shoulder: np.ndarray
+    elbow: np.ndarray
+    wrist: np.ndarray
+    payload: np.ndarray
+    static_c: np.ndarray
+    static_r: np.ndarray
+    dyn_p: np.ndarray
+    dyn_r: np.ndarray
+    target: np.ndarray
+    waypoints: np.ndarray
+    plan_x: np.ndarray | None
+    plan_w: np.ndarray | None
+    plan_psi: np.ndarray | None
+    reg_lo: np.ndarray | None
+    reg_hi: np.ndarray | None
+    clearance: np.ndarray | None
+    const: dict
+
+    @property
+    def T(self) -> int:
+        return self.t.shape[0]
+
+    @property
+    def K(self) -> int:
+        return self.x_k.shape[1]
+
+
+def _np(x) -> np.ndarray:
+    return np.asarray(jax.device_get(x))
+
+
+def _geometry(params, sys, state) -> tuple[np.ndarray, ...]:
+    """Arm links (T, K, 3) ×3 and payload hull (T, P, 3) over the whole run."""
+    links = jax.jit(jax.vmap(lambda x, p, th: metrics.arm_links(params, x, p, th)))
+    sh, el, wr = links(jnp.asarray(state.x_k), jnp.asarray(state.psi_k), jnp.asarray(state.theta))
+    hull = jax.jit(
+        jax.vmap(lambda x, p, f: metrics.payload_world(sys.vertices, x, p, f, params.payload_height))
+    )
+    verts = hull(jnp.asarray(state.x_B), jnp.asarray(state.psi_B), jnp.asarray(state.phi))
+    vmask = _np(sys.vertex_mask).astype(bool)
+    return _np(sh), _np(el), _np(wr), _np(verts)[:, vmask]
+
+
+def _record_fields(rec, robots: np.ndarray, phi: np.ndarray, dt: float) -> dict:
+    if rec is None:
+        return dict(
+            omega=np.gradient(phi, dt), u_k=None, plan_x=None, plan_w=None,
+            plan_psi=None, reg_lo=None, reg_hi=None,
+        )
+    return dict(
+        omega=_np(rec.omega)[:, 0],
+        u_k=_np(rec.u_k)[:, robots, 0],
+        plan_x=_np(rec.dvb.x),
+        plan_w=_np(rec.dvb.w),
+        plan_psi=_np(rec.dvb.psi),
+        reg_lo=_np(rec.regions.lo)[:, robots],
+        reg_hi=_np(rec.regions.hi)[:, robots],
+    )
+
+
+def _clearance(m) -> np.ndarray | None:
+    keys = ("payload_static", "payload_dynamic", "base_static", "base_dynamic")
+    if m is None or not all(hasattr(m, k) for k in keys):
+        return None
+    return np.min([_np(getattr(m, k)) for k in keys], axis=0)
+
+
+def scene(trace, env0, params, sys) -> Scene:
+    """Turn one environment's trace into a :class:`Scene` (drops padded entries)."""
+    st, w = trace.state, trace.world
+    if np.ndim(st.psi_B) != 1:
+        raise ValueError(
+            f"plots take one environment's trace (psi_B of shape (T,)), got {np.shape(st.psi_B)}; "
+            "select one with jax.tree_util.tree_map(lambda x: x[b], trace)"
+        )
+    robots = np.flatnonzero(_np(env0.robot_mask))
+    s_mask = _np(env0.static_mask).astype(bool)
+    d_mask = _np(w.dyn_mask)[0].astype(bool)
+    dt = float(params.dt)
+    T = np.shape(st.psi_B)[0]
+    sh, el, wr, verts = _geometry(params, sys, st)
+    l_B, w_B = float(sys.l_B), _np(st.w_B)
+    phi = _np(st.phi)
+    n_wp = int(_np(w.n_waypoints)[0])
+    const = dict(
+        dt=dt, l_B=l_B, w_max=float(sys.w_max), w_min=float(sys.w_min),
+        r_min=float(sys.r_min), r_max=float(sys.r_max), phi_max=float(params.phi_max),
+        base_radius=float(params.base_radius), base_height=float(params.base_height),
+        link_radius=float(params.link_radius), base_u_max=float(params.base_u_max),
+        h_P=float(params.payload_height), omega_max=float(params.omega_max),
+    )
+    return Scene(
+        t=dt * np.arange(1, T + 1),
+        x_B=_np(st.x_B), psi_B=_np(st.psi_B), w_B=w_B,
+        r_B=0.5 * np.hypot(l_B, w_B), phi=phi,
+        x_k=_np(st.x_k)[:, robots], theta=_np(st.theta)[:, robots],
+        shoulder=sh[:, robots], elbow=el[:, robots], wrist=wr[:, robots], payload=verts,
+        static_c=_np(env0.static_c)[s_mask], static_r=_np(env0.static_r)[s_mask],
+        dyn_p=_np(w.dyn_p)[:, d_mask], dyn_r=_np(w.dyn_r)[0, d_mask],
+        target=_np(w.target), waypoints=_np(w.waypoints)[0, :n_wp],
+        clearance=_clearance(trace.metrics), const=const,
+        **_record_fields(trace.record, robots, phi, dt),
+    )
+
+
+# --- small geometry helpers --------------------------------------------------------
+
+
+def rectangle(centre, psi, length, width) -> np.ndarray:
+    """Corners (4, 2) of a length × width rectangle at centre, yawed by psi."""
+    c, s = np.cos(psi), np.sin(psi)
+    half = 0.5 * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [length, width]
+    return np.asarray(centre) + half @ np.array([[c, s], [-s, c]])
+
+
+def box_corners(centre, psi, lo, hi) -> np.ndarray:
+    """Corners (4, 2) of the box [lo, hi] given in the frame (centre, psi)."""
+    c, s = np.cos(psi), np.sin(psi)
+    local = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    return np.asarray(centre) + local @ np.array([[c, s], [-s, c]])
+
+
+def convex_hull_2d(points) -> np.ndarray:
+    """Counter-clockwise convex hull of 2-D points (Andrew's monotone chain)."""
+    pts = sorted(map(tuple, np.round(np.asarray(points, float), 12)))
+    if len(pts) <= 2:
+        return np.asarray(pts)
+
+    def half(seq):
+        out: list = []
+        for p in seq:
+            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.asarray(half(pts) + half(pts[::-1]))
+
+
+def _break_wraps(y: np.ndarray) -> np.ndarray:
+    """Angles wrapped to (−π, π], with NaN where they wrap (no vertical jumps)."""
+    y = np.angle(np.exp(1j * np.asarray(y, float)))
+    out = y.copy()
+    jump = np.abs(np.diff(y, axis=0)) > np.pi
+    out[1:][jump] = np.nan
+    return out
+
+
+def _narrowest(sc: Scene) -> int:
+    return int(np.argmin(sc.w_B))
+
+
+def _default_highlight(sc: Scene) -> int:
+    """The tightest instant: least ground-truth clearance between the payload
+    footprint or a base and any obstacle (the narrowest DVB without metrics)."""
+    if sc.clearance is None or not np.isfinite(sc.clearance).any():
+        return _narrowest(sc)
+    return int(np.nanargmin(np.where(np.isfinite(sc.clearance), sc.clearance, np.nan)))
+
+
+def _obstacle_gap(sc: Scene) -> np.ndarray:
+    """Distance (T,) from the DVB centroid to the nearest obstacle's surface."""
+    gaps = [np.full(sc.T, np.inf)]
+    if sc.static_c.size:
+        d = np.linalg.norm(sc.x_B[:, None] - sc.static_c[None], axis=-1) - sc.static_r
+        gaps.append(d.min(1))
+    if sc.dyn_p.shape[1]:
+        gaps.append((np.linalg.norm(sc.x_B[:, None] - sc.dyn_p, axis=-1) - sc.dyn_r).min(1))
+    return np.min(gaps, axis=0)
+
+
+def _full_width_instant(sc: Scene, away_from: int) -> int:
+    """A full-width instant at least 2 s from ``away_from`` and from the start,
+    the one nearest an obstacle (full width *among* obstacles); else the widest."""
+    gap_steps = round(2.0 / sc.const["dt"])
+    steps = np.arange(sc.T)
+    ok = (sc.w_B >= sc.const["w_max"] - 1e-2) & (np.abs(steps - away_from) >= gap_steps)
+    ok &= steps >= min(gap_steps, sc.T - 1)
+    if not ok.any():
+        return int(np.argmax(np.where(steps != away_from, sc.w_B, -np.inf)))
+    return int(np.argmin(np.where(ok, _obstacle_gap(sc), np.inf)))
+
+
+def _view_limits(sc: Scene, pad: float = 2.5) -> tuple[tuple[float, float], tuple[float, float]]:
+    pts = [sc.x_B, sc.target, sc.waypoints, sc.x_k.reshape(-1, 2)]
+    if sc.static_c.size:
+        pts.append(sc.static_c)
+    allp = np.concatenate(pts)
+    lo = allp.min(0) - sc.const["r_max"] - pad
+    hi = allp.max(0) + sc.const["r_max"] + pad
+    return (lo[0], hi[0]), (lo[1], hi[1])
+
+
+# --- files ---------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary name beside ``path`` (same suffix); move it into place
+    with ``os.replace`` on success, delete it on failure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _new_figure(figsize) -> Figure:
+    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=Path(path).suffix.lstrip(".") or "png", dpi=DPI)
+    return Path(path)
+
+
+def _as_scene(trace, env0, params, sys) -> Scene:
+    return trace if isinstance(trace, Scene) else scene(trace, env0, params, sys)
+
+
+# --- Fig. 4a: top view ---------------------------------------------------------------
+
+
+def _draw_static(ax, sc: Scene, labels: bool = True):
+    for i, (c, r) in enumerate(zip(sc.static_c, sc.static_r, strict=True)):
+        ax.add_patch(Circle(c, r, fc=C_STATIC, ec="#a0306f", lw=0.8, zorder=3))
+        if labels:
+            ax.annotate(f"$S_{i + 1}$", c, ha="center", va="center", fontsize=8, zorder=4)
+
+
+def _draw_target_path(ax, sc: Scene, upto: int | None = None):
+    ax.plot(*sc.waypoints.T, ls="--", color=C_TARGET, lw=0.9, zorder=2)
+    ax.plot(*sc.waypoints.T, "x", color=C_TARGET, ms=4, zorder=2)
+    walked = sc.target if upto is None else sc.target[: upto + 1]
+    ax.plot(*walked.T, color=C_TARGET, lw=1.6, alpha=0.55, zorder=2)
+
+
+def _draw_dynamic(ax, sc: Scene, idx: Sequence[int]):
+    for j in range(sc.dyn_p.shape[1]):
+        ax.plot(*sc.dyn_p[:, j].T, color=C_TRACK, lw=1.0, alpha=0.8, zorder=2)
+        for a, i in enumerate(idx):
+            alpha = 0.15 + 0.75 * (a + 1) / len(idx)
+            ax.add_patch(Circle(sc.dyn_p[i, j], sc.dyn_r[j], fc=C_DYN, ec="none", alpha=alpha, zorder=3))
+
+
+def _draw_system(ax, sc: Scene, i: int, colours, alpha: float = 1.0, arms: bool = True):
+    """Payload footprint, bases and projected arms at step i."""
+    hull = convex_hull_2d(sc.payload[i, :, :2])
+    ax.add_patch(Polygon(hull, fc=C_PAYLOAD, ec=C_PAYLOAD, alpha=0.25 * alpha, lw=0.8, zorder=4))
+    for k in range(sc.K):
+        if arms:
+            chain = np.stack([sc.shoulder[i, k], sc.elbow[i, k], sc.wrist[i, k]])[:, :2]
+            ax.plot(*chain.T, color=C_ARM, lw=1.3, alpha=alpha, zorder=6, solid_capstyle="round")
+            ax.plot(*chain[1], "o", color=C_ARM, ms=2.0, alpha=alpha, zorder=6)
+        ax.add_patch(
+            Circle(sc.x_k[i, k], sc.const["base_radius"], fc=colours[k], ec="black", lw=0.5,
+                   alpha=alpha, zorder=5)
+        )
+
+
+def _draw_horizon(ax, sc: Scene, i: int):
+    """The DVB plan x_B(0..H+1) with its widths and yaws at step i, and the regions."""
+    l_B = sc.const["l_B"]
+    H2 = sc.plan_x.shape[1]
+    for n in range(H2):
+        corners = rectangle(sc.plan_x[i, n], sc.plan_psi[i, n], l_B, sc.plan_w[i, n])
+        ax.add_patch(Polygon(corners, fill=False, ec=C_DVB, lw=0.7, alpha=0.25 + 0.5 * (n == 0), zorder=4))
+    ax.plot(*sc.plan_x[i].T, ".-", color=C_DVB, ms=3, lw=0.8, zorder=5)
+    n_reg = sc.reg_lo.shape[2]
+    for k in range(sc.K):
+        for n in (0, n_reg - 1):
+            c = box_corners(sc.plan_x[i, n + 1], sc.plan_psi[i, n + 1], sc.reg_lo[i, k, n], sc.reg_hi[i, k, n])
+            ax.add_patch(Polygon(c, fc=C_REGION, ec="#c2185b", lw=0.7, alpha=0.8 if n == 0 else 0.35, zorder=4))
+
+
+def _top_legend(has_plan: bool) -> list:
+    h = [
+        Patch(fc=C_STATIC, ec="#a0306f", label="static obstacle"),
+        Line2D([], [], color=C_TRACK, marker="o", mfc=C_DYN, mec="none", label="dynamic obstacle + track"),
+        Line2D([], [], color=C_TARGET, ls="--", marker="x", ms=4, label="target path (waypoints)"),
+        Line2D([], [], color=C_TARGET, lw=1.6, alpha=0.55, label="target, walked"),
+        Line2D([], [], color=C_DVB, lw=1.0, ls=":", label="DVB centroid $x_B$"),
+        Patch(fill=False, ec=C_DVB, label="DVB"),
+        Patch(fc=C_PAYLOAD, alpha=0.3, label="payload footprint"),
+        Line2D([], [], color="0.5", marker="o", ls="none", mec="black", label="bases"),
+        Line2D([], [], color=C_ARM, lw=1.3, label="arms (projected)"),
+    ]
+    if has_plan:
+        h.insert(6, Line2D([], [], color=C_DVB, marker=".", lw=0.8, label="DVB horizon $x_B(0..H{+}1)$"))
+        h.append(Patch(fc=C_REGION, ec="#c2185b", label="regional constraints"))
+    return h
+
+
+def _nice_every(sc: Scene, max_snapshots: int = 7) -> int:
+    """Snapshot spacing in steps: a round number of seconds, at most ``max_snapshots``."""
+    dt = sc.const["dt"]
+    for sec in (1, 2, 5, 10, 15, 20, 30, 60, 120, 300, 600):
+        steps = max(1, round(sec / dt))
+        if sc.T // steps <= max_snapshots:
+            return steps
+    return max(1, sc.T // max_snapshots)
+
+
+def _snapshots(sc: Scene, every: int, highlight: int) -> list[int]:
+    """Steps at t = every·dt, 2·every·dt, …, the last step, and the highlight;
+    snapshots closer than every/2 to the highlight or to the end are dropped."""
+    idx = [i for i in range(every - 1, sc.T, every) if abs(i - highlight) >= every / 2]
+    if idx and sc.T - 1 - idx[-1] < every / 2:
+        idx.pop()
+    return sorted(set(idx) | {sc.T - 1, highlight})
+
+
+def _draw_dvb(ax, sc: Scene, i: int, alpha: float, lw: float = 1.0):
+    corners = rectangle(sc.x_B[i], sc.psi_B[i], sc.const["l_B"], sc.w_B[i])
+    ax.add_patch(Polygon(corners, fill=False, ec=C_DVB, lw=lw, alpha=alpha, zorder=5))
+    return corners
+
+
+def _draw_overview(ax, sc: Scene, every: int, highlight: int, colours):
+    """The whole run: snapshots of DVB, payload and bases, tracks and paths."""
+    idx = _snapshots(sc, every, highlight)
+    _draw_static(ax, sc)
+    _draw_target_path(ax, sc)
+    _draw_dynamic(ax, sc, idx)
+    ax.plot(*sc.x_B.T, color=C_DVB, lw=1.0, ls=":", zorder=3)
+    for a, i in enumerate(idx):
+        alpha = 0.35 + 0.65 * (a + 1) / len(idx)
+        corners = _draw_dvb(ax, sc, i, alpha)
+        _draw_system(ax, sc, i, colours, alpha=alpha, arms=False)
+        top = corners[np.argmax(corners[:, 1])]
+        ax.annotate(f"{sc.t[i]:.0f} s" if i != highlight else f"{sc.t[i]:.1f} s", top,
+                    xytext=(0, 3), textcoords="offset points", ha="center", va="bottom",
+                    fontsize=7, color=C_DVB if i == highlight else "0.3", zorder=7)
+    ax.plot(*sc.target[-1], "*", color="gold", mec="black", ms=11, zorder=8)
+
+
+def _draw_zoom(ax, sc: Scene, i: int, colours, half: float):
+    """One instant in detail: DVB horizon, regions, payload, bases and arms."""
+    _draw_static(ax, sc)
+    _draw_target_path(ax, sc, upto=i)
+    for j in range(sc.dyn_p.shape[1]):
+        ax.plot(*sc.dyn_p[: i + 1, j].T, color=C_TRACK, lw=1.0, zorder=2)
+        ax.add_patch(Circle(sc.dyn_p[i, j], sc.dyn_r[j], fc=C_DYN, ec="none", zorder=3))
+    ax.plot(*sc.x_B[: i + 1].T, color=C_DVB, lw=1.0, ls=":", zorder=3)
+    if sc.plan_x is not None:
+        _draw_horizon(ax, sc, i)
+    _draw_dvb(ax, sc, i, 1.0, lw=1.6)
+    _draw_system(ax, sc, i, colours)
+    ax.plot(*sc.target[i], "*", color="gold", mec="black", ms=11, zorder=8)
+    c = sc.x_B[i]
+    ax.set(xlim=(c[0] - half, c[0] + half), ylim=(c[1] - half, c[1] + half), aspect="equal")
+    ax.set_title(f"$t$ = {sc.t[i]:.1f} s: $w_B$ = {sc.w_B[i]:.2f} m, $r_B$ = {sc.r_B[i]:.2f} m, "
+                 f"$\\phi$ = {sc.phi[i]:.2f} rad")
+
+
+def top_view(
+    trace, env0, params, sys, path, every: int | None = None, highlight: int | None = None,
+    zoom: float = 4.0,
+) -> Path:
+    """Fig. 4a: the run seen from above, written to ``path`` (PNG).
+
+    Left, the whole run: DVB, payload footprint and bases every ``every`` steps
+    (default: a round number of seconds, about seven snapshots). Right, a
+    ``2 zoom`` m window at step ``highlight`` (default: where the DVB is
+    narrowest) with the DVB horizon, the regional constraints and the arms.
+    """
+    sc = _as_scene(trace, env0, params, sys)
+    every = every or _nice_every(sc)
+    highlight = _default_highlight(sc) if highlight is None else int(highlight)
+    (x0, x1), (y0, y1) = _view_limits(sc)
+    aspect = (y1 - y0) / max(x1 - x0, 1e-6)
+    colours = robot_colours(sc.K)
+    with matplotlib.rc_context(STYLE):
+        left = 0.9 * 12.0 / (1.0 + aspect)  # the overview's width (in)
+        fig = _new_figure((12.0, max(4.5, left * aspect + 1.5)))
+        ax, az = fig.subplots(1, 2, width_ratios=[1.0 / aspect, 1.0])
+        _draw_overview(ax, sc, every, highlight, colours)
+        ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", aspect="equal")
+        ax.set_title(f"{sc.T * sc.const['dt']:.0f} s, K = {sc.K} robots, snapshots every "
+                     f"{every * sc.const['dt']:g} s")
+        c = sc.x_B[highlight]
+        ax.add_patch(Rectangle(c - zoom, 2 * zoom, 2 * zoom, fill=False, ec="0.3", ls="--", lw=0.8, zorder=9))
+        _draw_zoom(az, sc, highlight, colours, zoom)
+        az.set(xlabel="x (m)", ylabel="y (m)")
+        fig.legend(handles=_top_legend(sc.plan_x is not None), loc="outside lower center", ncols=6, frameon=False)
+        fig.suptitle("Top view of the closed loop (Fig. 4a)")
+        return _save(fig, path)
+
+
+# --- Fig. 4b: isometric view ---------------------------------------------------------
+
+
+def _cylinder_faces(c, r, z0, z1, n: int = 20):
+    """Side quads and the top disc of a vertical cylinder (for Poly3DCollection)."""
+    a = np.linspace(0, 2 * np.pi, n + 1)
+    x, y = c[0] + r * np.cos(a), c[1] + r * np.sin(a)
+    sides = [[(x[i], y[i], z0), (x[i + 1], y[i + 1], z0), (x[i + 1], y[i + 1], z1), (x[i], y[i], z1)] for i in range(n)]
+    top = [list(zip(x[:-1], y[:-1], np.full(n, z1), strict=True))]
+    return sides, top
+
+
+def _add_cylinder(ax, c, r, z0, z1, colour, alpha=1.0, n: int = 20):
+    """A vertical cylinder, its sides shaded by a light from the upper left."""
+    sides, top = _cylinder_faces(c, r, z0, z1, n)
+    mid = np.linspace(0, 2 * np.pi, n + 1)[:-1] + np.pi / n
+    light = 0.55 + 0.45 * np.clip(np.cos(mid - np.radians(135.0)), 0.0, 1.0)
+    rgb = np.asarray(matplotlib.colors.to_rgb(colour))
+    shades = np.clip(rgb[None] * light[:, None], 0, 1)
+    ax.add_collection3d(Poly3DCollection(sides, facecolors=shades, edgecolors=shades, lw=0.2, alpha=alpha))
+    ax.add_collection3d(Poly3DCollection(top, facecolors=[rgb], edgecolors="none", alpha=alpha))
+
+
+def _cuboid_faces(v: np.ndarray) -> list:
+    """The six faces of a cuboid from its 8 vertices in cuboid_vertices' order."""
+    quads = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
+    return [v[list(q)] for q in quads]
+
+
+def _draw_iso(ax, sc: Scene, i: int, colours, radius: float):
+    centre = sc.x_B[i]
+    near = lambda p, r: np.linalg.norm(p - centre) < radius + r
+    for c, r in zip(sc.static_c, sc.static_r, strict=True):
+        if near(c, r):
+            _add_cylinder(ax, c, r, 0.0, OBSTACLE_HEIGHT, C_STATIC)
+    for j in range(sc.dyn_p.shape[1]):
+        if near(sc.dyn_p[i, j], sc.dyn_r[j]):
+            _add_cylinder(ax, sc.dyn_p[i, j], sc.dyn_r[j], 0.0, OBSTACLE_HEIGHT, "0.25")
+    dvb = rectangle(sc.x_B[i], sc.psi_B[i], sc.const["l_B"], sc.w_B[i])
+    ax.plot(*np.vstack([dvb, dvb[:1]]).T, np.zeros(5), color=C_DVB, lw=1.4)
+    if sc.plan_x is not None:
+        ax.plot(*sc.plan_x[i].T, np.zeros(sc.plan_x.shape[1]), ".-", color=C_DVB, lw=0.8, ms=3)
+    for k in range(sc.K):
+        _add_cylinder(ax, sc.x_k[i, k], sc.const["base_radius"], 0.0, sc.const["base_height"], colours[k])
+    segs = [np.stack([sc.shoulder[i, k], sc.elbow[i, k], sc.wrist[i, k]]) for k in range(sc.K)]
+    ax.add_collection3d(Line3DCollection(segs, colors=C_ARM, linewidths=2.6))
+    joints = np.concatenate(segs)
+    ax.scatter(*joints.T, color="0.35", s=6, depthshade=False)
+    if sc.payload.shape[1] == 8:
+        faces = _cuboid_faces(sc.payload[i])
+    else:
+        faces = [sc.payload[i]]
+    ax.add_collection3d(Poly3DCollection(faces, fc=C_PAYLOAD, ec="#0d3d66", lw=0.6, alpha=0.45))
+    ax.plot(*sc.target[i], 0.0, "*", color="gold", mec="black", ms=10)
+
+
+def _iso_axes(ax, sc: Scene, i: int, radius: float):
+    c = sc.x_B[i]
+    ax.set(xlim=(c[0] - radius, c[0] + radius), ylim=(c[1] - radius, c[1] + radius), zlim=(0, OBSTACLE_HEIGHT + 0.6))
+    ax.set_box_aspect((2 * radius, 2 * radius, OBSTACLE_HEIGHT + 0.6), zoom=1.15)
+    ax.view_init(elev=28, azim=np.degrees(sc.psi_B[i]) - 125)
+    ax.set_xlabel("x (m)", labelpad=-4)
+    ax.set_ylabel("y (m)", labelpad=-4)
+    ax.set_zlabel("z (m)", labelpad=-6)
+    ax.tick_params(pad=-2)
+    ax.set_title(
+        f"$t$ = {sc.t[i]:.1f} s:  $w_B$ = {sc.w_B[i]:.2f} m, $r_B$ = {sc.r_B[i]:.2f} m, "
+        f"$\\phi$ = {np.degrees(sc.phi[i]):.0f}°"
+    )
+
+
+def iso_view(trace, env0, params, sys, path, times: Sequence[int] | None = None, radius: float = 4.5) -> Path:
+    """Fig. 4b: 3-D snapshots at steps ``times`` (default: the narrowest DVB and a
+    full-width instant), each centred on the DVB with obstacles within ``radius``."""
+    sc = _as_scene(trace, env0, params, sys)
+    if times is None:
+        narrow = _narrowest(sc)
+        times = sorted({_full_width_instant(sc, narrow), narrow})
+    times = [int(i) for i in times]
+    colours = robot_colours(sc.K)
+    with matplotlib.rc_context({**STYLE, "axes.grid": False}):
+        fig = _new_figure((5.4 * len(times), 4.6))
+        for n, i in enumerate(times):
+            ax = fig.add_subplot(1, len(times), n + 1, projection="3d")
+            _draw_iso(ax, sc, i, colours, radius)
+            _iso_axes(ax, sc, i, radius)
+        fig.suptitle("Isometric view (Fig. 4b): payload (blue), DVB and its horizon (red), "
+                     "static (pink) and dynamic (dark grey) obstacles, arms (black)")
+        return _save(fig, path)
+
+
+# --- Fig. 5: DVB and payload time series ------------------------------------------------
+
+
+C_LIMIT = "0.4"
+
+
+def _obstacle_lines(ax, values):
+    for v in values:
+        ax.axhline(v, color=C_STATIC, lw=0.8, ls="-", alpha=0.8, zorder=1)
+
+
+def _limit(ax, v: float, label: str | None = None, below: bool = False):
+    """A dotted limit line, labelled at the right end (inside the axes)."""
+    ax.axhline(v, color=C_LIMIT, ls=":", lw=1.0, zorder=1)
+    if label:
+        ax.annotate(label, (1.0, v), xycoords=("axes fraction", "data"), xytext=(-3, -3 if below else 3),
+                    textcoords="offset points", ha="right", va="top" if below else "bottom",
+                    fontsize=7, color="0.25")
+
+
+def _dvb_panels(axs, sc: Scene):
+    t, c = sc.t, sc.const
+    for ax, j, name in ((axs[0, 0], 0, "(a) $x_B$ (m)"), (axs[0, 1], 1, "(b) $y_B$ (m)")):
+        _obstacle_lines(ax, sc.static_c[:, j])
+        ax.plot(t, sc.target[:, j], color=C_TARGET, ls="--", lw=0.8)
+        ax.plot(t, sc.x_B[:, j], color=C_DVB)
+        ax.set_ylabel(name)
+    ax = axs[1, 0]
+    bearing = np.arctan2(sc.target[:, 1] - sc.x_B[:, 1], sc.target[:, 0] - sc.x_B[:, 0])
+    ax.plot(t, np.unwrap(bearing), color="0.5", ls="--", lw=0.8, label=r"bearing $\psi_{TB}$")
+    ax.plot(t, np.unwrap(sc.psi_B), color=C_DVB, label=r"$\psi_B$")
+    ax.set_ylabel(r"(c) yaw $\psi_B$ (rad)")
+    ax.legend(loc="best", frameon=False)
+    ax = axs[1, 1]
+    ax.plot(t, sc.r_B, color=C_DVB)
+    _limit(ax, c["r_max"], f"$r_{{max}}$ = {c['r_max']:.2f} m", below=True)
+    _limit(ax, c["r_min"], f"$r_{{min}}$ = {c['r_min']:.2f} m")
+    pad = 0.08 * (c["r_max"] - c["r_min"])
+    ax.set_ylim(c["r_min"] - pad, c["r_max"] + pad)
+    ax.set_ylabel("(d) scale $r_B$ (m)")
+
+
+def _roll_panels(axs, sc: Scene):
+    t, c = sc.t, sc.const
+    ax = axs[2, 0]
+    ax.plot(t, sc.phi, color=C_PAYLOAD)
+    _limit(ax, c["phi_max"], f"$\\phi_{{max}}$ = {c['phi_max']:.2f} rad", below=True)
+    _limit(ax, 0.0)
+    ax.set_ylabel(r"(e) roll $\phi$ (rad)")
+    ax = axs[2, 1]
+    ax.plot(t, sc.omega, color=C_PAYLOAD)
+    _limit(ax, c["omega_max"], f"$\\omega_{{max}}$ = {c['omega_max']:.1f} rad/s", below=True)
+    _limit(ax, -c["omega_max"])
+    ax.set_ylabel(r"(f) roll rate $\omega$ (rad/s)")
+
+
+def time_series(trace, env0, params, sys, path) -> Path:
+    """Fig. 5: (a–d) DVB x, y, yaw and scale r_B; (e–f) payload roll and roll rate."""
+    sc = _as_scene(trace, env0, params, sys)
+    with matplotlib.rc_context(STYLE):
+        fig = _new_figure((9.0, 7.2))
+        axs = fig.subplots(3, 2, sharex=True)
+        _dvb_panels(axs, sc)
+        _roll_panels(axs, sc)
+        for ax in axs[-1]:
+            ax.set_xlabel("time (s)")
+        axs[0, 0].set_xlim(0, sc.t[-1])
+        handles = [
+            Line2D([], [], color=C_DVB, label="DVB"),
+            Line2D([], [], color=C_TARGET, ls="--", lw=0.8, label="target"),
+            Line2D([], [], color=C_STATIC, label="static obstacles $S_i$"),
+            Line2D([], [], color=C_PAYLOAD, label="payload"),
+            Line2D([], [], color=C_LIMIT, ls=":", lw=1.0, label="limits"),
+        ]
+        fig.legend(handles=handles, loc="outside upper center", ncols=5, frameon=False)
+        fig.suptitle("DVB trajectory and scale, payload roll (Fig. 5)")
+        return _save(fig, path)
+
+
+# --- Fig. 6: robots ----------------------------------------------------------------------
+
+
+def robot_series(trace, env0, params, sys, path) -> Path:
+    """Fig. 6: (a–d) base positions and controls u_k(0) per robot; (e–j) joint angles."""
+    sc = _as_scene(trace, env0, params, sys)
+    t, colours = sc.t, robot_colours(sc.K)
+    controls = sc.u_k if sc.u_k is not None else np.gradient(sc.x_k, sc.const["dt"], axis=0)
+    u_name = "u" if sc.u_k is not None else "v"
+    with matplotlib.rc_context(STYLE):
+        fig = _new_figure((9.0, 10.5))
+        axs = fig.subplots(5, 2, sharex=True)
+        series = [
+            (sc.x_k[..., 0], "(a) $x_k$ (m)"),
+            (sc.x_k[..., 1], "(b) $y_k$ (m)"),
+            (controls[..., 0], f"(c) ${u_name}_{{k,x}}$ (m/s)"),
+            (controls[..., 1], f"(d) ${u_name}_{{k,y}}$ (m/s)"),
+        ]
+        series += [(_break_wraps(sc.theta[..., j]), rf"({'efghij'[j]}) $\theta_{j + 1}$ (rad)") for j in range(6)]
+        for ax, (y, label) in zip(axs.flat, series, strict=True):
+            for k in range(sc.K):
+                ax.plot(t, y[:, k], color=colours[k], lw=0.9)
+            ax.set_ylabel(label)
+        if sc.u_k is not None:
+            u_max = sc.const["base_u_max"]
+            for ax in axs[1]:
+                ax.annotate(f"limits ±{u_max:g} m/s", (0.99, 0.97), xycoords="axes fraction",
+                            ha="right", va="top", fontsize=7, color="0.25")
+        for ax in axs[2:].flat:
+            ax.set_ylim(-np.pi - 0.2, np.pi + 0.2)
+            ax.set_yticks([-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi], ["$-\\pi$", "$-\\pi/2$", "0", "$\\pi/2$", "$\\pi$"])
+        for ax in axs[-1]:
+            ax.set_xlabel("time (s)")
+        axs[0, 0].set_xlim(0, t[-1])
+        handles = [Line2D([], [], color=colours[k], label=f"robot {k + 1}") for k in range(sc.K)]
+        fig.legend(handles=handles, loc="outside upper center", ncols=min(sc.K, 8), frameon=False)
+        fig.suptitle("Mobile bases and manipulator joints (Fig. 6)")
+        return _save(fig, path)
+
+
+# --- animation -------------------------------------------------------------------------
+
+
+class _TopFrame:
+    """The top view's moving artists, updated in place frame by frame."""
+
+    def __init__(self, ax, sc: Scene, colours):
+        self.sc, l_B = sc, sc.const["l_B"]
+        _draw_static(ax, sc)
+        ax.plot(*sc.waypoints.T, ls="--", color=C_TARGET, lw=0.9)
+        self.walked = ax.plot([], [], color=C_TARGET, lw=1.6, alpha=0.55)[0]
+        self.target = ax.plot([], [], "*", color="gold", mec="black", ms=11, zorder=8)[0]
+        self.tracks = [ax.plot([], [], color=C_TRACK, lw=1.0)[0] for _ in range(sc.dyn_p.shape[1])]
+        self.dyn = [ax.add_patch(Circle((0, 0), r, fc=C_DYN, zorder=3)) for r in sc.dyn_r]
+        self.path = ax.plot([], [], color=C_DVB, lw=1.0, ls=":")[0]
+        n_plan = 0 if sc.plan_x is None else sc.plan_x.shape[1]
+        self.plan = [ax.add_patch(Polygon(np.zeros((4, 2)), fill=False, ec=C_DVB, lw=0.6, alpha=0.35)) for _ in range(n_plan)]
+        self.plan_c = ax.plot([], [], ".-", color=C_DVB, ms=2.5, lw=0.7)[0]
+        self.dvb = ax.add_patch(Polygon(rectangle((0, 0), 0, l_B, 1), fill=False, ec=C_DVB, lw=1.4, zorder=5))
+        self.payload = ax.add_patch(Polygon(np.zeros((4, 2)), fc=C_PAYLOAD, alpha=0.3, zorder=4))
+        self.arms = [ax.plot([], [], color=C_ARM, lw=1.2, zorder=6)[0] for _ in range(sc.K)]
+        self.bases = [
+            ax.add_patch(Circle((0, 0), sc.const["base_radius"], fc=colours[k], ec="black", lw=0.5, zorder=5))
+            for k in range(sc.K)
+        ]
+        self.text = ax.text(0.01, 0.99, "", transform=ax.transAxes, va="top", fontsize=8,
+                            bbox=dict(fc="white", ec="0.7", alpha=0.85))
+
+    def update(self, i: int):
+        sc, l_B = self.sc, self.sc.const["l_B"]
+        self.walked.set_data(*sc.target[: i + 1].T)
+        self.target.set_data([sc.target[i, 0]], [sc.target[i, 1]])
+        for j, (line, disc) in enumerate(zip(self.tracks, self.dyn, strict=True)):
+            line.set_data(*sc.dyn_p[: i + 1, j].T)
+            disc.center = sc.dyn_p[i, j]
+        self.path.set_data(*sc.x_B[: i + 1].T)
+        for n, poly in enumerate(self.plan):
+            poly.set_xy(rectangle(sc.plan_x[i, n], sc.plan_psi[i, n], l_B, sc.plan_w[i, n]))
+        if self.plan:
+            self.plan_c.set_data(*sc.plan_x[i].T)
+        self.dvb.set_xy(rectangle(sc.x_B[i], sc.psi_B[i], l_B, sc.w_B[i]))
+        self.payload.set_xy(convex_hull_2d(sc.payload[i, :, :2]))
+        for k in range(sc.K):
+            chain = np.stack([sc.shoulder[i, k], sc.elbow[i, k], sc.wrist[i, k]])[:, :2]
+            self.arms[k].set_data(*chain.T)
+            self.bases[k].center = sc.x_k[i, k]
+        self.text.set_text(
+            f"t = {sc.t[i]:5.1f} s   $r_B$ = {sc.r_B[i]:.2f} m   $\\phi$ = {sc.phi[i]:.2f} rad"
+        )
+
+
+def animation(trace, env0, params, sys, path, max_frames: int = 100, fps: int = 10, mp4: bool = True) -> list[Path]:
+    """The top view over time as a GIF at ``path`` (at most ``max_frames`` frames,
+    evenly subsampled), and an MP4 beside it when ffmpeg is installed."""
+    sc = _as_scene(trace, env0, params, sys)
+    path = Path(path)
+    frames = np.unique(np.linspace(0, sc.T - 1, min(max_frames, sc.T)).round().astype(int))
+    (x0, x1), (y0, y1) = _view_limits(sc)
+    aspect = (y1 - y0) / max(x1 - x0, 1e-6)
+    writers = [(path, mpl_animation.PillowWriter(fps=fps))]
+    if mp4 and shutil.which("ffmpeg"):
+        writers.append((path.with_suffix(".mp4"), mpl_animation.FFMpegWriter(fps=fps, bitrate=1800)))
+    out = []
+    with matplotlib.rc_context(STYLE):
+        fig = Figure(figsize=(7.0, max(3.0, 7.0 * aspect)), dpi=100, layout="constrained")
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", aspect="equal")
+        ax.set_title(f"Closed loop, K = {sc.K} robots (top view)")
+        artists = _TopFrame(ax, sc, robot_colours(sc.K))
+        for target, writer in writers:
+            with atomic_path(target) as tmp:
+                with writer.saving(fig, str(tmp), dpi=100):
+                    for i in frames:
+                        artists.update(int(i))
+                        writer.grab_frame()
+            out.append(target)
+    return out
+
+
+# --- everything --------------------------------------------------------------------------
+
+
+def plot_all(trace, env0, params, sys, out_dir, animate: bool = True) -> list[Path]:
+    """Write top_view.png, iso_view.png, time_series.png, robots.png and (with
+    ``animate``) animation.gif (+ .mp4 with ffmpeg) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sc = _as_scene(trace, env0, params, sys)
+    files = [
+        top_view(sc, env0, params, sys, out_dir / "top_view.png"),
+        iso_view(sc, env0, params, sys, out_dir / "iso_view.png"),
+        time_series(sc, env0, params, sys, out_dir / "time_series.png"),
+        robot_series(sc, env0, params, sys, out_dir / "robots.png"),
+    ]
+    if animate:
+        files += animation(sc, env0, params, sys, out_dir / "animation.gif")
+    return files

@@ -1,0 +1,76 @@
+"""The command line: bad input is one line and exit 2; a short run writes its files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mmpt_jax import cli
+
+HERE = Path(__file__).parent
+BAD = sorted((HERE / "scenarios" / "bad").glob("*.toml"))
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mmpt_jax.cli", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+@pytest.mark.parametrize("path", BAD, ids=[p.stem for p in BAD])
+def test_bad_scenario_files_are_refused_in_one_line(path, capsys):
+    code = cli.main(["simulate", "--scenario", str(path), "--no-pictures"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    expected = path.read_text().splitlines()[0].removeprefix("# expect:").strip()
+    assert expected in err
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["simulate", "--steps", "0"],
+        ["simulate", "--steps", "ten"],
+        ["simulate", "--batch", "-1"],
+        ["simulate", "--scenario", "does-not-exist.toml"],
+        ["simulate", "--jitter", "nan"],
+        ["bench", "nothing"],
+    ],
+)
+def test_bad_arguments_exit_2_without_traceback(args, capsys):
+    try:
+        code = cli.main(args)
+    except SystemExit as e:  # argparse's own usage errors
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "Traceback" not in err and err.strip()
+
+
+def test_console_entry_point_runs():
+    r = run_cli("--help")
+    assert r.returncode == 0 and "simulate" in r.stdout
+
+
+def test_short_simulation_writes_summary_and_trajectory(tmp_path, capsys):
+    out = tmp_path / "run"
+    scenario = str(HERE / "scenarios" / "team4.toml")
+    code = cli.main(
+        ["simulate", "--scenario", scenario, "--steps", "12", "--out", str(out), "--no-pictures"]
+    )
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["robots"] == 4 and summary["steps"] == 12
+    for key in ("collisions", "min_clearance", "qp_status", "plan_time_ms", "r_B"):
+        assert key in summary
+    traj = np.load(out / "trajectory.npz")
+    assert traj["state.x_B"].shape == (12, 2)
+    assert np.all(np.isfinite(traj["state.x_k"]))
+    assert not list(out.glob(".*tmp*"))  # nothing left at a temporary name
+    assert "K=4" in capsys.readouterr().out
