@@ -81,12 +81,27 @@ def _static_with_target(env: Env, params: Params):
     return c, r, m
 
 
-def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H: int):
+def arm_reach(params: Params, x_B, elbows, robot_mask):
+    """How far the arms reach out from the DVB centroid (horizontally, with
+    the link radius): the largest ‖m3_k − x_B‖ + link radius over the robots.
+
+    Folded arms put their elbows outside the DVB rectangle (outboard of the
+    bases), so the obstacle fields use ``max(r_B, arm_reach)`` as the system's
+    radius: the fields then keep obstacles off the arms too.
+    """
+    d = safe.norm(elbows[:, :2] - x_B, axis=-1) + params.link_radius
+    return jnp.max(jnp.where(robot_mask, d, 0.0))
+
+
+def horizon_fields(
+    params: Params, sys: System, env: Env, x_plan, f_prev, w0, H: int, r_arm=0.0
+):
     """Fields and deformation over the horizon (§2.2–2.3), one scan over n.
 
     ``x_plan`` (H+1, 2) are the positions x_B(0..H) from the shifted previous
-    plan; ``f_prev`` (H+1, 2) the previous step's clamped field, shifted.
-    Returns the per-step fields and w_B(0..H+1).
+    plan; ``f_prev`` (H+1, 2) the previous step's clamped field, shifted;
+    ``r_arm`` the arms' reach (:func:`arm_reach`), a floor on the radius the
+    repulsive fields use. Returns the per-step fields and w_B(0..H+1).
     """
     sc, sr, sm = _static_with_target(env, params)
     times = jnp.arange(H + 1, dtype=w0.dtype) * params.dt
@@ -94,18 +109,19 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
     def body(w, inputs):
         x_n, fp_n, t_n = inputs
         r_n = half_diagonal(sys.l_B, w)
+        r_sys = jnp.maximum(r_n, r_arm)  # the system's radius for the fields
         dyn_c = env.dyn_p + t_n * env.dyn_v  # constant-velocity forecast
         f_dyn = fields.obstacle_field(
-            x_n, dyn_c, env.dyn_r, env.dyn_mask, r_n, params.delta, params.F_max
+            x_n, dyn_c, env.dyn_r, env.dyn_mask, r_sys, params.delta, params.F_max
         )
-        f_sta = fields.obstacle_field(x_n, sc, sr, sm, r_n, params.delta, params.F_max)
+        f_sta = fields.obstacle_field(x_n, sc, sr, sm, r_sys, params.delta, params.F_max)
         f_ang = fields.approach_angle_field(
             x_n,
             env.target,
             env.static_c,
             env.static_r,
             env.static_mask,
-            r_n,
+            r_sys,
             params.delta_ang,
             params.k_ang,
             params.F_max,
@@ -197,8 +213,9 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     H = dims.horizon
     x_Bd, psi_TB = target_point(state.x_B, env.target, sys.d_des)
     x_plan = state.plan_x_B.at[0].set(state.x_B)
+    r_arm = arm_reach(params, state.x_B, state.elbows, env.robot_mask)
     f, f_dyn, f_sta, f_ang, f_e, w = horizon_fields(
-        params, sys, env, x_plan, state.f_prev, state.w_B, H
+        params, sys, env, x_plan, state.f_prev, state.w_B, H, r_arm
     )
     u, x_next, sol = solve_dvb(
         params, dims, state.x_B, x_Bd, f, state.dvb_warm, settings, sys.r_max

@@ -399,20 +399,35 @@ def _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt):
     return omega, jnp.stack(mu), dt * jnp.stack(nu_s)
 
 
-def _independent(act_phi, act_om):
-    """Drop rate rows that the active roll rows already fix.
+def _independent(phi0, act_phi, tgt_phi, lower, score_phi, act_om, tgt_om, score_om, dt):
+    """Make the active rows independent: no chain of fixed rates joins two pinned rolls.
 
     Between two active roll rows (phi(0) counts as one) the rolls fix the sum
-    of the omegas; if every omega there is also at its bound, one of those
-    rows is redundant or contradicts the others, so the last is dropped.
+    of the omegas; if every omega there is also at its bound, the rows are
+    dependent, and the roll row and the last rate row are two bounds on the
+    same roll. One is dropped: of two bounds of the same sense the looser
+    (the roll row if the chain of rates already meets it), of a lower and an
+    upper bound that leave room the one with the smaller active-set score,
+    of two that contradict each other the rate row (the roll row must hold).
     """
 
-    def step(all_at_bound, rows):
-        a_phi, a_om = rows
-        run = all_at_bound & a_om
-        return jnp.where(a_phi, True, run), a_om & ~(a_phi & run)
+    def step(carry, rows):
+        pinned, value = carry
+        a_phi, t_phi, low, s_phi, a_om, t_om, s_om = rows
+        run = pinned & a_om
+        chain = value + dt * t_om
+        meets = jnp.where(low, chain >= t_phi, chain <= t_phi)
+        same = (t_om > 0) != low  # omega at +max bounds the roll from above
+        clash = a_phi & run
+        drop_phi = clash & meets & (same | (s_om > s_phi))
+        keep_phi = a_phi & ~drop_phi
+        keep_om = a_om & ~(clash & ~drop_phi)
+        carry = (keep_phi | run, jnp.where(keep_phi, t_phi, chain))
+        return carry, (keep_phi, keep_om)
 
-    return jax.lax.scan(step, jnp.array(True), (act_phi, act_om))[1]
+    init = (jnp.array(True), phi0)
+    rows = (act_phi, tgt_phi, lower, score_phi, act_om, tgt_om, score_om)
+    return jax.lax.scan(step, init, rows)[1]
 
 
 def _polish(phi0, omega, mu, nu, boxes, w1, w2, omega_max, phi_max, dt):
@@ -443,9 +458,13 @@ def _polish(phi0, omega, mu, nu, boxes, w1, w2, omega_max, phi_max, dt):
         phi = _roll(phi0, omega, dt)
         s_lo, s_hi = -mu + c_phi * (lo - phi), mu + c_phi * (phi - hi)
         s_up, s_dn = nu + c_om * (omega - omega_max), -nu - c_om * (omega + omega_max)
-        act_phi, tgt_phi = (s_lo > 0) | (s_hi > 0), jnp.where(s_lo >= s_hi, lo, hi)
-        act_om = _independent(act_phi, (s_up > 0) | (s_dn > 0))
+        lower = s_lo >= s_hi
+        act_phi, tgt_phi = (s_lo > 0) | (s_hi > 0), jnp.where(lower, lo, hi)
         tgt_om = jnp.where(s_up >= s_dn, omega_max, -omega_max)
+        act_phi, act_om = _independent(
+            phi0, act_phi, tgt_phi, lower, jnp.maximum(s_lo, s_hi),
+            (s_up > 0) | (s_dn > 0), tgt_om, jnp.maximum(s_up, s_dn), dt,
+        )  # fmt: skip
         omega, mu, nu = _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt)
         cand = (_repair(phi0, omega, lo_req, hi_req, omega_max, phi_max, dt), mu, nu)
         cand_score = score(cand[0])

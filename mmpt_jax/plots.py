@@ -97,7 +97,7 @@ class Scene:
     | target, waypoints  | (T, 2), (W, 2) | target and its path                      |
     | plan_x, plan_w, plan_psi | (T, H+2, …) | DVB horizon (None without records)    |
     | reg_lo, reg_hi     | (T, K, Hr+1, 2)| regions in the DVB frame of x_B(n)       |
-    | clearance          | (T,) or None   | least payload/base–obstacle clearance    |
+    | clearance          | (T,) or None   | least payload/base/arm–obstacle gap (m)  |
     | const              | dict           | l_B, w_max, r_min, r_max, phi_max, …     |
     """
 
@@ -147,7 +147,9 @@ def _geometry(params, sys, state) -> tuple[np.ndarray, ...]:
     links = jax.jit(jax.vmap(lambda x, p, th: metrics.arm_links(params, x, p, th)))
     sh, el, wr = links(jnp.asarray(state.x_k), jnp.asarray(state.psi_k), jnp.asarray(state.theta))
     hull = jax.jit(
-        jax.vmap(lambda x, p, f: metrics.payload_world(sys.vertices, x, p, f, params.payload_height))
+        jax.vmap(
+            lambda x, p, f: metrics.payload_world(sys.vertices, x, p, f, params.payload_height)
+        )
     )
     verts = hull(jnp.asarray(state.x_B), jnp.asarray(state.psi_B), jnp.asarray(state.phi))
     vmask = _np(sys.vertex_mask).astype(bool)
@@ -157,8 +159,13 @@ def _geometry(params, sys, state) -> tuple[np.ndarray, ...]:
 def _record_fields(rec, robots: np.ndarray, phi: np.ndarray, dt: float) -> dict:
     if rec is None:
         return dict(
-            omega=np.gradient(phi, dt), u_k=None, plan_x=None, plan_w=None,
-            plan_psi=None, reg_lo=None, reg_hi=None,
+            omega=np.gradient(phi, dt),
+            u_k=None,
+            plan_x=None,
+            plan_w=None,
+            plan_psi=None,
+            reg_lo=None,
+            reg_hi=None,
         )
     return dict(
         omega=_np(rec.omega)[:, 0],
@@ -172,7 +179,7 @@ def _record_fields(rec, robots: np.ndarray, phi: np.ndarray, dt: float) -> dict:
 
 
 def _clearance(m) -> np.ndarray | None:
-    keys = ("payload_static", "payload_dynamic", "base_static", "base_dynamic")
+    keys = ("payload_static", "payload_dynamic", "base_static", "base_dynamic", "arm_obstacle")
     if m is None or not all(hasattr(m, k) for k in keys):
         return None
     return np.min([_np(getattr(m, k)) for k in keys], axis=0)
@@ -196,22 +203,41 @@ def scene(trace, env0, params, sys) -> Scene:
     phi = _np(st.phi)
     n_wp = int(_np(w.n_waypoints)[0])
     const = dict(
-        dt=dt, l_B=l_B, w_max=float(sys.w_max), w_min=float(sys.w_min),
-        r_min=float(sys.r_min), r_max=float(sys.r_max), phi_max=float(params.phi_max),
-        base_radius=float(params.base_radius), base_height=float(params.base_height),
-        link_radius=float(params.link_radius), base_u_max=float(params.base_u_max),
-        h_P=float(params.payload_height), omega_max=float(params.omega_max),
+        dt=dt,
+        l_B=l_B,
+        w_max=float(sys.w_max),
+        w_min=float(sys.w_min),
+        r_min=float(sys.r_min),
+        r_max=float(sys.r_max),
+        phi_max=float(params.phi_max),
+        base_radius=float(params.base_radius),
+        base_height=float(params.base_height),
+        link_radius=float(params.link_radius),
+        base_u_max=float(params.base_u_max),
+        h_P=float(params.payload_height),
+        omega_max=float(params.omega_max),
     )
     return Scene(
         t=dt * np.arange(1, T + 1),
-        x_B=_np(st.x_B), psi_B=_np(st.psi_B), w_B=w_B,
-        r_B=0.5 * np.hypot(l_B, w_B), phi=phi,
-        x_k=_np(st.x_k)[:, robots], theta=_np(st.theta)[:, robots],
-        shoulder=sh[:, robots], elbow=el[:, robots], wrist=wr[:, robots], payload=verts,
-        static_c=_np(env0.static_c)[s_mask], static_r=_np(env0.static_r)[s_mask],
-        dyn_p=_np(w.dyn_p)[:, d_mask], dyn_r=_np(w.dyn_r)[0, d_mask],
-        target=_np(w.target), waypoints=_np(w.waypoints)[0, :n_wp],
-        clearance=_clearance(trace.metrics), const=const,
+        x_B=_np(st.x_B),
+        psi_B=_np(st.psi_B),
+        w_B=w_B,
+        r_B=0.5 * np.hypot(l_B, w_B),
+        phi=phi,
+        x_k=_np(st.x_k)[:, robots],
+        theta=_np(st.theta)[:, robots],
+        shoulder=sh[:, robots],
+        elbow=el[:, robots],
+        wrist=wr[:, robots],
+        payload=verts,
+        static_c=_np(env0.static_c)[s_mask],
+        static_r=_np(env0.static_r)[s_mask],
+        dyn_p=_np(w.dyn_p)[:, d_mask],
+        dyn_r=_np(w.dyn_r)[0, d_mask],
+        target=_np(w.target),
+        waypoints=_np(w.waypoints)[0, :n_wp],
+        clearance=_clearance(trace.metrics),
+        const=const,
         **_record_fields(trace.record, robots, phi, dt),
     )
 
@@ -233,6 +259,10 @@ def box_corners(centre, psi, lo, hi) -> np.ndarray:
     return np.asarray(centre) + local @ np.array([[c, s], [-s, c]])
 
 
+def _cross(a, b) -> float:
+    return a[0] * b[1] - a[1] * b[0]
+
+
 def convex_hull_2d(points) -> np.ndarray:
     """Counter-clockwise convex hull of 2-D points (Andrew's monotone chain)."""
     pts = sorted(map(tuple, np.round(np.asarray(points, float), 12)))
@@ -242,7 +272,10 @@ def convex_hull_2d(points) -> np.ndarray:
     def half(seq):
         out: list = []
         for p in seq:
-            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0:
+            while (
+                len(out) >= 2
+                and _cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0
+            ):
                 out.pop()
             out.append(p)
         return out[:-1]
@@ -265,7 +298,8 @@ def _narrowest(sc: Scene) -> int:
 
 def _default_highlight(sc: Scene) -> int:
     """The tightest instant: least ground-truth clearance between the payload
-    footprint or a base and any obstacle (the narrowest DVB without metrics)."""
+    footprint, a base or an arm and any obstacle (without metrics: the
+    narrowest DVB)."""
     if sc.clearance is None or not np.isfinite(sc.clearance).any():
         return _narrowest(sc)
     return int(np.nanargmin(np.where(np.isfinite(sc.clearance), sc.clearance, np.nan)))
@@ -287,7 +321,7 @@ def _full_width_instant(sc: Scene, away_from: int) -> int:
     the one nearest an obstacle (full width *among* obstacles); else the widest."""
     gap_steps = round(2.0 / sc.const["dt"])
     steps = np.arange(sc.T)
-    ok = (sc.w_B >= sc.const["w_max"] - 1e-2) & (np.abs(steps - away_from) >= gap_steps)
+    ok = (sc.w_B >= sc.const["w_max"] * (1 - 1e-3)) & (np.abs(steps - away_from) >= gap_steps)
     ok &= steps >= min(gap_steps, sc.T - 1)
     if not ok.any():
         return int(np.argmax(np.where(steps != away_from, sc.w_B, -np.inf)))
@@ -359,7 +393,9 @@ def _draw_dynamic(ax, sc: Scene, idx: Sequence[int]):
         ax.plot(*sc.dyn_p[:, j].T, color=C_TRACK, lw=1.0, alpha=0.8, zorder=2)
         for a, i in enumerate(idx):
             alpha = 0.15 + 0.75 * (a + 1) / len(idx)
-            ax.add_patch(Circle(sc.dyn_p[i, j], sc.dyn_r[j], fc=C_DYN, ec="none", alpha=alpha, zorder=3))
+            ax.add_patch(
+                Circle(sc.dyn_p[i, j], sc.dyn_r[j], fc=C_DYN, ec="none", alpha=alpha, zorder=3)
+            )
 
 
 def _draw_system(ax, sc: Scene, i: int, colours, alpha: float = 1.0, arms: bool = True):
@@ -372,8 +408,15 @@ def _draw_system(ax, sc: Scene, i: int, colours, alpha: float = 1.0, arms: bool 
             ax.plot(*chain.T, color=C_ARM, lw=1.3, alpha=alpha, zorder=6, solid_capstyle="round")
             ax.plot(*chain[1], "o", color=C_ARM, ms=2.0, alpha=alpha, zorder=6)
         ax.add_patch(
-            Circle(sc.x_k[i, k], sc.const["base_radius"], fc=colours[k], ec="black", lw=0.5,
-                   alpha=alpha, zorder=5)
+            Circle(
+                sc.x_k[i, k],
+                sc.const["base_radius"],
+                fc=colours[k],
+                ec="black",
+                lw=0.5,
+                alpha=alpha,
+                zorder=5,
+            )
         )
 
 
@@ -383,19 +426,35 @@ def _draw_horizon(ax, sc: Scene, i: int):
     H2 = sc.plan_x.shape[1]
     for n in range(H2):
         corners = rectangle(sc.plan_x[i, n], sc.plan_psi[i, n], l_B, sc.plan_w[i, n])
-        ax.add_patch(Polygon(corners, fill=False, ec=C_DVB, lw=0.7, alpha=0.25 + 0.5 * (n == 0), zorder=4))
+        ax.add_patch(
+            Polygon(corners, fill=False, ec=C_DVB, lw=0.7, alpha=0.25 + 0.5 * (n == 0), zorder=4)
+        )
     ax.plot(*sc.plan_x[i].T, ".-", color=C_DVB, ms=3, lw=0.8, zorder=5)
     n_reg = sc.reg_lo.shape[2]
     for k in range(sc.K):
         for n in (0, n_reg - 1):
-            c = box_corners(sc.plan_x[i, n + 1], sc.plan_psi[i, n + 1], sc.reg_lo[i, k, n], sc.reg_hi[i, k, n])
-            ax.add_patch(Polygon(c, fc=C_REGION, ec="#c2185b", lw=0.7, alpha=0.8 if n == 0 else 0.35, zorder=4))
+            c = box_corners(
+                sc.plan_x[i, n + 1], sc.plan_psi[i, n + 1], sc.reg_lo[i, k, n], sc.reg_hi[i, k, n]
+            )
+            ax.add_patch(
+                Polygon(
+                    c, fc=C_REGION, ec="#c2185b", lw=0.7, alpha=0.8 if n == 0 else 0.35, zorder=4
+                )
+            )
 
 
 def _top_legend(has_plan: bool) -> list:
     h = [
         Patch(fc=C_STATIC, ec="#a0306f", label="static obstacle"),
-        Line2D([], [], color=C_TRACK, marker="o", mfc=C_DYN, mec="none", label="dynamic obstacle + track"),
+        Line2D(
+            [],
+            [],
+            color=C_TRACK,
+            marker="o",
+            mfc=C_DYN,
+            mec="none",
+            label="dynamic obstacle + track",
+        ),
         Line2D([], [], color=C_TARGET, ls="--", marker="x", ms=4, label="target path (waypoints)"),
         Line2D([], [], color=C_TARGET, lw=1.6, alpha=0.55, label="target, walked"),
         Line2D([], [], color=C_DVB, lw=1.0, ls=":", label="DVB centroid $x_B$"),
@@ -405,7 +464,9 @@ def _top_legend(has_plan: bool) -> list:
         Line2D([], [], color=C_ARM, lw=1.3, label="arms (projected)"),
     ]
     if has_plan:
-        h.insert(6, Line2D([], [], color=C_DVB, marker=".", lw=0.8, label="DVB horizon $x_B(0..H{+}1)$"))
+        h.insert(
+            6, Line2D([], [], color=C_DVB, marker=".", lw=0.8, label="DVB horizon $x_B(0..H{+}1)$")
+        )
         h.append(Patch(fc=C_REGION, ec="#c2185b", label="regional constraints"))
     return h
 
@@ -435,6 +496,28 @@ def _draw_dvb(ax, sc: Scene, i: int, alpha: float, lw: float = 1.0):
     return corners
 
 
+def _label_snapshots(ax, sc: Scene, tops: dict, highlight: int):
+    """Time labels above the snapshots; the highlight first, then every one
+    not within 1.5 m of a label already placed (where the DVB barely moved)."""
+    placed: list = []
+    for i in [highlight] + [i for i in tops if i != highlight]:
+        if any(np.linalg.norm(tops[i] - p) < 1.5 for p in placed):
+            continue
+        placed.append(tops[i])
+        hl = i == highlight
+        ax.annotate(
+            f"{sc.t[i]:.1f} s" if hl else f"{sc.t[i]:.0f} s",
+            tops[i],
+            xytext=(0, 3),
+            textcoords="offset points",
+            ha="center",
+            va="bottom",
+            fontsize=7,
+            color=C_DVB if hl else "0.3",
+            zorder=7,
+        )
+
+
 def _draw_overview(ax, sc: Scene, every: int, highlight: int, colours):
     """The whole run: snapshots of DVB, payload and bases, tracks and paths."""
     idx = _snapshots(sc, every, highlight)
@@ -442,14 +525,13 @@ def _draw_overview(ax, sc: Scene, every: int, highlight: int, colours):
     _draw_target_path(ax, sc)
     _draw_dynamic(ax, sc, idx)
     ax.plot(*sc.x_B.T, color=C_DVB, lw=1.0, ls=":", zorder=3)
+    tops = {}
     for a, i in enumerate(idx):
         alpha = 0.35 + 0.65 * (a + 1) / len(idx)
         corners = _draw_dvb(ax, sc, i, alpha)
         _draw_system(ax, sc, i, colours, alpha=alpha, arms=False)
-        top = corners[np.argmax(corners[:, 1])]
-        ax.annotate(f"{sc.t[i]:.0f} s" if i != highlight else f"{sc.t[i]:.1f} s", top,
-                    xytext=(0, 3), textcoords="offset points", ha="center", va="bottom",
-                    fontsize=7, color=C_DVB if i == highlight else "0.3", zorder=7)
+        tops[i] = corners[np.argmax(corners[:, 1])]
+    _label_snapshots(ax, sc, tops, highlight)
     ax.plot(*sc.target[-1], "*", color="gold", mec="black", ms=11, zorder=8)
 
 
@@ -468,12 +550,20 @@ def _draw_zoom(ax, sc: Scene, i: int, colours, half: float):
     ax.plot(*sc.target[i], "*", color="gold", mec="black", ms=11, zorder=8)
     c = sc.x_B[i]
     ax.set(xlim=(c[0] - half, c[0] + half), ylim=(c[1] - half, c[1] + half), aspect="equal")
-    ax.set_title(f"$t$ = {sc.t[i]:.1f} s: $w_B$ = {sc.w_B[i]:.2f} m, $r_B$ = {sc.r_B[i]:.2f} m, "
-                 f"$\\phi$ = {sc.phi[i]:.2f} rad")
+    ax.set_title(
+        f"$t$ = {sc.t[i]:.1f} s: $w_B$ = {sc.w_B[i]:.2f} m, $r_B$ = {sc.r_B[i]:.2f} m, "
+        f"$\\phi$ = {sc.phi[i]:.2f} rad"
+    )
 
 
 def top_view(
-    trace, env0, params, sys, path, every: int | None = None, highlight: int | None = None,
+    trace,
+    env0,
+    params,
+    sys,
+    path,
+    every: int | None = None,
+    highlight: int | None = None,
     zoom: float = 4.0,
 ) -> Path:
     """Fig. 4a: the run seen from above, written to ``path`` (PNG).
@@ -495,13 +585,22 @@ def top_view(
         ax, az = fig.subplots(1, 2, width_ratios=[1.0 / aspect, 1.0])
         _draw_overview(ax, sc, every, highlight, colours)
         ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", aspect="equal")
-        ax.set_title(f"{sc.T * sc.const['dt']:.0f} s, K = {sc.K} robots, snapshots every "
-                     f"{every * sc.const['dt']:g} s")
+        ax.set_title(
+            f"{sc.T * sc.const['dt']:.0f} s, K = {sc.K} robots, snapshots every "
+            f"{every * sc.const['dt']:g} s"
+        )
         c = sc.x_B[highlight]
-        ax.add_patch(Rectangle(c - zoom, 2 * zoom, 2 * zoom, fill=False, ec="0.3", ls="--", lw=0.8, zorder=9))
+        ax.add_patch(
+            Rectangle(c - zoom, 2 * zoom, 2 * zoom, fill=False, ec="0.3", ls="--", lw=0.8, zorder=9)
+        )
         _draw_zoom(az, sc, highlight, colours, zoom)
         az.set(xlabel="x (m)", ylabel="y (m)")
-        fig.legend(handles=_top_legend(sc.plan_x is not None), loc="outside lower center", ncols=6, frameon=False)
+        fig.legend(
+            handles=_top_legend(sc.plan_x is not None),
+            loc="outside lower center",
+            ncols=6,
+            frameon=False,
+        )
         fig.suptitle("Top view of the closed loop (Fig. 4a)")
         return _save(fig, path)
 
@@ -513,7 +612,10 @@ def _cylinder_faces(c, r, z0, z1, n: int = 20):
     """Side quads and the top disc of a vertical cylinder (for Poly3DCollection)."""
     a = np.linspace(0, 2 * np.pi, n + 1)
     x, y = c[0] + r * np.cos(a), c[1] + r * np.sin(a)
-    sides = [[(x[i], y[i], z0), (x[i + 1], y[i + 1], z0), (x[i + 1], y[i + 1], z1), (x[i], y[i], z1)] for i in range(n)]
+    sides = [
+        [(x[i], y[i], z0), (x[i + 1], y[i + 1], z0), (x[i + 1], y[i + 1], z1), (x[i], y[i], z1)]
+        for i in range(n)
+    ]
     top = [list(zip(x[:-1], y[:-1], np.full(n, z1), strict=True))]
     return sides, top
 
@@ -525,7 +627,9 @@ def _add_cylinder(ax, c, r, z0, z1, colour, alpha=1.0, n: int = 20):
     light = 0.55 + 0.45 * np.clip(np.cos(mid - np.radians(135.0)), 0.0, 1.0)
     rgb = np.asarray(matplotlib.colors.to_rgb(colour))
     shades = np.clip(rgb[None] * light[:, None], 0, 1)
-    ax.add_collection3d(Poly3DCollection(sides, facecolors=shades, edgecolors=shades, lw=0.2, alpha=alpha))
+    ax.add_collection3d(
+        Poly3DCollection(sides, facecolors=shades, edgecolors=shades, lw=0.2, alpha=alpha)
+    )
     ax.add_collection3d(Poly3DCollection(top, facecolors=[rgb], edgecolors="none", alpha=alpha))
 
 
@@ -537,7 +641,8 @@ def _cuboid_faces(v: np.ndarray) -> list:
 
 def _draw_iso(ax, sc: Scene, i: int, colours, radius: float):
     centre = sc.x_B[i]
-    near = lambda p, r: np.linalg.norm(p - centre) < radius + r
+    # mplot3d does not clip: draw only the obstacles wholly inside the box
+    near = lambda p, r: bool(np.all(np.abs(p - centre) + r <= radius))
     for c, r in zip(sc.static_c, sc.static_r, strict=True):
         if near(c, r):
             _add_cylinder(ax, c, r, 0.0, OBSTACLE_HEIGHT, C_STATIC)
@@ -549,7 +654,9 @@ def _draw_iso(ax, sc: Scene, i: int, colours, radius: float):
     if sc.plan_x is not None:
         ax.plot(*sc.plan_x[i].T, np.zeros(sc.plan_x.shape[1]), ".-", color=C_DVB, lw=0.8, ms=3)
     for k in range(sc.K):
-        _add_cylinder(ax, sc.x_k[i, k], sc.const["base_radius"], 0.0, sc.const["base_height"], colours[k])
+        _add_cylinder(
+            ax, sc.x_k[i, k], sc.const["base_radius"], 0.0, sc.const["base_height"], colours[k]
+        )
     segs = [np.stack([sc.shoulder[i, k], sc.elbow[i, k], sc.wrist[i, k]]) for k in range(sc.K)]
     ax.add_collection3d(Line3DCollection(segs, colors=C_ARM, linewidths=2.6))
     joints = np.concatenate(segs)
@@ -559,41 +666,56 @@ def _draw_iso(ax, sc: Scene, i: int, colours, radius: float):
     else:
         faces = [sc.payload[i]]
     ax.add_collection3d(Poly3DCollection(faces, fc=C_PAYLOAD, ec="#0d3d66", lw=0.6, alpha=0.45))
+    shadow = convex_hull_2d(sc.payload[i, :, :2])
+    ground = np.column_stack([shadow, np.zeros(len(shadow))])
+    ax.add_collection3d(Poly3DCollection([ground], fc=C_PAYLOAD, ec="none", alpha=0.15))
     ax.plot(*sc.target[i], 0.0, "*", color="gold", mec="black", ms=10)
 
 
 def _iso_axes(ax, sc: Scene, i: int, radius: float):
     c = sc.x_B[i]
-    ax.set(xlim=(c[0] - radius, c[0] + radius), ylim=(c[1] - radius, c[1] + radius), zlim=(0, OBSTACLE_HEIGHT + 0.6))
-    ax.set_box_aspect((2 * radius, 2 * radius, OBSTACLE_HEIGHT + 0.6), zoom=1.15)
-    ax.view_init(elev=28, azim=np.degrees(sc.psi_B[i]) - 125)
+    ax.set(
+        xlim=(c[0] - radius, c[0] + radius),
+        ylim=(c[1] - radius, c[1] + radius),
+        zlim=(0, OBSTACLE_HEIGHT + 0.6),
+    )
+    ax.set_box_aspect((2 * radius, 2 * radius, OBSTACLE_HEIGHT + 0.6), zoom=1.05)
+    ax.view_init(elev=32, azim=np.degrees(sc.psi_B[i]) - 125)
     ax.set_xlabel("x (m)", labelpad=-4)
     ax.set_ylabel("y (m)", labelpad=-4)
     ax.set_zlabel("z (m)", labelpad=-6)
     ax.tick_params(pad=-2)
+    c = sc.const
+    tag = "narrowest DVB, " if sc.w_B[i] <= c["w_min"] + 1e-3 else ""
+    tag = "full-width DVB, " if sc.w_B[i] >= c["w_max"] * (1 - 1e-3) else tag
     ax.set_title(
-        f"$t$ = {sc.t[i]:.1f} s:  $w_B$ = {sc.w_B[i]:.2f} m, $r_B$ = {sc.r_B[i]:.2f} m, "
+        f"{tag}$t$ = {sc.t[i]:.1f} s:  $w_B$ = {sc.w_B[i]:.2f} m, $r_B$ = {sc.r_B[i]:.2f} m, "
         f"$\\phi$ = {np.degrees(sc.phi[i]):.0f}°"
     )
 
 
-def iso_view(trace, env0, params, sys, path, times: Sequence[int] | None = None, radius: float = 4.5) -> Path:
-    """Fig. 4b: 3-D snapshots at steps ``times`` (default: the narrowest DVB and a
-    full-width instant), each centred on the DVB with obstacles within ``radius``."""
+def iso_view(
+    trace, env0, params, sys, path, times: Sequence[int] | None = None, radius: float = 4.5
+) -> Path:
+    """Fig. 4b: 3-D snapshots at steps ``times`` (default: the top view's tightest
+    instant and a full-width one), each in a ``2 radius`` m box centred on the
+    DVB with the obstacles that lie wholly inside it."""
     sc = _as_scene(trace, env0, params, sys)
     if times is None:
-        narrow = _narrowest(sc)
-        times = sorted({_full_width_instant(sc, narrow), narrow})
+        tight = _default_highlight(sc)
+        times = sorted({_full_width_instant(sc, tight), tight})
     times = [int(i) for i in times]
     colours = robot_colours(sc.K)
     with matplotlib.rc_context({**STYLE, "axes.grid": False}):
-        fig = _new_figure((5.4 * len(times), 4.6))
+        fig = _new_figure((5.6 * len(times), 4.2))
         for n, i in enumerate(times):
             ax = fig.add_subplot(1, len(times), n + 1, projection="3d")
             _draw_iso(ax, sc, i, colours, radius)
             _iso_axes(ax, sc, i, radius)
-        fig.suptitle("Isometric view (Fig. 4b): payload (blue), DVB and its horizon (red), "
-                     "static (pink) and dynamic (dark grey) obstacles, arms (black)")
+        fig.suptitle(
+            "Isometric view (Fig. 4b): payload (blue), DVB and its horizon (red), "
+            "static (pink) and dynamic (dark grey) obstacles, arms (black)"
+        )
         return _save(fig, path)
 
 
@@ -612,9 +734,17 @@ def _limit(ax, v: float, label: str | None = None, below: bool = False):
     """A dotted limit line, labelled at the right end (inside the axes)."""
     ax.axhline(v, color=C_LIMIT, ls=":", lw=1.0, zorder=1)
     if label:
-        ax.annotate(label, (1.0, v), xycoords=("axes fraction", "data"), xytext=(-3, -3 if below else 3),
-                    textcoords="offset points", ha="right", va="top" if below else "bottom",
-                    fontsize=7, color="0.25")
+        ax.annotate(
+            label,
+            (1.0, v),
+            xycoords=("axes fraction", "data"),
+            xytext=(-3, -3 if below else 3),
+            textcoords="offset points",
+            ha="right",
+            va="top" if below else "bottom",
+            fontsize=7,
+            color="0.25",
+        )
 
 
 def _dvb_panels(axs, sc: Scene):
@@ -671,7 +801,7 @@ def time_series(trace, env0, params, sys, path) -> Path:
             Line2D([], [], color=C_PAYLOAD, label="payload"),
             Line2D([], [], color=C_LIMIT, ls=":", lw=1.0, label="limits"),
         ]
-        fig.legend(handles=handles, loc="outside upper center", ncols=5, frameon=False)
+        fig.legend(handles=handles, loc="outside lower center", ncols=5, frameon=False)
         fig.suptitle("DVB trajectory and scale, payload roll (Fig. 5)")
         return _save(fig, path)
 
@@ -694,7 +824,10 @@ def robot_series(trace, env0, params, sys, path) -> Path:
             (controls[..., 0], f"(c) ${u_name}_{{k,x}}$ (m/s)"),
             (controls[..., 1], f"(d) ${u_name}_{{k,y}}$ (m/s)"),
         ]
-        series += [(_break_wraps(sc.theta[..., j]), rf"({'efghij'[j]}) $\theta_{j + 1}$ (rad)") for j in range(6)]
+        series += [
+            (_break_wraps(sc.theta[..., j]), rf"({'efghij'[j]}) $\theta_{j + 1}$ (rad)")
+            for j in range(6)
+        ]
         for ax, (y, label) in zip(axs.flat, series, strict=True):
             for k in range(sc.K):
                 ax.plot(t, y[:, k], color=colours[k], lw=0.9)
@@ -702,16 +835,26 @@ def robot_series(trace, env0, params, sys, path) -> Path:
         if sc.u_k is not None:
             u_max = sc.const["base_u_max"]
             for ax in axs[1]:
-                ax.annotate(f"limits ±{u_max:g} m/s", (0.99, 0.97), xycoords="axes fraction",
-                            ha="right", va="top", fontsize=7, color="0.25")
+                ax.annotate(
+                    f"limits ±{u_max:g} m/s",
+                    (0.99, 0.97),
+                    xycoords="axes fraction",
+                    ha="right",
+                    va="top",
+                    fontsize=7,
+                    color="0.25",
+                )
         for ax in axs[2:].flat:
             ax.set_ylim(-np.pi - 0.2, np.pi + 0.2)
-            ax.set_yticks([-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi], ["$-\\pi$", "$-\\pi/2$", "0", "$\\pi/2$", "$\\pi$"])
+            ax.set_yticks(
+                [-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi],
+                ["$-\\pi$", "$-\\pi/2$", "0", "$\\pi/2$", "$\\pi$"],
+            )
         for ax in axs[-1]:
             ax.set_xlabel("time (s)")
         axs[0, 0].set_xlim(0, t[-1])
         handles = [Line2D([], [], color=colours[k], label=f"robot {k + 1}") for k in range(sc.K)]
-        fig.legend(handles=handles, loc="outside upper center", ncols=min(sc.K, 8), frameon=False)
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(sc.K, 8), frameon=False)
         fig.suptitle("Mobile bases and manipulator joints (Fig. 6)")
         return _save(fig, path)
 
@@ -732,17 +875,31 @@ class _TopFrame:
         self.dyn = [ax.add_patch(Circle((0, 0), r, fc=C_DYN, zorder=3)) for r in sc.dyn_r]
         self.path = ax.plot([], [], color=C_DVB, lw=1.0, ls=":")[0]
         n_plan = 0 if sc.plan_x is None else sc.plan_x.shape[1]
-        self.plan = [ax.add_patch(Polygon(np.zeros((4, 2)), fill=False, ec=C_DVB, lw=0.6, alpha=0.35)) for _ in range(n_plan)]
+        self.plan = [
+            ax.add_patch(Polygon(np.zeros((4, 2)), fill=False, ec=C_DVB, lw=0.6, alpha=0.35))
+            for _ in range(n_plan)
+        ]
         self.plan_c = ax.plot([], [], ".-", color=C_DVB, ms=2.5, lw=0.7)[0]
-        self.dvb = ax.add_patch(Polygon(rectangle((0, 0), 0, l_B, 1), fill=False, ec=C_DVB, lw=1.4, zorder=5))
+        self.dvb = ax.add_patch(
+            Polygon(rectangle((0, 0), 0, l_B, 1), fill=False, ec=C_DVB, lw=1.4, zorder=5)
+        )
         self.payload = ax.add_patch(Polygon(np.zeros((4, 2)), fc=C_PAYLOAD, alpha=0.3, zorder=4))
         self.arms = [ax.plot([], [], color=C_ARM, lw=1.2, zorder=6)[0] for _ in range(sc.K)]
         self.bases = [
-            ax.add_patch(Circle((0, 0), sc.const["base_radius"], fc=colours[k], ec="black", lw=0.5, zorder=5))
+            ax.add_patch(
+                Circle((0, 0), sc.const["base_radius"], fc=colours[k], ec="black", lw=0.5, zorder=5)
+            )
             for k in range(sc.K)
         ]
-        self.text = ax.text(0.01, 0.99, "", transform=ax.transAxes, va="top", fontsize=8,
-                            bbox=dict(fc="white", ec="0.7", alpha=0.85))
+        self.text = ax.text(
+            0.01,
+            0.99,
+            "",
+            transform=ax.transAxes,
+            va="top",
+            fontsize=8,
+            bbox=dict(fc="white", ec="0.7", alpha=0.85),
+        )
 
     def update(self, i: int):
         sc, l_B = self.sc, self.sc.const["l_B"]
@@ -767,22 +924,35 @@ class _TopFrame:
         )
 
 
-def animation(trace, env0, params, sys, path, max_frames: int = 100, fps: int = 10, mp4: bool = True) -> list[Path]:
-    """The top view over time as a GIF at ``path`` (at most ``max_frames`` frames,
-    evenly subsampled), and an MP4 beside it when ffmpeg is installed."""
+def animation(
+    trace,
+    env0,
+    params,
+    sys,
+    path,
+    max_frames: int = 100,
+    fps: int = 10,
+    follow: float | None = 7.5,
+    mp4: bool = True,
+) -> list[Path]:
+    """The top view over time as a GIF at ``path``, and an MP4 beside it when
+    ffmpeg is installed. At most ``max_frames`` frames, evenly subsampled; the
+    camera follows the DVB in a ``2 follow`` m window (``None``: whole scene)."""
     sc = _as_scene(trace, env0, params, sys)
     path = Path(path)
     frames = np.unique(np.linspace(0, sc.T - 1, min(max_frames, sc.T)).round().astype(int))
     (x0, x1), (y0, y1) = _view_limits(sc)
-    aspect = (y1 - y0) / max(x1 - x0, 1e-6)
+    aspect = 1.0 if follow else (y1 - y0) / max(x1 - x0, 1e-6)
     writers = [(path, mpl_animation.PillowWriter(fps=fps))]
     if mp4 and shutil.which("ffmpeg"):
-        writers.append((path.with_suffix(".mp4"), mpl_animation.FFMpegWriter(fps=fps, bitrate=1800)))
+        writers.append(
+            (path.with_suffix(".mp4"), mpl_animation.FFMpegWriter(fps=fps, bitrate=1800))
+        )
     out = []
     with matplotlib.rc_context(STYLE):
-        fig = Figure(figsize=(7.0, max(3.0, 7.0 * aspect)), dpi=100, layout="constrained")
+        fig = Figure(figsize=(6.4, max(3.0, 5.6 * aspect) + 0.8), dpi=100)
         FigureCanvasAgg(fig)
-        ax = fig.add_subplot()
+        ax = fig.add_axes((0.11, 0.09, 0.86, 0.84))
         ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", aspect="equal")
         ax.set_title(f"Closed loop, K = {sc.K} robots (top view)")
         artists = _TopFrame(ax, sc, robot_colours(sc.K))
@@ -791,6 +961,12 @@ def animation(trace, env0, params, sys, path, max_frames: int = 100, fps: int = 
                 with writer.saving(fig, str(tmp), dpi=100):
                     for i in frames:
                         artists.update(int(i))
+                        if follow:
+                            c = sc.x_B[i]
+                            ax.set(
+                                xlim=(c[0] - follow, c[0] + follow),
+                                ylim=(c[1] - follow, c[1] + follow),
+                            )
                         writer.grab_frame()
             out.append(target)
     return out

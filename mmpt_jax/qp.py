@@ -112,6 +112,8 @@ class Settings:
     implicit_diff: bool = False
     check_every: int = 5
     row_rho: bool = True
+    batch_tile: int = 1024
+    warm_starting: bool = True
 
 
 @dataclass(frozen=True)
@@ -152,7 +154,10 @@ jax.tree_util.register_dataclass(
         "eps_prim_inf",
         "eps_dual_inf",
     ],
-    meta_fields=["iters", "scaling", "implicit_diff", "check_every", "row_rho"],
+    meta_fields=[
+        "iters", "scaling", "implicit_diff", "check_every", "row_rho", "batch_tile",
+        "warm_starting",
+    ],
 )
 jax.tree_util.register_dataclass(
     Info, data_fields=["status", "iter", "obj_val", "prim_res", "dual_res"], meta_fields=[]
@@ -174,7 +179,7 @@ class _Scaling:
 @dataclass(frozen=True)
 class _Iterate:
     """The ADMM carry, batch on the last axis: ``x`` (n,B), ``z, y`` (m,B) and
-    ``Ax`` kept by linearity for the residuals; ``hit`` (B,)
+    ``Ax`` (computed where the residuals need it); ``hit`` (B,)
     the first iteration that met the tolerances; ``conv`` (B,) met now."""
 
     x: Array
@@ -277,23 +282,37 @@ def _tolerances_hold(it: _Iterate, q_s, sc, s: Settings, factor=1.0) -> Array:
     return ok_p & ok_d
 
 
-def _admm_step(it: _Iterate, k, *, sc, Kinv, rho_vec, q_s, l_s, u_s, s: Settings) -> _Iterate:
-    """One pass of Algorithm 1 (lines 3-7), batch on the last axis."""
-    rhs = s.sigma * it.x - q_s + _mtv(sc.A, rho_vec * it.z - it.y)
-    xt = _mv(Kinv, rhs)  # line 3: x̃ from the reduced KKT system
-    zt = _mv(sc.A, xt)  # line 4: z̃ = A x̃
-    x = s.alpha * xt + (1.0 - s.alpha) * it.x  # line 5
-    z_relax = s.alpha * zt + (1.0 - s.alpha) * it.z
-    z = jnp.clip(z_relax + it.y / rho_vec, l_s, u_s)  # line 6: Π onto [l, u]
-    y = it.y + rho_vec * (z_relax - z)  # line 7
-    Ax = s.alpha * zt + (1.0 - s.alpha) * it.Ax  # A x^{k+1}, no extra product
-    new = replace(it, x=x, z=z, y=y, Ax=Ax)
+def _step_matrix(sc: _Scaling, Kinv: Array, sigma) -> Array:
+    """``G`` with ``[x̃; z̃] = G [x; Rz − y] − [K⁻¹q; AK⁻¹q]`` (lines 3-4 in one product)."""
+    KAt = Kinv @ sc.A.T
+    top = jnp.concatenate([sigma * Kinv, KAt], axis=1)
+    return jnp.concatenate([top, sc.A @ top], axis=0)
+
+
+def _admm_step(carry, k, *, G, c, is_x, rho_ext, lo, hi, alpha, unpack, check):
+    """One pass of Algorithm 1 (lines 3-7), batch on the last axis, on the
+    stacked state ``v = [x; ζ]`` with ``ζ = ẑ + y/R`` the point line 6 projects:
+    then ``z = Π(ζ)``, ``y = R(ζ − Π(ζ))`` and ``Rz − y = R(2Π(ζ) − ζ)``, so
+    lines 3-4 (``x̃ = K⁻¹(σx − q + Aᵀ(Rz − y))``, ``z̃ = Ax̃``) are one product
+    with the stacked ``G`` (``c`` its constant part) and lines 5-7 become
+    ``x ← αx̃ + (1 − α)x``, ``ζ ← ζ + α(z̃ − Π(ζ))``: one matmul and two
+    elementwise passes per iteration."""
+    v, hit, conv = carry
+    proj = jnp.clip(v, lo, hi)  # x rows: unbounded
+    t = G @ jnp.where(is_x, v, rho_ext * (2.0 * proj - v)) - c
+    v = jnp.where(is_x, alpha * t + (1.0 - alpha) * v, v + alpha * (t - proj))
+    if check is None:  # tolerances tested once, after the loop
+        return v, hit, conv
+    iters, every, test = check
     # Termination test every `check_every` iterations and at the last one
-    # (OSQP's check_termination): it costs two more products (Px, Aᵀy).
-    check = lambda: _tolerances_hold(new, q_s, sc, s)
-    conv = lax.cond((k % s.check_every == 0) | (k == s.iters), check, lambda: it.conv & False)
-    hit = jnp.where((it.hit == s.iters) & conv, k, it.hit)
-    return replace(new, hit=hit, conv=conv)
+    # (OSQP's check_termination): it costs three more products (Ax, Px, Aᵀy).
+    conv = lax.cond((k % every == 0) | (k == iters), lambda: test(unpack(v)), lambda: conv & False)
+    hit = jnp.where((hit == iters) & conv, k, hit)
+    return v, hit, conv
+
+
+def _with_ax(it: _Iterate, sc: _Scaling) -> _Iterate:
+    return replace(it, Ax=_mv(sc.A, it.x))
 
 
 def _initial(sc: _Scaling, x0, z0, y0, batch: int, iters: int) -> _Iterate:
@@ -356,12 +375,36 @@ def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int, x_
     q_s = sc.c * sc.D * qp.q
     l_s, u_s = sc.E * qp.l, sc.E * qp.u
     it0 = _initial(sc, *warm, batch, s.iters)
-    step = lambda it, k: (
-        _admm_step(it, k, sc=sc, Kinv=Kinv, rho_vec=rho_vec, q_s=q_s, l_s=l_s, u_s=u_s, s=s),
-        None,
-    )
-    prev, _ = lax.scan(step, it0, jnp.arange(1, s.iters, dtype=jnp.int32))
+    n = it0.x.shape[0]
+    G = _step_matrix(sc, Kinv, s.sigma)
+    Kq = _mv(Kinv, q_s)
+    c = jnp.concatenate([Kq, _mv(sc.A, Kq)], axis=0)
+    rows = jnp.arange(G.shape[0])[:, None]
+    is_x = rows < n
+    bounds = jnp.broadcast_arrays(l_s, u_s)
+    inf = jnp.full((n, bounds[0].shape[1]), jnp.inf, l_s.dtype)
+    lo, hi = jnp.concatenate([-inf, bounds[0]]), jnp.concatenate([inf, bounds[1]])
+    rho_col = jnp.broadcast_to(rho_vec, (rho_vec.shape[0], 1)) if rho_vec.ndim == 2 else rho_vec
+    rho_ext = jnp.concatenate([jnp.ones((n, 1), rho_col.dtype), rho_col])
+
+    def unpack(v):
+        zeta = v[n:]
+        z = jnp.clip(zeta, l_s, u_s)
+        return replace(it0, x=v[:n], z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, v[:n]))
+
+    test = lambda it: _tolerances_hold(it, q_s, sc, s)
+    check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
+    kw = dict(G=G, c=c, is_x=is_x, rho_ext=rho_ext, lo=lo, hi=hi, alpha=s.alpha)
+    step = lambda carry, k: (_admm_step(carry, k, unpack=unpack, check=check, **kw), None)
+    v0 = jnp.concatenate([it0.x, it0.z + it0.y / rho_vec], axis=0)
+    prev, _ = lax.scan(step, (v0, it0.hit, it0.conv), jnp.arange(1, s.iters, dtype=jnp.int32))
     last, _ = step(prev, jnp.int32(s.iters))
+    (v_prev, _, _), (v_last, hit, conv) = prev, last
+    prev, last = unpack(v_prev), unpack(v_last)
+    if check is None:
+        conv = test(last)
+        hit = jnp.where(conv, s.iters, hit)
+    last = replace(last, hit=hit, conv=conv)
     return _finish(qp, sc, s, q_s, last, prev, x_box)
 
 
@@ -425,9 +468,29 @@ def _shared_bl(P: Array, A: Array, q: Array, l: Array, u: Array, warm, s: Settin
     sc = _ruiz(P, A, s.scaling)
     rho_vec = _row_rho(sc.E[:, None] * l, sc.E[:, None] * u, s.rho, s.row_rho)[:, :1]
     Kinv = _kkt_inverse(sc, rho_vec[:, 0], s.sigma)
-    x_box = _box_bounds(A, l, u, P.shape[0])
+    x_lo, x_hi = _box_bounds(A, l, u, P.shape[0])
     sc = replace(sc, D=_column(sc.D), E=_column(sc.E))
-    return _core(QP(P, q, A, l, u), sc, Kinv, rho_vec, s, tuple(warm), batch, x_box)
+
+    def run(q, l, u, x_lo, x_hi, *warm):
+        b = max(a.shape[-1] for a in (q, l, u, *warm))
+        return _core(QP(P, q, A, l, u), sc, Kinv, rho_vec, s, warm, b, (x_lo, x_hi))
+
+    args = (q, l, u, x_lo, x_hi, *warm)
+    tile = s.batch_tile
+    if not tile or batch <= tile:
+        return run(*args)
+    # Cache blocking: the iterations of one tile of the batch run to the end
+    # before the next tile starts, so the iterates stay in cache.
+    count = -(-batch // tile)
+
+    def split(a):
+        a = jnp.broadcast_to(a, a.shape[:-1] + (batch,))
+        a = jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, count * tile - batch)], mode="edge")
+        return jnp.moveaxis(a.reshape(a.shape[:-1] + (count, tile)), -2, 0)
+
+    out = lax.map(lambda t: run(*t), tuple(map(split, args)))
+    merge = lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (count * tile,))[..., :batch]
+    return jax.tree_util.tree_map(merge, out)
 
 
 def _fold_rule(axis_size: int, in_batched, P, A, q, l, u, warm, s):
@@ -640,7 +703,7 @@ def solve(qp: QP, settings: Settings = Settings(), warm_start: Solution | None =
     n, m = qp.P.shape[-1], qp.A.shape[-2]
     dtype = jnp.result_type(qp.P, qp.q, qp.A, qp.l, qp.u)
     qp = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), qp)
-    if warm_start is None:
+    if warm_start is None or not settings.warm_starting:
         warm = (jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype))
     else:
         warm = tuple(jnp.asarray(a, dtype) for a in (warm_start.x, warm_start.z, warm_start.y))

@@ -833,9 +833,7 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
     for k in range(K):
         # "halved when ‖f_k‖ > 0" (§2.8), "non-zero" meaning above
         # ELBOW_FIELD_ACTIVE (symmetric pushes cancel to rounding noise).
-        u_max_k[k] = (
-            p["base_u_max"] * (0.5 if np.linalg.norm(f_k[k]) > ELBOW_FIELD_ACTIVE else 1.0)
-        )
+        u_max_k[k] = p["base_u_max"] * (0.5 if np.linalg.norm(f_k[k]) > ELBOW_FIELD_ACTIVE else 1.0)
         # The QP lives in the frame of the DVB's next yaw psi(1) (formation.py
         # legend): the base's controls are boxed per axis of that frame, and
         # the region of step n (rotated by psi(n) − psi(1) there) is replaced

@@ -137,7 +137,10 @@ class Runner:
             fold = lambda k, done=done: jax.random.fold_in(k, done)
             chunk_keys = jax.vmap(fold)(keys) if batched else fold(keys)
             args = (params, env0, w, state, chunk_keys)
-            program = self._program((batched, params_batched, n, records), args, n, records)
+            leaves, treedef = jax.tree_util.tree_flatten(args)
+            sig = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+            key = (batched, params_batched, n, records, sig)
+            program = self._program(key, args, n, records)
             (state, w), trace = program(*args)
             traces.append(jax.device_get(trace))
             done += n

@@ -505,13 +505,13 @@ def paper_scenario() -> Scenario:
             payload_size=(3.0, 3.0, 0.1),
             waypoints=((5.0, 0.0), (20.0, 0.0), (20.0, 14.0)),
             speed=0.4,
-            # A gate 5.2 m between centres (4 m between surfaces): the DVB
-            # (r_B ≥ 1.585 m) passes only narrowed; the third obstacle sits
+            # A gate 6 m between centres (4.8 m between surfaces): the team,
+            # arms included, passes only narrowed; the third obstacle sits
             # inside the left turn, so it narrows again there.
             static_obstacles=(
-                StaticObstacle((10.0, 2.6), 0.6),
-                StaticObstacle((10.0, -2.6), 0.6),
-                StaticObstacle((18.3, 2.4), 0.6),
+                StaticObstacle((10.0, 3.0), 0.6),
+                StaticObstacle((10.0, -3.0), 0.6),
+                StaticObstacle((17.8, 2.8), 0.6),
             ),
             dynamic_obstacles=(
                 rw((14.0, -6.0), (0.0, 0.4)),

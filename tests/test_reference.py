@@ -103,12 +103,12 @@ TOL_ROLL_OBJ = 1e-3  # relative roll objective (issue 3's bar)  [5.2e-5]
 # converged: those robot-steps are compared loosely (a wrong control limit
 # or region still shows) and counted (at most MAX_ITER_SHARE of a
 # scenario's robot-steps).
-TOL_U_K = {SOLVED: 5e-3, SOLVED_INACCURATE: 8e-2, MAX_ITER: 0.25}  # [1.9e-3, 3.6e-2, 0.11]
-TOL_U_K_MEAN = {SOLVED: 1.5e-3, SOLVED_INACCURATE: 8e-3, MAX_ITER: 6e-2}  # [6.7e-4, 3.3e-3, 3.0e-2]
-MAX_ITER_SHARE = 0.15  # [0.12]
+TOL_U_K = {SOLVED: 5e-3, SOLVED_INACCURATE: 8e-2, MAX_ITER: 0.25}  # [1.3e-3, 2.0e-2, 0.11]
+TOL_U_K_MEAN = {SOLVED: 1.5e-3, SOLVED_INACCURATE: 8e-3, MAX_ITER: 6e-2}  # [3.5e-4, 2.8e-3, 2.4e-2]
+MAX_ITER_SHARE = 0.15  # [0.14]
 # "approach_angle" squeezes every region to a point from step 7 on (the DVB
 # at w_min, the roll at phi_max): the uniform-rho formation ADMM stops at
-# MAX_ITER on nearly half its robot-steps [0.47; 0.44 before the branch and
+# MAX_ITER on about half its robot-steps [0.51; 0.44 before the branch and
 # velocity-limit changes], with the differences still within TOL_U_K[MAX_ITER].
 MAX_ITER_SHARE_OF = {"approach_angle": 0.6}
 # (A 5 % change of a formation weight moves these means to several 1e-3 on
@@ -127,12 +127,14 @@ AMBIGUOUS_FIELD = (
     reference.ELBOW_FIELD_ACTIVE - TOL_FIELD,
     reference.ELBOW_FIELD_ACTIVE + TOL_FIELD,
 )
-# Angular distance from the quarter turn below which the branch (arm plane
-# or wrist) counts as decided by rounding, times the lever (1/rho for the
-# arm plane, 1/sin theta5 for the wrist): at the same pose (IK), and after a
-# step whose base positions differ by up to dt × TOL_U_K.
+# A branch (arm plane or wrist) counts as decided by rounding where its raw
+# angle is within an error of the quarter turn off the previous angle. That
+# distance is scaled by its lever (× rho for the arm plane: then compared
+# with a position error in m; × |sin theta5| for the wrist: with an error of
+# the approach direction in rad): at the same pose (IK: float32 rounding),
+# and after a step whose base positions differ [by up to 2e-3 m].
 BRANCH_MARGIN_IK = 1e-5
-BRANCH_MARGIN_STEP = 3e-2
+BRANCH_MARGIN_STEP = 1e-2
 
 _step = jax.jit(planner.plan_step)
 _init = jax.jit(planner.initial_state)

@@ -1,0 +1,110 @@
+"""The paper's pictures (mmpt_jax.plots) from a short closed-loop run of a
+K = 4 team padded to six robot slots and to spare obstacle slots."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+from mmpt_jax import plots, rollout, scenarios, system
+from mmpt_jax.params import Dims
+
+STEPS = 40
+PNGS = ("top_view.png", "iso_view.png", "time_series.png", "robots.png")
+
+
+@pytest.fixture(scope="module")
+def run():
+    """A 40-step paper run with 4 of 6 robot slots, 3 of 4 static and 4 of 5
+    dynamic obstacle slots real (so every mask has padded entries)."""
+    sc = scenarios.get_scenario("paper").replace(robots=4, phi_max_effective=None)
+    # Short horizons and few solver iterations: a quicker compile, and shapes
+    # other than the defaults (H = 6, Hr = 3) for the drawing code.
+    dims = Dims(
+        k_max=6,
+        n_static=4,
+        n_dynamic=5,
+        horizon=6,
+        payload_horizon=3,
+        formation_horizon=3,
+        dvb_iters=5,
+        formation_iters=5,
+        roll_iters=5,
+    )
+    init = scenarios.to_arrays(sc, dims=dims)
+    trace = rollout.Runner(chunk=STEPS).run(init, jax.random.key(0), STEPS, records=True)
+    sys = system.make_system(init.params, init.env.robot_mask)
+    return trace, init.env, init.params, sys
+
+
+def _check_image(path, fmt: str, min_bytes: int):
+    assert path.is_file() and path.stat().st_size > min_bytes, path
+    with Image.open(path) as im:
+        assert im.format == fmt
+        assert min(im.size) > 200
+        im.verify()
+
+
+def test_scene_drops_padding(run):
+    sc = plots.scene(*run)
+    assert sc.K == 4 and sc.x_k.shape == (STEPS, 4, 2) and sc.theta.shape == (STEPS, 4, 6)
+    assert sc.static_c.shape == (3, 2) and sc.dyn_p.shape == (STEPS, 4, 2)
+    assert sc.u_k.shape == (STEPS, 4, 2) and sc.reg_lo.shape[1] == 4
+    assert sc.payload.shape == (STEPS, 8, 3)
+    # padded obstacles sit 1 km away: none of them may reach the picture
+    assert np.all(np.abs(sc.static_c) < 100) and np.all(np.abs(sc.dyn_p) < 100)
+    assert np.all(np.isfinite(sc.shoulder)) and np.all(np.isfinite(sc.wrist))
+
+
+def test_plot_all_writes_every_file(run, tmp_path):
+    out = tmp_path / "pictures"
+    files = plots.plot_all(*run, out, animate=True)
+    names = {f.name for f in files}
+    assert set(PNGS) | {"animation.gif"} <= names
+    for name in PNGS:
+        _check_image(out / name, "PNG", 20_000)
+    _check_image(out / "animation.gif", "GIF", 20_000)
+    with Image.open(out / "animation.gif") as im:
+        assert im.n_frames == STEPS
+    # written atomically: nothing is left at a temporary name
+    assert sorted(p.name for p in out.iterdir()) == sorted(names)
+
+
+def test_without_records(run, tmp_path):
+    """A trace run with records=False still gives every still picture."""
+    trace, env0, params, sys = run
+    bare = dataclasses.replace(trace, record=None)
+    files = plots.plot_all(bare, env0, params, sys, tmp_path, animate=False)
+    assert [f.name for f in files] == list(PNGS)
+    for f in files:
+        _check_image(f, "PNG", 20_000)
+
+
+def test_atomic_path_cleans_up(tmp_path):
+    target = tmp_path / "x.png"
+    with pytest.raises(RuntimeError), plots.atomic_path(target) as tmp:
+        tmp.write_bytes(b"half a picture")
+        raise RuntimeError("renderer died")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+    with plots.atomic_path(target) as tmp:
+        assert tmp.suffix == ".png" and tmp.parent == tmp_path
+        tmp.write_bytes(b"ok")
+    assert target.read_bytes() == b"ok" and [p.name for p in tmp_path.iterdir()] == ["x.png"]
+
+
+def test_geometry_helpers():
+    r = plots.rectangle((1.0, 2.0), np.pi / 2, 4.0, 2.0)
+    assert np.allclose(np.sort(r[:, 0]), [0, 0, 2, 2]) and np.allclose(
+        np.sort(r[:, 1]), [0, 0, 4, 4]
+    )
+    pts = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5], [0.2, 0.7]])
+    hull = plots.convex_hull_2d(pts)
+    assert len(hull) == 4
+    x, y = hull.T
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) == pytest.approx(1.0)
+    wrapped = plots._break_wraps(np.array([3.0, 3.1, 3.2, 3.3]))
+    assert np.isnan(wrapped).sum() == 1 and np.nanmax(np.abs(wrapped)) <= np.pi
