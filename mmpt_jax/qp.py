@@ -289,26 +289,31 @@ def _step_matrix(sc: _Scaling, Kinv: Array, sigma) -> Array:
     return jnp.concatenate([top, sc.A @ top], axis=0)
 
 
-def _admm_step(carry, k, *, G, c, is_x, rho_ext, lo, hi, alpha, unpack, check):
-    """One pass of Algorithm 1 (lines 3-7), batch on the last axis, on the
-    stacked state ``v = [x; ζ]`` with ``ζ = ẑ + y/R`` the point line 6 projects:
+def _admm_step(carry, k, *, G, c, rho, l_s, u_s, alpha, unpack, check):
+    """One pass of Algorithm 1 (lines 3-7), batch on the last axis.
+
+    The carry is ``x`` and ``ζ = ẑ + y/R``, the point that line 6 projects:
     then ``z = Π(ζ)``, ``y = R(ζ − Π(ζ))`` and ``Rz − y = R(2Π(ζ) − ζ)``, so
     lines 3-4 (``x̃ = K⁻¹(σx − q + Aᵀ(Rz − y))``, ``z̃ = Ax̃``) are one product
     with the stacked ``G`` (``c`` its constant part) and lines 5-7 become
-    ``x ← αx̃ + (1 − α)x``, ``ζ ← ζ + α(z̃ − Π(ζ))``: one matmul and two
+    ``x ← αx̃ + (1 − α)x``, ``ζ ← ζ + α(z̃ − Π(ζ))``: one matmul and a few
     elementwise passes per iteration."""
-    v, hit, conv = carry
-    proj = jnp.clip(v, lo, hi)  # x rows: unbounded
-    t = G @ jnp.where(is_x, v, rho_ext * (2.0 * proj - v)) - c
-    v = jnp.where(is_x, alpha * t + (1.0 - alpha) * v, v + alpha * (t - proj))
+    x, zeta, hit, conv = carry
+    n = x.shape[0]
+    proj = jnp.clip(zeta, l_s, u_s)
+    t = G @ jnp.concatenate([x, rho * (2.0 * proj - zeta)], axis=0) - c
+    x = alpha * t[:n] + (1.0 - alpha) * x
+    zeta = zeta + alpha * (t[n:] - proj)
     if check is None:  # tolerances tested once, after the loop
-        return v, hit, conv
+        return x, zeta, hit, conv
     iters, every, test = check
     # Termination test every `check_every` iterations and at the last one
     # (OSQP's check_termination): it costs three more products (Ax, Px, Aᵀy).
-    conv = lax.cond((k % every == 0) | (k == iters), lambda: test(unpack(v)), lambda: conv & False)
+    conv = lax.cond(
+        (k % every == 0) | (k == iters), lambda: test(unpack(x, zeta)), lambda: conv & False
+    )
     hit = jnp.where((hit == iters) & conv, k, hit)
-    return v, hit, conv
+    return x, zeta, hit, conv
 
 
 def _with_ax(it: _Iterate, sc: _Scaling) -> _Iterate:
@@ -375,32 +380,23 @@ def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int, x_
     q_s = sc.c * sc.D * qp.q
     l_s, u_s = sc.E * qp.l, sc.E * qp.u
     it0 = _initial(sc, *warm, batch, s.iters)
-    n = it0.x.shape[0]
     G = _step_matrix(sc, Kinv, s.sigma)
     Kq = _mv(Kinv, q_s)
     c = jnp.concatenate([Kq, _mv(sc.A, Kq)], axis=0)
-    rows = jnp.arange(G.shape[0])[:, None]
-    is_x = rows < n
-    bounds = jnp.broadcast_arrays(l_s, u_s)
-    inf = jnp.full((n, bounds[0].shape[1]), jnp.inf, l_s.dtype)
-    lo, hi = jnp.concatenate([-inf, bounds[0]]), jnp.concatenate([inf, bounds[1]])
-    rho_col = jnp.broadcast_to(rho_vec, (rho_vec.shape[0], 1)) if rho_vec.ndim == 2 else rho_vec
-    rho_ext = jnp.concatenate([jnp.ones((n, 1), rho_col.dtype), rho_col])
 
-    def unpack(v):
-        zeta = v[n:]
+    def unpack(x, zeta):
         z = jnp.clip(zeta, l_s, u_s)
-        return replace(it0, x=v[:n], z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, v[:n]))
+        return replace(it0, x=x, z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, x))
 
     test = lambda it: _tolerances_hold(it, q_s, sc, s)
     check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
-    kw = dict(G=G, c=c, is_x=is_x, rho_ext=rho_ext, lo=lo, hi=hi, alpha=s.alpha)
-    step = lambda carry, k: (_admm_step(carry, k, unpack=unpack, check=check, **kw), None)
-    v0 = jnp.concatenate([it0.x, it0.z + it0.y / rho_vec], axis=0)
-    prev, _ = lax.scan(step, (v0, it0.hit, it0.conv), jnp.arange(1, s.iters, dtype=jnp.int32))
+    kw = dict(G=G, c=c, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha, unpack=unpack, check=check)
+    step = lambda carry, k: (_admm_step(carry, k, **kw), None)
+    carry = (it0.x, it0.z + it0.y / rho_vec, it0.hit, it0.conv)
+    prev, _ = lax.scan(step, carry, jnp.arange(1, s.iters, dtype=jnp.int32))
     last, _ = step(prev, jnp.int32(s.iters))
-    (v_prev, _, _), (v_last, hit, conv) = prev, last
-    prev, last = unpack(v_prev), unpack(v_last)
+    hit, conv = last[2:]
+    prev, last = unpack(*prev[:2]), unpack(*last[:2])
     if check is None:
         conv = test(last)
         hit = jnp.where(conv, s.iters, hit)
@@ -579,6 +575,8 @@ def _solve_blocks(qp: QP, s: Settings, warm, shared) -> Solution:
     b = qp.blocks
     split = lambda v: v.reshape(-1, b)  # column j: sub-problem j
     P1, A1 = qp.P[::b, ::b], qp.A[::b, ::b]
+    if jnp.ndim(s.rho) == 1:  # ρ per row: the sub-problems share block 0's
+        s = replace(s, rho=s.rho[::b])
     sol = shared(P1, A1, split(qp.q), split(qp.l), split(qp.u), tuple(map(split, warm)), s)
     merge = lambda v: jnp.broadcast_to(v, v.shape[:-1] + (b,)).reshape(-1)
     i = sol.info
