@@ -34,6 +34,7 @@ class Family:
     A: np.ndarray
     l: np.ndarray
     u: np.ndarray
+    blocks: int = 1  # qp.QP.blocks: 2 where the axes are independent (no half-planes)
 
     @property
     def size(self) -> int:
@@ -52,12 +53,13 @@ class Family:
         return self.P, self.q[i], A, self.l[i], self.u[i]
 
 
-def _to_family(name: str, qps) -> Family:
+def _to_family(name: str, qps, blocks: int | None = None) -> Family:
     arr = lambda a: np.asarray(a, np.float32)
     A = arr(qps.A)
     if np.all(A == A[:1]):
         A = A[0]
-    return Family(name, arr(qps.P[0]), arr(qps.q), A, arr(qps.l), arr(qps.u))
+    blocks = getattr(qps, "blocks", 1) if blocks is None else blocks
+    return Family(name, arr(qps.P[0]), arr(qps.q), A, arr(qps.l), arr(qps.u), blocks)
 
 
 def dvb_family(count: int, seed: int = 0, w_u: float | None = None, w_x: float | None = None):
@@ -180,7 +182,7 @@ def osqp_reference(fam: Family):
 def qp_axes(fam: Family):
     from mmpt_jax.qp import QP
 
-    return QP(P=None, q=0, A=None if fam.shared_A else 0, l=0, u=0)
+    return QP(P=None, q=0, A=None if fam.shared_A else 0, l=0, u=0, blocks=fam.blocks)
 
 
 def batched_solver(fam: Family, settings):
@@ -197,7 +199,7 @@ def as_qp(fam: Family):
 
     from mmpt_jax.qp import QP
 
-    return QP(*(jnp.asarray(v) for v in (fam.P, fam.q, fam.A, fam.l, fam.u)))
+    return QP(*(jnp.asarray(v) for v in (fam.P, fam.q, fam.A, fam.l, fam.u)), blocks=fam.blocks)
 
 
 def accuracy(fam: Family, x: np.ndarray, x_ref: np.ndarray, ref_status: np.ndarray) -> dict:
@@ -240,10 +242,12 @@ def _compile_and_time(fam: Family, settings, batch: int):
 
 
 def flops_per_solve(fam: Family, settings) -> float:
-    """Dense flops of one solve: per iteration Aᵀ·, K⁻¹·, A· and per check P·, Aᵀ·."""
-    n, m = fam.P.shape[0], fam.l.shape[1]
+    """Dense flops of one solve: per iteration one (n+m)² product (qp._admm_step),
+    per check A·, P·, Aᵀ·; per sub-problem when the family has blocks."""
+    b = fam.blocks
+    n, m = fam.P.shape[0] // b, fam.l.shape[1] // b
     checks = settings.iters // settings.check_every + 1
-    return settings.iters * (4 * m * n + 2 * n * n) + checks * (2 * n * n + 2 * m * n)
+    return b * (settings.iters * 2 * (n + m) ** 2 + checks * (2 * n * n + 4 * m * n))
 
 
 def matmul_peak() -> float:
@@ -320,7 +324,6 @@ def random_envs(count: int, dims, seed: int = 0, k_range=(2, None)):
 def _planner_qp_builders():
     """jit(vmap) builders of the DVB and formation QPs exactly as plan_step makes them."""
     import jax
-    import jax.numpy as jnp
 
     from mmpt_jax import dvb, formation
     from mmpt_jax.system import make_system, rot2
@@ -337,9 +340,7 @@ def _planner_qp_builders():
 
         def robot(x0, fk, active, reg, u_max, u_world):
             ref, lo, hi = formation.body_frame_bounds(x_B, psi, reg, psi[0])
-            problem = formation.formation_qp(
-                p, n, R1.T @ x0, R1.T @ fk, ref, lo, hi, u_max, active
-            )
+            problem = formation.formation_qp(p, n, R1.T @ x0, R1.T @ fk, ref, lo, hi, u_max, active)
             return problem, (u_world @ R1).reshape(-1)
 
         problems, u = jax.vmap(robot)(
@@ -391,8 +392,9 @@ def planner_qps(count: int = 64, steps: int = 20, seed: int = 0, params=None, k_
     return gather(dumps["dvb"]), gather(dumps["formation"])
 
 
-def solve_dumped(dump: PlannerQPs, settings, warm: bool = True):
-    """Re-solve dumped instances with ``settings`` (vmapped, shared P and A)."""
+def solve_dumped(dump: PlannerQPs, settings, warm: bool = True, blocks: int = 2):
+    """Re-solve dumped instances with ``settings`` (vmapped, shared P and A;
+    ``blocks`` as ``mpc.mpc_qp`` sets it: 2, one 1-D problem per axis)."""
     import jax
     import jax.numpy as jnp
 
@@ -402,7 +404,7 @@ def solve_dumped(dump: PlannerQPs, settings, warm: bool = True):
 
     def one(problem, w):
         start = Q.Solution(*w, None) if warm else None
-        return Q.solve(problem, settings, warm_start=start)
+        return Q.solve(replace(problem, blocks=blocks), settings, warm_start=start)
 
     fn = jax.jit(jax.vmap(one, in_axes=(qp_axes(fam), 0)))
     return fn(as_qp(fam), tuple(jnp.asarray(w) for w in dump.warm))
@@ -475,6 +477,87 @@ def _osqp_rows(fam: Family, ref) -> tuple[list[dict], float]:
     return rows, rate
 
 
+PLANNER_ITERS = dict(dvb_iters=20, formation_iters=50)  # docs/solver.md, "The planner's QPs"
+
+
+def _quiet(fn, *args, **kw):
+    """Call fn with the C-level stdout (OSQP's polishing chatter) silenced."""
+    import sys
+
+    sys.stdout.flush()
+    saved, null = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    try:
+        return fn(*args, **kw)
+    finally:
+        os.dup2(saved, 1)
+        os.close(null)
+        os.close(saved)
+
+
+def _planner_rows(quick: bool) -> list[dict]:
+    """The planner's own QPs (dumped from real steps, its settings and warm
+    starts): OSQP's loop against ours batched over the whole dump and at batch 1."""
+    import jax
+    import jax.numpy as jnp
+
+    from mmpt_jax import planner
+    from mmpt_jax import qp as Q
+    from mmpt_jax.params import Params
+
+    p = Params().with_dims(**PLANNER_ITERS).as_arrays()
+    count, steps = (16, 8) if quick else (128, 32)
+    dumps = planner_qps(count=count, steps=steps, seed=0, params=p)
+    rows = []
+    for name, dump, settings in zip(
+        ("planner dvb", "planner formation"),
+        dumps,
+        (planner.dvb_settings(p), planner.formation_settings(p)),
+        strict=True,
+    ):
+        fam = dump.family
+        x_ref, status = _quiet(osqp_solve, fam, 1e-6, polish=True)[:2]
+        _, _, seconds = _quiet(osqp_solve, fam, 1e-3)
+        rate = fam.size / seconds
+        rows.append(
+            dict(
+                family=name,
+                solver="osqp eps=0.001",
+                batch=1,
+                solves_per_s=rate,
+                ratio_to_osqp=1.0,
+                latency_ms=seconds / fam.size * 1e3,
+            )
+        )
+
+        def one(problem, w, settings=settings):
+            start = Q.Solution(*w, None)
+            return Q.solve(replace(problem, blocks=2), settings, warm_start=start)
+
+        for batch in (1, fam.size):
+            sub = fam.take(batch)
+            qp, warm = as_qp(sub), tuple(jnp.asarray(w[:batch]) for w in dump.warm)
+            fn = jax.jit(jax.vmap(one, in_axes=(qp_axes(sub), 0)))
+            start = time.perf_counter()
+            jax.block_until_ready(fn(qp, warm))
+            compile_s = time.perf_counter() - start
+            run_s = _time(fn, qp, warm, repeats=20 if batch == 1 else 5)
+            row = dict(
+                family=name,
+                solver="ours (planner settings)",
+                batch=batch,
+                compile_s=compile_s,
+                solves_per_s=batch / run_s,
+                ratio_to_osqp=batch / run_s / rate,
+                latency_ms=run_s * 1e3,
+            )
+            if batch == fam.size:  # the planner's own answers against OSQP
+                row.update(accuracy(fam, dump.u, x_ref, status))
+                row.update(infeasible_ref=int(np.sum(status == 3)), instances=fam.size)
+            rows.append(row)
+    return rows
+
+
 def _markdown(report: dict) -> str:
     cols = [
         ("family", "{}"),
@@ -511,6 +594,28 @@ def _markdown(report: dict) -> str:
     for row in report["ill_conditioned"]:
         cells = [f"{row[k]:.2e}" if isinstance(row[k], float) else str(row[k]) for k in keys]
         out.append("| " + " | ".join(cells) + " |")
+    out += ["", "## The planner's own QPs (dumped from real planning steps)", ""]
+    out += ["Instances from `planner.plan_step` on random environments, the planner's"]
+    out += ["settings and warm starts; accuracy of the planner's own answers against"]
+    out += ["OSQP (eps 1e-6, polished) on the instances OSQP solves.", ""]
+    keys = [
+        ("family", "{}"),
+        ("solver", "{}"),
+        ("batch", "{}"),
+        ("solves_per_s", "{:,.0f}"),
+        ("ratio_to_osqp", "{:.1f}×"),
+        ("latency_ms", "{:.3f}"),
+        ("max_err", "{:.1e}"),
+        ("p999_err", "{:.1e}"),
+        ("frac_err_le_1e3", "{:.4f}"),
+        ("max_violation", "{:.1e}"),
+        ("infeasible_ref", "{}"),
+    ]
+    out += ["| " + " | ".join(k for k, _ in keys) + " |", "|" + " --- |" * len(keys)]
+    for row in report.get("planner", []):
+        out.append("| " + " | ".join(f.format(row[k]) if k in row else "" for k, f in keys) + " |")
+    for name, text in report.get("planner_settings", {}).items():
+        out += ["", f"{name}: `{text}`"]
     if report["peers"]:
         out += ["", f"Peers importable: {', '.join(report['peers'])} (not benchmarked here)."]
     return "\n".join(out) + "\n"
@@ -564,7 +669,30 @@ def run(quick: bool = False) -> dict:
     report.update(
         speed=speed, sweep=sweep, ill_conditioned=_ill_conditioned(count, settings, quick)
     )
+    report["planner"] = _planner_rows(quick)
+    report["planner_settings"] = {k: _settings_text(v) for k, v in _planner_settings().items()}
     return report
+
+
+def _settings_text(s) -> str:
+    """repr of Settings with a per-row ρ written as runs ``value×count``."""
+    rho = np.asarray(s.rho)
+    if rho.ndim == 0:
+        return repr(s)
+    runs, start = [], 0
+    for i in range(1, rho.size + 1):
+        if i == rho.size or rho[i] != rho[start]:
+            runs.append(f"{rho[start]:g}×{i - start}")
+            start = i
+    return repr(replace(s, rho=0.0)).replace("rho=0.0", f"rho=[{', '.join(runs)}]")
+
+
+def _planner_settings() -> dict:
+    from mmpt_jax import planner
+    from mmpt_jax.params import Params
+
+    p = Params().with_dims(**PLANNER_ITERS).as_arrays()
+    return dict(dvb=planner.dvb_settings(p), formation=planner.formation_settings(p))
 
 
 def _ill_conditioned(count: int, settings, quick: bool) -> list[dict]:

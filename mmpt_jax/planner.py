@@ -74,11 +74,19 @@ class Record:
 
 
 def dvb_settings(params: Params) -> qp.Settings:
-    return qp.Settings(iters=params.dims.dvb_iters, row_rho=False)
+    """ρ = 1 on every row, warm started (docs/solver.md, "The planner's QPs")."""
+    it = params.dims.dvb_iters
+    return qp.Settings(iters=it, rho=1.0, row_rho=False, check_every=it)
 
 
 def formation_settings(params: Params) -> qp.Settings:
-    return qp.Settings(iters=params.dims.formation_iters, row_rho=False)
+    """ρ = 1 on the control rows, 5 on the (tight) region rows; cold started:
+    the previous step's duals (diverged when it was infeasible) hurt."""
+    it, n = params.dims.formation_iters, 2 * (params.dims.formation_horizon + 1)
+    rho = jnp.concatenate([jnp.full(n, 1.0), jnp.full(n, 5.0)])
+    return qp.Settings(
+        iters=it, rho=rho, row_rho=False, check_every=it, warm_starting=False
+    )
 
 
 def _pad_to(x, n: int):

@@ -140,9 +140,7 @@ class Solution:
     info: Info
 
 
-jax.tree_util.register_dataclass(
-    QP, data_fields=["P", "q", "A", "l", "u"], meta_fields=["blocks"]
-)
+jax.tree_util.register_dataclass(QP, data_fields=["P", "q", "A", "l", "u"], meta_fields=["blocks"])
 jax.tree_util.register_dataclass(
     Settings,
     data_fields=[
@@ -155,7 +153,12 @@ jax.tree_util.register_dataclass(
         "eps_dual_inf",
     ],
     meta_fields=[
-        "iters", "scaling", "implicit_diff", "check_every", "row_rho", "batch_tile",
+        "iters",
+        "scaling",
+        "implicit_diff",
+        "check_every",
+        "row_rho",
+        "batch_tile",
         "warm_starting",
     ],
 )
@@ -547,7 +550,9 @@ def _batch_rule(axis_size: int, in_batched, qp: QP, s: Settings, warm):
 
     def shared():
         sol = _shared_fast(qp.P, qp.A, *bl, warm_bl, s)
-        sol = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:-1] + (axis_size,)), sol)
+        sol = jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(a, a.shape[:-1] + (axis_size,)), sol
+        )
         return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), sol)
 
     if not (qb.l or qb.u) or not s.row_rho:

@@ -467,8 +467,9 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001):
 # ----------------------------------------------------------------------------- fields
 
 
-def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H):
-    """SPEC §2.2–2.3 over n = 0..H (docs/model.md: one scan)."""
+def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H, r_arm=0.0):
+    """SPEC §2.2–2.3 over n = 0..H (docs/model.md: one scan). The repulsive
+    fields use the system's radius max(r_B, r_arm), r_arm the arms' reach."""
     F_max, delta = p["F_max"], p["delta"]
     T = env["target"]
     statics = [
@@ -488,17 +489,18 @@ def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H):
     for n in range(H + 1):
         x = x_plan[n]
         r_B = 0.5 * math.hypot(geo.l_B, w[n])
+        r_sys = max(r_B, r_arm)
         t = n * p["dt"]
         f_dyn = np.zeros(2)
         for c, v, rad in dynamics:
             c_n = c + t * v
             d = float(np.linalg.norm(x - c_n))
-            d_min = r_B + rad
+            d_min = r_sys + rad
             f_dyn += field_magnitude(d, d_min, d_min + delta, F_max) * unit(x - c_n)
         f_sta = np.zeros(2)
         for c, rad in statics + [(T, p["target_radius"])]:
             d = float(np.linalg.norm(x - c))
-            d_min = r_B + rad
+            d_min = r_sys + rad
             f_sta += field_magnitude(d, d_min, d_min + delta, F_max) * unit(x - c)
         # Approach angle: obstacles between the DVB and the target.
         f_ang = np.zeros(2)
@@ -512,7 +514,7 @@ def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H):
             if not dist_TS < float(np.linalg.norm(v_TB)):
                 continue
             d_ang = abs(float(wrap(psi_TB - bearing(v_TS))))
-            ratio = (rad + r_B) / dist_TS if dist_TS > 1e-9 else 1.0
+            ratio = (rad + r_sys) / dist_TS if dist_TS > 1e-9 else 1.0
             ang_min = math.asin(min(1.0, ratio))
             mag = p["k_ang"] * field_magnitude(d_ang, ang_min, ang_min + p["delta_ang"], F_max)
             cross = v_TS[0] * v_TB[1] - v_TS[1] * v_TB[0]
@@ -771,7 +773,13 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
     # §2.2–2.3 fields and deformation at the shifted previous plan
     x_plan = _np(state.plan_x_B).copy()
     x_plan[0] = x_B
-    fl = horizon_fields(p, geo, e, x_plan, _np(state.f_prev), w_B, H)
+    # The arms' reach from the centroid (previous elbows, with link radius).
+    elbows = _np(state.elbows)
+    reach = [
+        float(np.hypot(*(elbows[k, :2] - x_B))) + p["link_radius"] for k in range(K) if mask[k]
+    ]
+    r_arm = max(reach) if reach else 0.0
+    fl = horizon_fields(p, geo, e, x_plan, _np(state.f_prev), w_B, H, r_arm)
 
     # §2.4 DVB MPC
     ref = np.tile(x_Bd, (H + 1, 1))

@@ -147,6 +147,82 @@ def test_padded_vertices_change_nothing():
     )
 
 
+def _hex_prism():
+    ang = np.arange(6) * math.pi / 3
+    ring = np.stack([1.2 * np.cos(ang), 1.4 * np.sin(ang)], axis=1)
+    return np.concatenate([np.c_[ring, np.full(6, z)] for z in (-0.08, 0.08)])
+
+
+@pytest.mark.parametrize("shape", ["cuboid", "hexagon", "random"])
+def test_closed_form_intervals_match_a_dense_scan(shape):
+    """a = first violated roll after 0, b = last violated roll before phi_max,
+    checked against the excess on a 20001-point grid (a scan, not bisection:
+    a grid of 33 points misses short violated arcs, e.g. on the hexagon)."""
+    rng = np.random.default_rng({"cuboid": 0, "hexagon": 1, "random": 2}[shape])
+    v = {"cuboid": np.asarray(payload.cuboid_vertices(L, W, T)), "hexagon": _hex_prism(),
+         "random": rng.normal(0.0, 1.0, (10, 3))}[shape]  # fmt: skip
+    offset = 0.0 if shape == "cuboid" else 0.05
+    widths = rng.uniform(0.9, 3.2, (40, HP))
+    vj, mask = jnp.asarray(v, jnp.float32), jnp.ones(len(v), bool)
+    b, has_low, a = jax.jit(jax.vmap(lambda w: payload._intervals(vj, mask, w, offset, PHI_MAX)))(
+        jnp.asarray(widths, jnp.float32)
+    )
+    grid = np.linspace(0.0, PHI_MAX, 20001)
+    c, s = np.cos(grid)[:, None], np.sin(grid)[:, None]
+    half = np.max(np.abs(offset + v[:, 1] * c - v[:, 2] * s), axis=1)
+    tol = 2.0 * (grid[1] - grid[0]) * np.max(np.hypot(v[:, 1], v[:, 2]))  # a grid step in m
+    for i, n in np.ndindex(widths.shape):
+        bad = half - widths[i, n] / 2 > 1e-7
+        assert bool(has_low[i, n]) == (not bad[0]) or abs(half[0] - widths[i, n] / 2) < 1e-6
+        if bad[-1] or not bad.any():
+            continue
+        want_b = grid[np.nonzero(bad)[0][-1]]
+        assert float(b[i, n]) == pytest.approx(want_b, abs=3e-4)
+        if not bad[0]:
+            want_a = grid[np.argmax(bad)]
+            assert float(a[i, n]) == pytest.approx(want_a, abs=3e-4)
+        ok = lambda p: np.max(np.abs(offset + v[:, 1] * np.cos(p) - v[:, 2] * np.sin(p)))  # noqa: E731
+        assert ok(float(b[i, n])) - widths[i, n] / 2 <= tol
+
+
+def test_chain_kkt_matches_a_dense_kkt_solve():
+    """The O(H) equality-QP solve equals a dense KKT solve (float64), multipliers included."""
+    rng = np.random.default_rng(4)
+    h, cum = HP, np.tril(np.ones((HP, HP)))
+    p_mat = 2.0 * W2 * np.eye(h) + 2.0 * W1 * DT**2 * cum.T @ cum
+    for _ in range(300):
+        phi0 = rng.uniform(0.0, 1.2)
+        act_phi, act_om = rng.random(h) < 0.4, rng.random(h) < 0.4
+        tgt_phi, tgt_om = rng.uniform(0.0, 1.2, h), rng.choice([-1.0, 1.0], h)
+        # independence: the solver's contract (no fixed-rate chain between pinned rolls)
+        ap, ao = payload._independent(
+            phi0, jnp.asarray(act_phi), jnp.asarray(tgt_phi), jnp.ones(h, bool),
+            jnp.zeros(h), jnp.asarray(act_om), jnp.asarray(tgt_om), jnp.zeros(h), DT,
+        )  # fmt: skip
+        ap, ao = np.asarray(ap), np.asarray(ao)
+        om, mu, nu = payload._kkt(
+            jnp.float32(phi0), jnp.asarray(ap), jnp.asarray(tgt_phi, jnp.float32), jnp.asarray(ao),
+            jnp.asarray(tgt_om, jnp.float32), W1, W2, DT,
+        )  # fmt: skip
+        rows = [DT * cum[n] for n in range(h) if ap[n]] + [np.eye(h)[n] for n in range(h) if ao[n]]
+        rhs = [tgt_phi[n] - phi0 for n in range(h) if ap[n]] + [
+            tgt_om[n] for n in range(h) if ao[n]
+        ]
+        q = 2.0 * W1 * DT * phi0 * cum.sum(axis=0)
+        if rows:
+            a_mat = np.array(rows)
+            k = np.block([[p_mat, a_mat.T], [a_mat, np.zeros((len(rows), len(rows)))]])
+            sol = np.linalg.solve(k, np.concatenate([-q, rhs]))
+        else:
+            sol = np.linalg.solve(p_mat, -q)
+        np.testing.assert_allclose(om, sol[:h], atol=2e-5)
+        lam = iter(sol[h:])
+        want_mu = np.array([next(lam) if ap[n] else 0.0 for n in range(h)])
+        want_nu = np.array([next(lam) if ao[n] else 0.0 for n in range(h)])
+        np.testing.assert_allclose(mu, want_mu, atol=1e-4)
+        np.testing.assert_allclose(nu, want_nu, atol=1e-4)
+
+
 # --- the roll plan against SLSQP ---------------------------------------------------
 
 

@@ -28,11 +28,17 @@ def test_derived_limits_for_the_papers_payload(params):
     assert float(sys.n_rows) == 2 and float(sys.n_cols) == 3
 
 
+# One compiled program per shape, shared by the tests below (compiling the
+# step is what takes time here).
+STEP_1 = jax.jit(planner.plan_step)
+STEP_B = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
+INIT_B = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
+
+
 def rollout(params, env, state, steps):
-    step = jax.jit(planner.plan_step)
     records = []
     for _ in range(steps):
-        state, rec = step(params, env, state)
+        state, rec = STEP_1(params, env, state)
         records.append(rec)
     return state, records
 
@@ -49,34 +55,28 @@ def _finite(tree) -> bool:
 def test_no_nan_on_1000_random_environments(params):
     envs, starts = random_envs(1000, params.dims, seed=1)
     env = stack(envs)
-    init = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
-    state = init(params, env, jnp.zeros(2), jnp.asarray(starts))
-    step = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
+    state = INIT_B(params, env, jnp.zeros(2), jnp.asarray(starts))
     for _ in range(5):
-        state, rec = step(params, env, state)
+        state, rec = STEP_B(params, env, state)
         assert _finite(state) and _finite(rec)
+        assert bool(jnp.all(rec.w_min <= state.w_B)) and bool(jnp.all(state.w_B <= 3.0))
 
 
 def test_vmap_equals_a_loop(params):
     envs, starts = random_envs(6, params.dims, seed=2)
-    init = jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0))
-    state = init(params, stack(envs), jnp.zeros(2), jnp.asarray(starts))
-    step_b = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
-    step_1 = jax.jit(planner.plan_step)
-    batched, _ = step_b(params, stack(envs), state)
+    state = INIT_B(params, stack(envs), jnp.zeros(2), jnp.asarray(starts))
+    batched, _ = STEP_B(params, stack(envs), state)
     for i, env in enumerate(envs):
         s_i = jax.tree_util.tree_map(lambda x, i=i: x[i], state)
-        one, _ = step_1(params, env, s_i)
+        one, _ = STEP_1(params, env, s_i)
         got = jax.tree_util.tree_map(lambda x, i=i: x[i], batched)
-        for a, b in zip(
-            jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got), strict=True
-        ):
+        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
 
 
 def test_padded_team_equals_unpadded(params):
     small = params.with_dims(k_max=4)
-    big = params.with_dims(k_max=8)
+    big = params  # k_max = 6: the program the other tests compiled
     for k in (2, 3, 4):
         e_small = make_env(small.dims, (6.0, 2.0), k, [((3.0, 3.5), 0.5)])
         e_big = make_env(big.dims, (6.0, 2.0), k, [((3.0, 3.5), 0.5)])
@@ -88,21 +88,15 @@ def test_padded_team_equals_unpadded(params):
         np.testing.assert_allclose(s_small.x_k[:k], s_big.x_k[:k], atol=1e-5)
         np.testing.assert_allclose(s_small.theta[:k], s_big.theta[:k], atol=1e-4)
         np.testing.assert_allclose(r_small[-1].u_k[:k], r_big[-1].u_k[:k], atol=1e-4)
+        assert np.all(np.asarray(s_big.x_k[k:]) == np.asarray(s_big.x_k[k:][:1]))
 
 
 def test_second_call_does_not_recompile(params):
-    traces = []
-
-    def counted(p, e, s):
-        traces.append(1)
-        return planner.plan_step(p, e, s)
-
-    step = jax.jit(jax.vmap(counted, in_axes=(None, 0, 0)))
     envs, starts = random_envs(8, params.dims, seed=3)
-    init = jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0))
-    state = init(params, stack(envs), jnp.zeros(2), jnp.asarray(starts))
-    state, _ = step(params, stack(envs), state)
+    state = INIT_B(params, stack(envs), jnp.zeros(2), jnp.asarray(starts))
+    state, _ = STEP_B(params, stack(envs), state)
+    before = STEP_B._cache_size()
     envs2, _ = random_envs(8, params.dims, seed=4)
     other = params.with_overrides(dvb_w_u=0.7, F_max=2.0).as_arrays()
-    step(other, stack(envs2), state)
-    assert len(traces) == 1
+    STEP_B(other, stack(envs2), state)  # new data and new weights: same program
+    assert STEP_B._cache_size() == before

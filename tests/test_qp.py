@@ -295,3 +295,52 @@ def test_gradients_finite_in_float32(dvb):
 
         g = jax.jit(jax.vmap(jax.grad(loss, argnums=0)))(jnp.asarray(small.q))
         assert np.all(np.isfinite(np.asarray(g)))
+
+
+# ----------------------------------------------------------------------------- structure
+
+
+def test_blocks_nested_vmap_tiles_equal_the_plain_solve(dvb):
+    """QP.blocks=2 (per-axis split), vmap inside vmap (folded into one batch)
+    and cache tiles all give the plain 2-D batched answer."""
+    from dataclasses import replace
+
+    fam, _ = dvb
+    small = fam.take(64)
+    plain = replace(small, blocks=1)
+    s = Q.Settings(iters=60)
+    ref = bq.batched_solver(plain, s)(bq.as_qp(plain))
+    split = bq.batched_solver(small, replace(s, batch_tile=32))(bq.as_qp(small))
+    np.testing.assert_allclose(split.x, ref.x, atol=2e-5)
+    np.testing.assert_array_equal(split.info.status, ref.info.status)
+    qp = bq.as_qp(small)
+    nest = lambda a: a.reshape((8, 8) + a.shape[1:]) if a.shape[0] == 64 else a
+    inner = jax.vmap(lambda p: Q.solve(p, s), in_axes=(bq.qp_axes(small),))
+    nested = jax.jit(jax.vmap(inner, in_axes=(bq.qp_axes(small),)))(
+        jax.tree_util.tree_map(nest, qp)
+    )
+    np.testing.assert_allclose(np.asarray(nested.x).reshape(64, -1), ref.x, atol=2e-5)
+    shapes = _cholesky_shapes(
+        jax.make_jaxpr(jax.vmap(inner, in_axes=(bq.qp_axes(small),)))(
+            jax.tree_util.tree_map(nest, qp)
+        ).jaxpr
+    )
+    n = small.P.shape[0] // 2
+    assert shapes and all(s_ == (n, n) for s_ in shapes)  # one shared half-size factor
+
+
+def test_rho_per_row_and_warm_starting_off(dvb):
+    fam, _ = dvb
+    small = fam.take(16)
+    qp = bq.as_qp(small)
+    m = small.l.shape[1]
+    s = Q.Settings(iters=40, rho=2.0, row_rho=False)
+    a = bq.batched_solver(small, s)(qp)
+    b = bq.batched_solver(small, Q.Settings(iters=40, rho=np.full(m, 2.0), row_rho=False))(qp)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+    cold = jax.jit(jax.vmap(lambda p: Q.solve(p, s), in_axes=(bq.qp_axes(small),)))(qp)
+    off = Q.Settings(iters=40, rho=2.0, row_rho=False, warm_starting=False)
+    ignored = jax.jit(
+        jax.vmap(lambda p, w: Q.solve(p, off, warm_start=w), in_axes=(bq.qp_axes(small), 0))
+    )(qp, a)
+    np.testing.assert_allclose(ignored.x, cold.x, atol=1e-6)

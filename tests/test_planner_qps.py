@@ -1,0 +1,111 @@
+"""The planner's own QPs, dumped from real planning steps, against OSQP (issue 3).
+
+``bench_qp.planner_qps`` runs ``planner.plan_step`` (batched, the planner's
+settings and warm starts) on random environments and rebuilds every DVB QP and
+every present robot's formation QP exactly as the step built them
+(``dvb.dvb_qp``, ``formation.formation_qp``), together with the answer the
+planner used. Those answers are compared with OSQP (eps 1e-6, polishing) on
+the instances OSQP solves; infeasible ones (the planner keeps the clamped
+least-violation answer there) are counted, not compared.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from mmpt_jax import bench_qp as bq
+
+ENVS, STEPS = 64, 20  # 1280 DVB and ~5000 formation instances
+# The iteration counts docs/solver.md recommends (Dims defaults once adopted).
+ITERS = dict(dvb_iters=20, formation_iters=50)
+
+
+def _params():
+    from mmpt_jax.params import Params
+
+    return Params().with_dims(**ITERS).as_arrays()
+
+
+def _osqp_quiet(fam):
+    """OSQP at eps 1e-6 with polishing, its C-level chatter silenced."""
+    saved = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    try:
+        x, status, _ = bq.osqp_solve(fam, 1e-6, polish=True)
+    finally:
+        os.dup2(saved, 1)
+        os.close(null)
+        os.close(saved)
+    return x, status
+
+
+@pytest.fixture(scope="module")
+def dumped():
+    dvb, form = bq.planner_qps(count=ENVS, steps=STEPS, seed=0, params=_params())
+    return {name: (d, *_osqp_quiet(d.family)) for name, d in (("dvb", dvb), ("formation", form))}
+
+
+def _compare(dump, x_ref, status):
+    ok = status == 1
+    err = np.abs(dump.u.astype(float) - x_ref).max(axis=1)[ok]
+    viol = bq.violation(dump.family, dump.u)[ok]
+    summary = dict(
+        instances=dump.family.size,
+        solved_by_osqp=int(ok.sum()),
+        infeasible=int(np.sum(status == 3)),
+        max_err=float(err.max()),
+        p999_err=float(np.quantile(err, 0.999)),
+        frac_err_le_1e3=float(np.mean(err <= 1e-3)),
+        frac_err_le_1e4=float(np.mean(err <= 1e-4)),
+        max_violation=float(viol.max()),
+        frac_violation_le_1e4=float(np.mean(viol <= 1e-4)),
+    )
+    print(summary)
+    return err, viol, summary
+
+
+def test_dvb_qps_match_osqp(dumped):
+    dump, x_ref, status = dumped["dvb"]
+    err, viol, s = _compare(dump, x_ref, status)
+    assert s["solved_by_osqp"] >= 1000
+    assert s["frac_err_le_1e3"] >= 0.999, s
+    assert s["max_err"] <= 5e-3, s
+    assert s["max_violation"] <= 1e-4, s
+
+
+def test_formation_qps_match_osqp(dumped):
+    """The tight-region formation QPs (regions down to zero width, the first
+    step's region often barely reachable) converge slowly for ADMM: at the
+    planner's 50 cold-started iterations about 99.8 % are within 1e-3 of OSQP
+    (docs/solver.md, "The planner's QPs"); the rest are degenerate instances
+    with errors up to a few cm/s."""
+    dump, x_ref, status = dumped["formation"]
+    err, viol, s = _compare(dump, x_ref, status)
+    assert s["solved_by_osqp"] >= 1000
+    assert s["frac_err_le_1e3"] >= 0.995, s
+    assert s["frac_err_le_1e4"] >= 0.98, s
+    assert s["max_err"] <= 0.1, s
+    assert s["frac_violation_le_1e4"] >= 0.998, s
+    assert s["max_violation"] <= 1e-2, s
+
+
+def test_dump_reproduces_the_planner(dumped):
+    """The rebuilt QPs are the planner's: re-solving them at the planner's
+    settings and warm starts gives the planner's answers."""
+    from mmpt_jax import planner
+
+    p = _params()
+    for name, settings in (
+        ("dvb", planner.dvb_settings(p)),
+        ("formation", planner.formation_settings(p)),
+    ):
+        dump = dumped[name][0]
+        sol = bq.solve_dumped(dump, settings, blocks=2)
+        n, fam = dump.family.P.shape[0], dump.family
+        x = np.clip(np.asarray(sol.x), fam.l[:, :n], fam.u[:, :n])  # the control box
+        e = np.abs(x - dump.u).max(axis=1)
+        assert np.quantile(e, 0.99) <= 1e-4, name
