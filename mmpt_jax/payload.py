@@ -32,17 +32,30 @@ iterate and solve the equality QP exactly, a few primal-dual active-set
 rounds; in the rolls the Hessian is tridiagonal and the active rows pin a
 roll or fix a step, so each solve is a backward/forward pass along the
 horizon (O(H), no dense KKT matrix). (3) Where a step has two intervals, try
-two choices (the interval nearer the relaxed roll, all top), polish each and
-keep the best. (4) Repair forward in time so that ``0 ≤ phi ≤ phi_max`` and
+three choices (the interval nearer the relaxed roll; the bottom one wherever a
+rate-limited plan can be in it, :func:`_low_where_reachable`; all top),
+polish each and keep the best. (4) Repair forward in time so that ``0 ≤ phi ≤ phi_max`` and
 ``|omega| ≤ omega_max`` hold exactly, and keep the best candidate. Rolls a
 rate-limited plan cannot reach are replaced by the nearest reachable ones,
 which makes an infeasible width sequence return the least-violation plan
 (each step's containment violation the smallest any plan can achieve),
 flagged ``feasible = False``.
 
+Edge tolerance. A vertex at most ``EDGE_TOL`` = 1e-6 m outside the DVB edge
+counts as inside; in particular *the level payload fits* step n iff
+``max_v |o_y + v_y| ≤ w_B(n)/2 + EDGE_TOL``. The reference
+(``reference.ROLL_TOL``) uses the same value. It is 8 float32 ulps of a 3 m
+width, so a DVB at full width, or a float32 rounding below it, fits on both
+sides; the decision is a rounding tie only for widths within float32
+rounding of ``2 (max_v |o_y + v_y| − EDGE_TOL)`` (there the feasible set
+jumps, and the tests accept either choice).
+
 Cost (CPU, float32, vmapped, batch 4096): ≈ 3 µs per environment at the
-default 60 iterations, about 0.5 µs for the intervals, 0.35 µs for the
-projected gradient and the rest for the polish of the two candidates.
+default 60 iterations (2.8 µs measured on 2 shared cores), about 0.5 µs for
+the intervals, 0.35 µs for the projected gradient and the rest for the
+polish of the three candidates, ≈ 0.7 µs each. Two ("near", "top": 2.0 µs)
+miss the plan that stays level through full-width steps until a narrowing
+step forces the roll (the relaxed roll rises early there).
 """
 
 from __future__ import annotations
@@ -60,11 +73,11 @@ Array = Any
 
 FEAS_TOL = 1e-4  # containment violation (m) below which a plan counts as feasible
 _GRID = 33  # grid points on [0, phi_max] for the least-violation roll (width-free)
-_GRID_TOL = 1e-7  # m; a vertex exactly on the DVB edge counts as inside
+EDGE_TOL = 1e-6  # m: a vertex this close outside the DVB edge counts as inside (legend)
 _AL_BETA = 4.0  # penalty = beta × the objective's curvature in phi
 _AL_INNER = 5  # projected-gradient steps between multiplier updates
 _POLISH = 3  # active-set rounds of the polish (each an O(H) equality-QP solve)
-_CHOICES = ("near", "top")  # interval choices polished where a step has two
+_CHOICES = ("near", "low", "top")  # interval choices polished where a step has two
 _KKT_EPS = 1e-9  # quasi-definite regularisation: the KKT matrix is never singular
 
 
@@ -166,14 +179,14 @@ def _intervals(vertices, mask, widths, offset_y, phi_max):
     the open arcs where ``cos(phi + alpha_k) > c_k``, i.e. ``phi`` within
     ``beta_k = acos(c_k)`` of ``−alpha_k`` (mod 2 pi); ``a`` is the first
     violated roll after 0, ``b`` the last before phi_max (``phi_max < 2 pi``). A vertex
-    exactly on the DVB edge (within _GRID_TOL) counts as inside.
+    within EDGE_TOL outside the DVB edge counts as inside.
 
     If the whole range fits, a = phi_max and b = 0. If not even phi_max fits
     (width below D3's w_min), b is the least-violation roll on a grid (the
     grid's half extent does not depend on the width, so it is computed once).
     """
     r, alpha, oy, cmask = _arcs(vertices, mask, offset_y)
-    bound = 0.5 * widths[:, None] + _GRID_TOL - oy  # (H, 2V)
+    bound = 0.5 * widths[:, None] + EDGE_TOL - oy  # (H, 2V)
     never = (~cmask) | (bound >= r)
     sin_b = jnp.sqrt(jnp.maximum(0.0, (r - bound) * (r + bound)))  # r sin(beta)
     beta = _angle(jax.lax.stop_gradient(sin_b), jax.lax.stop_gradient(bound))
@@ -471,6 +484,24 @@ def _choose(phi0, b, has_low, a, low, phi_max, delta):
     return jnp.where(ok, lo, jnp.where(hole, b, lo)), jnp.where(ok, hi, phi_max)
 
 
+def _low_where_reachable(phi0, lo, a, delta):
+    """Steps whose bottom interval ``[0, a]`` a rate-limited plan can be in.
+
+    ``lo`` are the relaxed lower bounds (``b`` where only the top interval
+    exists, else 0). Step n can be low iff its tightest implied lower bound,
+    ``max(phi0 − (n+1)·delta, max_s lo(s) − |n − s|·delta)``, is at most
+    a(n). Only ``lo`` and phi0 bound the rolls from below and only the
+    chosen bottom intervals from above, so these choices are jointly
+    consistent: "low" is the plan that leaves the top interval as late and
+    returns to the bottom as early as the rate allows.
+    """
+    h = lo.shape[0]
+    n = jnp.arange(h, dtype=lo.dtype)
+    gap = jnp.abs(n[:, None] - n[None, :]) * delta
+    implied = jnp.maximum(phi0 - (n + 1.0) * delta, jnp.max(lo[None, :] - gap, axis=1))
+    return implied <= a
+
+
 def _score(phi0, omega, widths, vertices, mask, offset_y, w1, w2, dt):
     """(objective, worst lateral containment violation in m) of a plan."""
     phi = _roll(phi0, omega, dt)
@@ -517,9 +548,11 @@ def plan_roll(
     omega, mu, nu = _al_pg(phi0, start, relaxed[0], relaxed[1], w1, w2, omega_max, dt, iters)
 
     # (2)+(3): where a step has two intervals, try the choices _CHOICES (the
-    # one nearer the relaxed roll, all top), polish each, keep the best.
+    # one nearer the relaxed roll, bottom where reachable, all top), polish
+    # each, keep the best.
     near = _roll(phi0, omega, dt) <= 0.5 * (a + b)
-    choices = {"near": near, "low": jnp.ones_like(near), "top": jnp.zeros_like(near)}
+    low = _low_where_reachable(phi0, relaxed[0], a, delta)
+    choices = {"near": near, "low": low, "top": jnp.zeros_like(near)}
 
     def candidate(low):
         lo, hi = _choose(phi0, b, has_low, a, low, phi_max, delta)

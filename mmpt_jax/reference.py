@@ -28,7 +28,11 @@ purpose solvers instead of the planner's fixed-iteration ones:
   best feasible plan; if no plan is feasible, each step's containment
   violation is first minimised over the rolls a rate-limited plan can reach,
   and the objective is then minimised under those violations (the planner's
-  least-violation rule);
+  least-violation rule). A vertex at most ``ROLL_TOL`` = 1e-6 m outside the
+  DVB edge counts as inside, the planner's ``payload.EDGE_TOL``: the level
+  payload fits a step iff its level excess is ≤ ROLL_TOL (``fits=`` of
+  :func:`plan_roll` overrides that decision where float32 rounding of the
+  width decides it);
 * the inverse kinematics (§2.9) is the closed form with the conventions of
   the legend of ``mmpt_jax/kinematics.py`` (θ3 = −acos(c), wrist
   roll–yaw–roll about the forearm frame); given the previous joint angles
@@ -64,7 +68,9 @@ SOLVED, SOLVED_INACCURATE, PRIMAL_INFEASIBLE = 1, 2, 3
 OSQP_EPS = 1e-8
 RHO_HOLD = 0.01  # m, theta1 held below this horizontal reach (kinematics legend)
 REACH_TOL = 1e-5  # m, an arm pose missing its grasp point by more is unreachable
-ROLL_TOL = 1e-7  # m: a vertex this close outside the DVB edge counts as inside
+# m: a vertex this close outside the DVB edge counts as inside; the level
+# payload fits step n iff its level excess is ≤ ROLL_TOL (= payload.EDGE_TOL)
+ROLL_TOL = 1e-6
 THETA5_HOLD = 0.05  # rad, theta4 held below this |theta5| (kinematics legend)
 ELBOW_FIELD_ACTIVE = 1e-3  # m/s: an elbow field above this halves the control range
 SLACK_WEIGHT = 1e6  # penalty on the slacks of a least-violation QP
@@ -388,11 +394,15 @@ def _track(phi0, targets, dt, om_max):
     return om
 
 
-def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001):
+def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None):
     """SPEC §2.5 by SLSQP from several starts. Returns phi (Hp+1,), omega (Hp,), info.
 
     A vertex within ROLL_TOL of the DVB edge counts as inside (as in the
-    planner: a level payload on a full-width DVB fits). The containment set
+    planner: a level payload on a full-width DVB fits). ``fits`` (Hp,) of
+    True / False / None, if given, decides per step whether the level
+    payload fits instead (for a level excess within rounding of ROLL_TOL):
+    that step's tolerance is raised to its level excess, or lowered just
+    below it, so that the bottom interval exists or not. The containment set
     of one step can be two intervals (the cuboid's half width first grows
     with the roll), which SLSQP cannot cross from one start: the starts track
     the lowest feasible roll of the bottom interval up to a step m and of the
@@ -402,9 +412,14 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001):
     phi0 = float(np.clip(phi0, 0.0, phi_max))
     prob = _RollProblem(geo, p, phi0, widths)
     H, delta = prob.H, dt * om_max
+    tol = np.full(H, ROLL_TOL)
+    level = prob.excess(np.zeros(H), prob.w)
+    for n, f in enumerate([None] * H if fits is None else fits):
+        if f is not None and bool(f) != (level[n] <= ROLL_TOL):
+            tol[n] = level[n] + 1e-12 if f else level[n] - 1e-9
     g = np.linspace(0.0, phi_max, grid)
     ex = prob.excess(g[None, :], prob.w[:, None])  # (H, grid)
-    ok = ex <= ROLL_TOL
+    ok = ex <= tol[:, None]
     bottom = np.where(ok[:, 0], 0.0, np.nan)
     top = np.full(H, np.nan)
     for n in range(H):
@@ -414,7 +429,7 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001):
         elif bad[-1] < grid - 1:
             i = bad[-1]
             top[n] = brentq(
-                lambda x, w=prob.w[n]: prob.excess(x, w) - ROLL_TOL, g[i], g[i + 1], xtol=1e-14
+                lambda x, w=prob.w[n], t=tol[n]: prob.excess(x, w) - t, g[i], g[i + 1], xtol=1e-14
             )
     starts = [np.zeros(H)]
     if not np.isnan(top).any():
@@ -422,10 +437,10 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001):
             tg = np.where((np.arange(H) < m) & ~np.isnan(bottom), bottom, top)
             starts.append(_track(phi0, tg, dt, om_max))
     best, best_obj = None, np.inf
-    slack = np.full(H, ROLL_TOL)
+    slack = tol
     for st in starts:
         om = prob.solve(st, slack)
-        viol = max(np.max(prob.containment(om)) - ROLL_TOL, prob.range_rate_violation(om))
+        viol = max(np.max(prob.containment(om) - slack), prob.range_rate_violation(om))
         if viol <= 1e-9 and prob.obj(om) < best_obj:
             best, best_obj = om, prob.obj(om)
     feasible = best is not None
@@ -447,7 +462,7 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001):
             e_g = prob.excess(gg, prob.w[n])
             i = int(np.argmin(e_g))
             targets[n], least[n] = (r.x, r.fun) if r.fun <= e_g[i] else (gg[i], e_g[i])
-        slack = np.maximum(least, ROLL_TOL) + 1e-9
+        slack = np.maximum(least, tol) + 1e-9
         for st in starts + [_track(phi0, targets, dt, om_max)]:
             om = prob.solve(st, slack)
             viol = max(np.max(prob.containment(om) - slack), prob.range_rate_violation(om))

@@ -172,8 +172,9 @@ def test_closed_form_intervals_match_a_dense_scan(shape):
     half = np.max(np.abs(offset + v[:, 1] * c - v[:, 2] * s), axis=1)
     tol = 2.0 * (grid[1] - grid[0]) * np.max(np.hypot(v[:, 1], v[:, 2]))  # a grid step in m
     for i, n in np.ndindex(widths.shape):
-        bad = half - widths[i, n] / 2 > 1e-7
-        assert bool(has_low[i, n]) == (not bad[0]) or abs(half[0] - widths[i, n] / 2) < 1e-6
+        bad = half - widths[i, n] / 2 > payload.EDGE_TOL
+        tie = abs(half[0] - widths[i, n] / 2 - payload.EDGE_TOL) < 5e-7  # float32 rounding
+        assert bool(has_low[i, n]) == (not bad[0]) or tie
         if bad[-1] or not bad.any():
             continue
         want_b = grid[np.nonzero(bad)[0][-1]]
@@ -278,6 +279,43 @@ def test_full_width_keeps_a_level_payload_level():
                              jnp.ones(8, bool))  # fmt: skip
     assert bool(info.feasible) and float(info.objective) == 0.0
     np.testing.assert_array_equal(phi, 0.0)
+
+
+@pytest.mark.parametrize(
+    "phi0, widths",
+    [
+        # full width, then a narrowing step: stay level, then roll at once
+        # (the relaxed roll rises early, so "near" and "top" both roll early)
+        (0.0, [W, W, W, W, W - 2.55e-5]),
+        # one float32 ulp below full width still fits level (EDGE_TOL)
+        (0.0, [W, W - 2.4e-7, W - 6.4e-6, W - 3.6e-5, W - 1.2e-4]),
+        # rolled, a long full-width run: staying on the top interval is cheaper
+        (0.07, [W, W, W, W - 1e-4, W - 1e-3]),
+        (0.07, [W, W, W, W, W]),
+    ],
+)
+def test_full_width_runs_pick_the_best_interval(phi0, widths):
+    """Steps at full width have two feasible intervals ({~0} and [0.0666, phi_max]);
+    the plan must be as cheap as the best of SLSQP started from each pattern
+    of low-then-top choices."""
+    v, m = payload.cuboid_vertices(L, W, T), jnp.ones(8, bool)
+    widths = np.asarray(widths)
+    phi, omega, info = _single(phi0, jnp.asarray(widths, jnp.float32), v, m)
+    assert bool(info.feasible)
+    vv = np.asarray(v, np.float64)
+    tol = payload.EDGE_TOL
+    starts = []
+    for first in range(HP + 1):
+        for last in range(first, HP + 1):  # top before `first`, low in between, top after
+            tgt = np.where((np.arange(HP) >= first) & (np.arange(HP) < last), 0.0, 0.07)
+            om, cur = np.zeros(HP), phi0
+            for n in range(HP):
+                om[n] = np.clip((tgt[n] - cur) / DT, -OMEGA_MAX, OMEGA_MAX)
+                cur += DT * om[n]
+            starts.append(om)
+    ref = _slsqp(phi0, widths + 2.0 * tol, vv, starts=starts)
+    assert ref is not None
+    assert float(info.objective) <= ref[0] * (1 + 1e-3) + 1e-9, (float(info.objective), ref[0])
 
 
 def test_generic_payload_with_offset_matches_slsqp():

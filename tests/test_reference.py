@@ -14,7 +14,11 @@ at the layer that made it:
   full-width DVB, a slightly rolled one does not: the cuboid's half width
   ``(W/2)cos phi + (T/2)sin phi`` first grows), so float32 width noise of
   1e-7 m could flip the optimal interval and the comparison would test
-  rounding, not the planner;
+  rounding, not the planner. The same holds for whether the level payload
+  fits at all (its level excess ≤ ``reference.ROLL_TOL`` = ``payload.EDGE_TOL``):
+  where a step's level excess is within ROLL_FIT_MARGIN of that tolerance,
+  float32 rounding decides it, and the reference is run with each decision
+  for such steps (``plan_roll(..., fits=)``), the nearest compared;
 * formation (§2.6–2.8): regions, elbow field, control limit and base controls
   with the JAX roll passed to the reference (``reference_step(..., roll=)``);
 * kinematics (§2.9): the reference's IK at the JAX planner's executed pose,
@@ -37,6 +41,8 @@ angles that do not depend on it.
 """
 
 from __future__ import annotations
+
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -135,6 +141,10 @@ AMBIGUOUS_FIELD = (
 # and after a step whose base positions differ [by up to 2e-3 m].
 BRANCH_MARGIN_IK = 1e-5
 BRANCH_MARGIN_STEP = 1e-2
+# Whether the level payload fits a step (level excess ≤ reference.ROLL_TOL)
+# is rounding's where the excess is this close to the tolerance: float32
+# rounds a 3 m width by 1.2e-7 m and the planner's bound w/2 + tol by as much.
+ROLL_FIT_MARGIN = 5e-7
 
 _step = jax.jit(planner.plan_step)
 _init = jax.jit(planner.initial_state)
@@ -170,6 +180,7 @@ class Compare:
             "arm_branch_ambiguous": 0,
             "wrist_branch_ambiguous": 0,
             "theta_step_branch_ambiguous": 0,
+            "roll_fit_ambiguous": 0,
         }
         self.max_iter = 0  # robot-steps where the JAX ADMM reports MAX_ITER
 
@@ -226,7 +237,7 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
     pp = reference._p(ref_params)
     geo = reference.Geometry(pp, int(mask.sum()), mask.shape[0])
     w_j = np.asarray(dv.w, float)[1 : d.payload_horizon + 1]
-    phi_r, om_r, info = reference.plan_roll(geo, pp, float(state.phi), w_j)
+    phi_r, om_r, info = _reference_roll(geo, pp, float(state.phi), w_j, phi_j, cmp)
     cmp.check("phi", _diff(phi_j, phi_r), TOL_PHI, i)
     cmp.check("omega", _diff(om_j, om_r), TOL_OMEGA, i)
     obj_j, obj_r = float(rec.roll_info.objective), info["objective"]
@@ -313,6 +324,28 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
         cmp.check("theta(IK)", err, TOL_IK, i)
         cmp.require("reachable", ok == bool(rec.reachable[k]), i, f"robot {k}")
     return rr
+
+
+def _reference_roll(geo, pp, phi0, widths, phi_j, cmp):
+    """The reference roll on the JAX widths; where whether the level payload
+    fits a step is a rounding tie (ROLL_FIT_MARGIN), with each decision for
+    such steps, the one nearest the JAX plan."""
+    prob = reference._RollProblem(geo, pp, phi0, widths)
+    level = prob.excess(np.zeros(len(widths)), prob.w)
+    tie = np.nonzero(np.abs(level - reference.ROLL_TOL) <= ROLL_FIT_MARGIN)[0]
+    out = reference.plan_roll(geo, pp, phi0, widths)
+    if len(tie) == 0:
+        return out
+    cmp.skipped["roll_fit_ambiguous"] += 1
+    best = out
+    for bits in itertools.product((False, True), repeat=len(tie)):
+        fits = [None] * len(widths)
+        for n, f in zip(tie, bits):
+            fits[n] = f
+        cand = reference.plan_roll(geo, pp, phi0, widths, fits=fits)
+        if _diff(phi_j, cand[0]).max() < _diff(phi_j, best[0]).max():
+            best = cand
+    return best
 
 
 def _same_wrist(theta):
@@ -512,14 +545,6 @@ def test_ik_branches_match_reference(params):
     assert min(held.values()) >= 30, held
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "known: with the target close behind a K = 6 team the formation ADMM "
-        "(Dims.formation_iters = 25) stops at MAX_ITER on about a third of the "
-        "robot-steps whose QP OSQP solves; executed controls then differ by up to ~1 m/s"
-    ),
-)
 def test_formation_admm_converges_where_osqp_does(params):
     hard_turn = (
         dict(target=(-2.0, 1.5), n_robots=6, static=[((3.0, 3.0), 0.5)], dynamic=[]),
