@@ -141,7 +141,8 @@ def summary_line(name: str, s: dict) -> str:
         f"{name}: K={s['robots']}, {s['steps']} steps; collisions "
         + ", ".join(f"{k}={v}" for k, v in coll.items())
         + f"; min clearance {worst[0]:.3f} m ({worst[1]}); "
-        f"tracking {s['tracking_error_mean']:.2f} m, target lost {100 * s['target_lost_fraction']:.1f} %; r_B {s['r_B']['min']:.3f}–"
+        f"tracking {s['tracking_error_mean']:.2f} m, "
+        f"target lost {100 * s['target_lost_fraction']:.1f} %; r_B {s['r_B']['min']:.3f}–"
         f"{s['r_B']['max']:.3f} m; unreachable steps {s['ik_unreachable_steps']}; "
         f"max joint speed {s['max_joint_speed']:.2f} rad/s; "
         f"plan p50 {s['plan_time_ms']['p50']:.2f} ms"

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from typing import Any, NamedTuple
 
 import jax
@@ -490,33 +489,3 @@ def test_summarize_batch_distributions():
     assert s["min_clearance"]["base_base"]["min"] == pytest.approx(-0.5)
     assert s["min_clearance"]["payload_dynamic"]["finite"] == 1  # env b has none
     assert s["qp_status"]["dvb"] == {"solved": 8}
-
-
-# --- END-TO-END: scenario -> planner -> world -> metrics (opt-in) ----------------------
-# Needs the finished planner and compiles the whole step (~20 s), so it runs only
-# with MMPT_E2E=1; the closed-loop tests of the rollout module cover it in CI.
-
-
-@pytest.mark.skipif(not os.environ.get("MMPT_E2E"), reason="opt-in: set MMPT_E2E=1")
-def test_end_to_end_paper_closed_loop():
-    from mmpt_jax import planner, scenarios, system, world
-
-    init = scenarios.to_arrays(scenarios.get_scenario("paper"))
-    params, env0 = init.params, init.env
-    sys = system.make_system(params, env0.robot_mask)
-
-    def step(carry, key):
-        state, w = carry
-        new, record = planner.plan_step(params, world.perceive(w, env0), state)
-        w = world.world_step(w, key, new.x_B, params.dt)
-        m = metrics.step_metrics(params, sys, world.perceive(w, env0), state, new, record)
-        return (new, w), m
-
-    state0 = planner.initial_state(params, env0, init.x_B0, init.psi_B0)
-    keys = jax.random.split(jax.random.key(0), 40)
-    _, ms = jax.jit(lambda s, w: jax.lax.scan(step, (s, w), keys))(state0, init.world)
-    summary = metrics.summarize(ms, dt=0.1, plan_time_ms=np.ones(40))
-    assert summary["steps"] == 40 and summary["nonfinite_steps"] == 0
-    assert summary["collisions"]["payload_static"] == 0
-    assert summary["collisions"]["base_base"] == 0
-    json.dumps(summary)

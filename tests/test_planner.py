@@ -70,7 +70,9 @@ def test_vmap_equals_a_loop(params):
         s_i = jax.tree_util.tree_map(lambda x, i=i: x[i], state)
         one, _ = STEP_1(params, env, s_i)
         got = jax.tree_util.tree_map(lambda x, i=i: x[i], batched)
-        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got), strict=True):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got), strict=True
+        ):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
 
 

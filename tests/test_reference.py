@@ -340,7 +340,7 @@ def _reference_roll(geo, pp, phi0, widths, phi_j, cmp):
     best = out
     for bits in itertools.product((False, True), repeat=len(tie)):
         fits = [None] * len(widths)
-        for n, f in zip(tie, bits):
+        for n, f in zip(tie, bits, strict=True):
             fits[n] = f
         cand = reference.plan_roll(geo, pp, phi0, widths, fits=fits)
         if _diff(phi_j, cand[0]).max() < _diff(phi_j, best[0]).max():
