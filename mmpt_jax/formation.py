@@ -12,7 +12,8 @@ QP is written in the frame of the DVB's next yaw, where they become plain
 state bounds (``body_frame_bounds``). ``x_ref,k(n)`` is the region's centre.
 The formation MPC of robot k (§2.8) tracks it under
 ``x_k(n+1) = x_k(n) + dt (u_k(n) + f_k)`` with the elbow repulsion ``f_k``
-(§2.7) held constant; its control box is halved while ``f_k`` is non-zero. Everything is written for one robot and vmapped over k.
+(§2.7) held constant; its control box is halved while ``f_k`` is non-zero.
+Everything is written for one robot and vmapped over k.
 """
 
 from __future__ import annotations
