@@ -477,7 +477,6 @@ def _osqp_rows(fam: Family, ref) -> tuple[list[dict], float]:
     return rows, rate
 
 
-PLANNER_ITERS = dict(dvb_iters=20, formation_iters=50)  # docs/solver.md, "The planner's QPs"
 
 
 def _quiet(fn, *args, **kw):
@@ -505,7 +504,7 @@ def _planner_rows(quick: bool) -> list[dict]:
     from mmpt_jax import qp as Q
     from mmpt_jax.params import Params
 
-    p = Params().with_dims(**PLANNER_ITERS).as_arrays()
+    p = Params().as_arrays()
     count, steps = (16, 8) if quick else (128, 32)
     dumps = planner_qps(count=count, steps=steps, seed=0, params=p)
     rows = []
@@ -691,7 +690,7 @@ def _planner_settings() -> dict:
     from mmpt_jax import planner
     from mmpt_jax.params import Params
 
-    p = Params().with_dims(**PLANNER_ITERS).as_arrays()
+    p = Params().as_arrays()
     return dict(dvb=planner.dvb_settings(p), formation=planner.formation_settings(p))
 
 

@@ -84,9 +84,7 @@ def formation_settings(params: Params) -> qp.Settings:
     the previous step's duals (diverged when it was infeasible) hurt."""
     it, n = params.dims.formation_iters, 2 * (params.dims.formation_horizon + 1)
     rho = jnp.concatenate([jnp.full(n, 1.0), jnp.full(n, 5.0)])
-    return qp.Settings(
-        iters=it, rho=rho, row_rho=False, check_every=it, warm_starting=False
-    )
+    return qp.Settings(iters=it, rho=rho, row_rho=False, check_every=it, warm_starting=False)
 
 
 def _pad_to(x, n: int):

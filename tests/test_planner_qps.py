@@ -20,13 +20,12 @@ from mmpt_jax import bench_qp as bq
 
 ENVS, STEPS = 64, 20  # 1280 DVB and ~5000 formation instances
 # The iteration counts docs/solver.md recommends (Dims defaults once adopted).
-ITERS = dict(dvb_iters=20, formation_iters=50)
 
 
 def _params():
     from mmpt_jax.params import Params
 
-    return Params().with_dims(**ITERS).as_arrays()
+    return Params().as_arrays()
 
 
 def _osqp_quiet(fam):
