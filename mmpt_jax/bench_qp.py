@@ -297,30 +297,6 @@ class PlannerQPs:
     step: np.ndarray
 
 
-def random_envs(count: int, dims, seed: int = 0, k_range=(2, None)):
-    """Random environments around a DVB at the origin (as tests/test_planner.py)."""
-    from mmpt_jax.types import make_env
-
-    rng = np.random.default_rng(seed)
-    k_hi = k_range[1] or dims.k_max
-    envs, starts = [], []
-    for _ in range(count):
-        k = int(rng.integers(k_range[0], k_hi + 1))
-        target = rng.uniform(-8, 8, 2)
-        static = [
-            (tuple(rng.uniform(-10, 10, 2)), float(rng.uniform(0.2, 1.0)))
-            for _ in range(rng.integers(0, dims.n_static + 1))
-        ]
-        static = [(c, r) for c, r in static if np.hypot(*c) > 2.2 + r + 0.3]
-        dynamic = [
-            (tuple(rng.uniform(-10, 10, 2)), tuple(rng.uniform(-1, 1, 2)), 0.4)
-            for _ in range(rng.integers(0, dims.n_dynamic + 1))
-        ]
-        envs.append(make_env(dims, target, k, static, dynamic))
-        starts.append(float(rng.uniform(-np.pi, np.pi)))
-    return envs, starts
-
-
 def _planner_qp_builders():
     """jit(vmap) builders of the DVB and formation QPs exactly as plan_step makes them."""
     import jax
@@ -366,6 +342,8 @@ def planner_qps(count: int = 64, steps: int = 20, seed: int = 0, params=None, k_
     from mmpt_jax.qp import QP
 
     p = params if params is not None else Params().as_arrays()
+    from mmpt_jax.benchtools import random_envs
+
     envs, starts = random_envs(count, p.dims, seed, k_range)
     env = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *envs)
     init = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
