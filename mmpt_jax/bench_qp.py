@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mmpt_jax.benchtools import write_atomic
+
 DVB = dict(n_steps=13, dt=0.1, w_u=0.5, w_x=1.0, u_max=2.0, x_max=30.0, f_max=2.5)
 FORMATION = dict(n_steps=6, dt=0.1, w_u=0.1, w_x=5.0, u_max=4.0, x_max=30.0)
 
@@ -455,8 +457,6 @@ def _osqp_rows(fam: Family, ref) -> tuple[list[dict], float]:
     return rows, rate
 
 
-
-
 def _quiet(fn, *args, **kw):
     """Call fn with the C-level stdout (OSQP's polishing chatter) silenced."""
     import sys
@@ -535,6 +535,16 @@ def _planner_rows(quick: bool) -> list[dict]:
     return rows
 
 
+def _format_rows(rows, cols) -> list[str]:
+    """Markdown lines of ``rows`` with ``(key, format)`` columns (blank if missing)."""
+    lines = ["| " + " | ".join(c for c, _ in cols) + " |", "|" + " --- |" * len(cols)]
+    for row in rows:
+        lines.append(
+            "| " + " | ".join(f.format(row[c]) if c in row else "" for c, f in cols) + " |"
+        )
+    return lines
+
+
 def _markdown(report: dict) -> str:
     cols = [
         ("family", "{}"),
@@ -549,10 +559,7 @@ def _markdown(report: dict) -> str:
         ("p999_err", "{:.1e}"),
         ("max_violation", "{:.1e}"),
     ]
-    lines = ["| " + " | ".join(c for c, _ in cols) + " |", "|" + " --- |" * len(cols)]
-    for row in report["speed"]:
-        cells = [fmt.format(row[c]) if c in row else "" for c, fmt in cols]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines = _format_rows(report["speed"], cols)
     out = [f"# QP benchmark ({report['machine']})", "", *lines, ""]
     out.append(f"Dense matmul peak in this run: {report['matmul_gflops']:.0f} GFLOP/s. ")
     out.append(f"Settings: {report['settings']}.")
@@ -588,20 +595,12 @@ def _markdown(report: dict) -> str:
         ("max_violation", "{:.1e}"),
         ("infeasible_ref", "{}"),
     ]
-    out += ["| " + " | ".join(k for k, _ in keys) + " |", "|" + " --- |" * len(keys)]
-    for row in report.get("planner", []):
-        out.append("| " + " | ".join(f.format(row[k]) if k in row else "" for k, f in keys) + " |")
+    out += _format_rows(report.get("planner", []), keys)
     for name, text in report.get("planner_settings", {}).items():
         out += ["", f"{name}: `{text}`"]
     if report["peers"]:
         out += ["", f"Peers importable: {', '.join(report['peers'])} (not benchmarked here)."]
     return "\n".join(out) + "\n"
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def run(quick: bool = False) -> dict:
@@ -707,8 +706,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     text = _markdown(report)
-    _write_atomic(out / "bench_qp.json", json.dumps(report, indent=2))
-    _write_atomic(out / "bench_qp.md", text)
+    write_atomic(out / "bench_qp.json", json.dumps(report, indent=2))
+    write_atomic(out / "bench_qp.md", text)
     print(text)
     return 0
 
