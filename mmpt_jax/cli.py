@@ -32,6 +32,35 @@ def _simulate(args: argparse.Namespace, rest: list[str]) -> int:
     return simulate.main(rest)
 
 
+def _sweep(args: argparse.Namespace, rest: list[str]) -> int:
+    from mmpt_jax import sweep
+
+    return sweep.main(rest)
+
+
+def _report(args: argparse.Namespace, rest: list[str]) -> int:
+    from mmpt_jax import report
+
+    return report.main(rest)
+
+
+def _tune(args: argparse.Namespace, rest: list[str]) -> int:
+    from mmpt_jax import tune
+
+    return tune.main(rest)
+
+
+SUBCOMMANDS = {
+    "simulate": (
+        _simulate,
+        "run a scenario in closed loop and write summary, trajectory and pictures",
+    ),
+    "sweep": (_sweep, "run a parameter sweep (SWEEP.toml) over randomised environments"),
+    "report": (_report, "rebuild a sweep's report.md and plots from its stored cells"),
+    "tune": (_tune, "tune the planner's weights by gradient descent through the closed loop"),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mmpt",
@@ -47,13 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("what", choices=["qp", "step"])
     b.set_defaults(func=_bench)
-    s = sub.add_parser(
-        "simulate",
-        help="run a scenario in closed loop and write summary, trajectory and pictures; "
-        "run 'mmpt simulate --help' for options",
-        add_help=False,
-    )
-    s.set_defaults(func=_simulate)
+    for name, (func, text) in SUBCOMMANDS.items():
+        s = sub.add_parser(
+            name, help=f"{text}; run 'mmpt {name} --help' for options", add_help=False
+        )
+        s.set_defaults(func=func)
     return p
 
 
