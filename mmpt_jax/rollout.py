@@ -62,10 +62,29 @@ def closed_loop_step(params: Params, env0: Env, carry, key, records: bool):
     return (new, w_new), out
 
 
-def rollout(params: Params, env0: Env, world0, state0: State, key, steps: int, records=False):
-    """``steps`` closed-loop steps from (state0, world0); returns (carry, Trace)."""
-    keys = jax.random.split(key, steps)
-    body = lambda c, k: closed_loop_step(params, env0, c, k, records)
+def rollout(
+    params: Params,
+    env0: Env,
+    world0,
+    state0: State,
+    key,
+    steps: int,
+    records=False,
+    emit: Callable | None = None,
+    start=0,
+):
+    """``steps`` closed-loop steps from (state0, world0); returns (carry, Trace).
+
+    Step ``i`` (counted from ``start``, which may be traced) draws its world
+    noise from ``fold_in(key, i)``, so a run cut into chunks is the same run.
+    ``emit``, if given, maps each step's :class:`Trace` to what the scan keeps
+    (a sweep keeps metrics and a compact trajectory, not the warm starts)."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(start + jnp.arange(steps))
+
+    def body(c, k):
+        c, out = closed_loop_step(params, env0, c, k, records)
+        return c, (out if emit is None else emit(out))
+
     return jax.lax.scan(body, (state0, world0), keys)
 
 
@@ -75,7 +94,7 @@ def start(params: Params, env0: Env, world0, x_B0, psi_B0) -> State:
 
 
 def _batch_axes(params_batched: bool):
-    return (0 if params_batched else None, 0, 0, 0, 0)
+    return (0 if params_batched else None, 0, 0, 0, 0, None)
 
 
 def _shard(tree, n_dev: int):
@@ -90,7 +109,7 @@ def _shard(tree, n_dev: int):
 class Runner:
     """Compiled closed-loop runs, chunked so that progress can be reported.
 
-    ``run(init, keys, steps, records, progress)`` runs one environment (init
+    ``run(init, keys, steps, records, progress, emit)`` runs one environment (init
     unbatched, ``keys`` one key) or a batch (init with a leading axis B, ``keys``
     (B,)). Parameters may be shared (unbatched) or per environment. A batch is
     sharded over all local devices when B divides evenly. Each program is
@@ -103,12 +122,12 @@ class Runner:
         self.compile_s = 0.0
         self._compiled: dict = {}
 
-    def _program(self, key, args, steps: int, records: bool):
+    def _program(self, key, args, steps: int, records: bool, emit: Callable | None):
         if key not in self._compiled:
             batched, params_batched = key[:2]
 
-            def one(p, e, w, s, k):
-                return rollout(p, e, w, s, k, steps, records)
+            def one(p, e, w, s, k, start):
+                return rollout(p, e, w, s, k, steps, records, emit, start)
 
             f = jax.vmap(one, in_axes=_batch_axes(params_batched)) if batched else one
             t0 = time.perf_counter()
@@ -116,7 +135,15 @@ class Runner:
             self.compile_s += time.perf_counter() - t0
         return self._compiled[key]
 
-    def run(self, init, keys, steps: int, records=False, progress: Callable | None = None):
+    def run(
+        self,
+        init,
+        keys,
+        steps: int,
+        records=False,
+        progress: Callable | None = None,
+        emit: Callable | None = None,
+    ):
         params, env0, w, x_B0, psi_B0 = init
         batched = jnp.ndim(psi_B0) == 1
         params_batched = batched and jnp.ndim(params.dt) == 1
@@ -134,13 +161,11 @@ class Runner:
         traces, done = [], 0
         while done < steps:
             n = min(self.chunk, steps - done)
-            fold = lambda k, done=done: jax.random.fold_in(k, done)
-            chunk_keys = jax.vmap(fold)(keys) if batched else fold(keys)
-            args = (params, env0, w, state, chunk_keys)
+            args = (params, env0, w, state, keys, np.int32(done))
             leaves, treedef = jax.tree_util.tree_flatten(args)
             sig = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
-            key = (batched, params_batched, n, records, sig)
-            program = self._program(key, args, n, records)
+            key = (batched, params_batched, n, records, emit, sig)
+            program = self._program(key, args, n, records, emit)
             (state, w), trace = program(*args)
             traces.append(jax.device_get(trace))
             done += n

@@ -60,6 +60,13 @@ def parser() -> argparse.ArgumentParser:
         default=0.5,
         help="with --batch: obstacle position jitter of the variants (m, default 0.5)",
     )
+    ap.add_argument("--params", help="a planner-parameter file (mmpt tune's output)")
+    ap.add_argument(
+        "--replay",
+        nargs=3,
+        metavar=("DIR", "CELL", "ENV"),
+        help="rerun environment ENV of cell CELL of the sweep in DIR, with pictures",
+    )
     ap.add_argument("--no-pictures", action="store_true", help="skip the pictures")
     ap.add_argument("--no-animation", action="store_true", help="skip the GIF/MP4")
     return ap
@@ -149,21 +156,67 @@ def summary_line(name: str, s: dict) -> str:
     )
 
 
+def _replayed(args: argparse.Namespace):
+    """(scenario, seed, dims, stored row) of ``--replay DIR CELL ENV``."""
+    from mmpt_jax import sweep
+
+    clash = [
+        flag
+        for flag, used in (
+            ("--scenario", args.scenario != "paper"),
+            ("--seed", args.seed is not None),
+            ("--batch", args.batch > 1),
+            ("--params", args.params is not None),
+        )
+        if used
+    ]
+    if clash:
+        raise SimulateError(f"--replay takes its setting from the sweep; drop {', '.join(clash)}")
+    try:
+        return sweep.replay_setup(*args.replay)
+    except (sweep.SweepError, sweep.ScenarioError) as e:
+        raise SimulateError(str(e)) from None
+
+
+def _scenario(args: argparse.Namespace):
+    """(scenario, seed, dims, stored row) from the command line."""
+    from mmpt_jax import paramfile, scenarios
+
+    if args.replay:
+        return _replayed(args)
+    try:
+        sc = scenarios.get_scenario(args.scenario)
+        if args.params:
+            sc = paramfile.apply(sc, paramfile.load(args.params), args.params)
+    except scenarios.ScenarioError as e:
+        raise SimulateError(str(e)) from None
+    except FileNotFoundError:
+        raise SimulateError(f"scenario file not found: {args.scenario}") from None
+    return sc, (sc.seed if args.seed is None else args.seed), None, None
+
+
+def _stored_line(row: dict) -> str:
+    from mmpt_jax.metrics import CLEARANCE_KEYS
+
+    coll = ", ".join(f"{k}={int(row[f'collisions.{k}'])}" for k in CLEARANCE_KEYS)
+    return (
+        f"stored in the sweep: collisions {coll}; min clearance {row['min_clearance']:.3f} m; "
+        f"tracking {row['tracking_error_mean']:.2f} m, "
+        f"target lost {100 * row['target_lost_fraction']:.1f} %"
+    )
+
+
 def run(args: argparse.Namespace) -> dict:
     import jax
     from tqdm import tqdm
 
     from mmpt_jax import metrics, rollout, scenarios, system
 
-    try:
-        sc = scenarios.get_scenario(args.scenario)
-    except scenarios.ScenarioError as e:
-        raise SimulateError(str(e)) from None
-    except FileNotFoundError:
-        raise SimulateError(f"scenario file not found: {args.scenario}") from None
+    sc, seed, dims, stored = _scenario(args)
     steps = args.steps or sc.steps
-    seed = sc.seed if args.seed is None else args.seed
-    out = args.out or Path("results") / "simulate" / sc.name
+    replay = args.replay is not None
+    default_out = Path("results") / ("replay" if replay else "simulate") / sc.name
+    out = args.out or default_out
     batched = args.batch > 1
     if batched:
         scs = variants(sc, args.batch, seed, args.jitter)
@@ -176,7 +229,7 @@ def run(args: argparse.Namespace) -> dict:
         init = init._replace(params=p0) if same else init
         keys = jax.random.split(jax.random.key(seed), args.batch)
     else:
-        init = scenarios.to_arrays(sc)
+        init = scenarios.to_arrays(sc, dims)
         keys = jax.random.key(seed)
     runner = rollout.Runner(chunk=min(100, steps))
     with tqdm(total=steps, desc=f"{sc.name}", unit="step", file=sys.stderr) as bar:
@@ -211,6 +264,8 @@ def run(args: argparse.Namespace) -> dict:
             single = rollout.Runner(chunk=min(100, steps)).run(init0, keys[0], steps, records=True)
         written += plots.plot_all(single, env0, params0, sys0, out, animate=not args.no_animation)
     print(summary_line(sc.name, summary))
+    if stored is not None:
+        print(_stored_line(stored))
     for p in written:
         print(f"  wrote {p}")
     return summary

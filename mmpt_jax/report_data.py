@@ -1,0 +1,380 @@
+"""Reading a sweep directory and the per-cell statistics of its report.
+
+Legend. A sweep directory (written by :mod:`mmpt_jax.sweep`) holds
+``sweep.json`` (the grid: ``axes`` in order, ``cells`` with their axis
+``values``) and, per finished cell, ``cells/<id>.csv`` (one row per
+environment: collisions and minimum clearance per type of
+:data:`mmpt_jax.metrics.CLEARANCE_KEYS`, ``success``, tracking, DVB scale
+``r_B`` and roll ``phi`` usage, IK, solver health), ``cells/<id>.json``
+(timing) and ``cells/<id>.worst.npz`` (trajectories of the cell's worst
+environments). A cell counts as finished only when all three exist.
+
+:func:`load` reads them (and nothing else) into a :class:`Sweep`, refusing a
+missing, foreign or corrupt directory with a one-line :class:`ReportError`;
+:func:`cell_table` turns each finished cell into one row of statistics:
+rates with Wilson 95 % intervals, clearance median and 5th percentile and
+mean tracking error with percentile-bootstrap 95 % intervals
+(:mod:`mmpt_jax.stats`), limit usage, solver health and the cell's timing;
+:func:`rank_worst` orders environments from worst to best.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mmpt_jax import stats
+from mmpt_jax.metrics import CLEARANCE_KEYS
+from mmpt_jax.report_plots import value_text
+
+CONFIDENCE = 0.95
+RESAMPLES = 2000  # bootstrap resamples per statistic
+BOOT_SEED = 0
+SUCCESS_FLOOR = 0.95  # the findings say where success first falls below this
+WORST_COUNT = 5
+LAYERS = ("dvb", "formation", "roll")
+RESIDUAL_LAYERS = ("dvb", "formation")
+# Columns every cell CSV must have; any other listed column may be absent (its
+# numbers then read "–").
+REQUIRED = (
+    "env",
+    "seed",
+    "success",
+    "collided",
+    "min_clearance",
+    *(f"collisions.{t}" for t in CLEARANCE_KEYS),
+)
+
+
+class ReportError(Exception):
+    """A sweep directory that cannot be reported on: one line for the user."""
+
+
+# --- reading the stored files ---------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A sweep directory as stored: its grid, and the finished cells' files.
+
+    | field    | meaning                                                        |
+    |----------|----------------------------------------------------------------|
+    | out_dir  | the directory                                                  |
+    | meta     | sweep.json                                                     |
+    | axes     | axis name -> its values, in sweep.json's order                 |
+    | cells    | sweep.json's cells (id, values, label), in order               |
+    | frames   | finished cell id -> its CSV (one row per environment)          |
+    | timing   | finished cell id -> its json                                   |
+    """
+
+    out_dir: Path
+    meta: dict
+    axes: dict
+    cells: list
+    frames: dict
+    timing: dict
+
+    @property
+    def finished(self) -> list[dict]:
+        return [c for c in self.cells if c["id"] in self.frames]
+
+    @property
+    def missing(self) -> list[dict]:
+        return [c for c in self.cells if c["id"] not in self.frames]
+
+    def cell_path(self, cell_id: str, suffix: str) -> Path:
+        return self.out_dir / "cells" / f"{cell_id}{suffix}"
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ReportError(f"{path}: not valid JSON ({e.msg}, line {e.lineno})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ReportError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+
+
+def _check_meta(meta, path: Path) -> tuple[dict, list]:
+    if not isinstance(meta, dict):
+        raise ReportError(f"{path}: expected a JSON object, got {type(meta).__name__}")
+    axes, cells = meta.get("axes"), meta.get("cells")
+    if not isinstance(axes, dict) or not axes:
+        raise ReportError(f"{path}: 'axes' must be a non-empty object of axis -> values")
+    for name, values in axes.items():
+        if not isinstance(values, list) or not values:
+            raise ReportError(f"{path}: axes.{name} must be a non-empty list of values")
+    if not isinstance(cells, list):
+        raise ReportError(f"{path}: 'cells' must be a list")
+    for i, c in enumerate(cells):
+        ok = isinstance(c, dict) and isinstance(c.get("id"), str) and c["id"]
+        if not ok or "/" in c["id"] or not isinstance(c.get("values"), dict):
+            raise ReportError(f"{path}: cells[{i}] needs an 'id' (a file name) and 'values'")
+        if set(c["values"]) != set(axes):
+            raise ReportError(f"{path}: cells[{i}].values must name exactly the axes {list(axes)}")
+    return axes, cells
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    try:
+        frame = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ReportError(f"{path}: unreadable CSV ({first})") from None
+    lacking = [c for c in REQUIRED if c not in frame.columns]
+    if lacking:
+        raise ReportError(f"{path}: missing column(s) {', '.join(lacking)}")
+    for col in frame.columns:
+        try:
+            frame[col] = pd.to_numeric(frame[col])
+        except (ValueError, TypeError):
+            raise ReportError(f"{path}: column {col!r} is not numeric") from None
+    return frame
+
+
+def load(out_dir: Path) -> Sweep:
+    """Read a sweep directory (only its stored files); :class:`ReportError`
+    for a missing, foreign or corrupt one."""
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        raise ReportError(f"{out_dir}: no such directory")
+    meta_path = out_dir / "sweep.json"
+    if not meta_path.is_file():
+        raise ReportError(f"{out_dir}: not a sweep directory (no sweep.json)")
+    meta = _read_json(meta_path)
+    axes, cells = _check_meta(meta, meta_path)
+    frames, timing = {}, {}
+    for c in cells:
+        paths = [out_dir / "cells" / f"{c['id']}{s}" for s in (".csv", ".json", ".worst.npz")]
+        if not all(p.is_file() for p in paths):
+            continue
+        frames[c["id"]] = _read_csv(paths[0])
+        timing[c["id"]] = _read_json(paths[1])
+        if not isinstance(timing[c["id"]], dict):
+            raise ReportError(f"{paths[1]}: expected a JSON object")
+    return Sweep(out_dir, meta, axes, cells, frames, timing)
+
+
+# --- per-cell statistics -----------------------------------------------------------------
+
+
+def column(frame: pd.DataFrame, name: str) -> np.ndarray:
+    """A column as float64 (all NaN if the CSV lacks it)."""
+    if name not in frame.columns:
+        return np.full(len(frame), np.nan)
+    return frame[name].to_numpy(float)
+
+
+def _rate(out: dict, key: str, events: np.ndarray, n: int):
+    """Store the Wilson interval of the share of environments with ``events``."""
+    k = int(np.sum(events)) if not np.all(np.isnan(events)) else None
+    p, lo, hi = stats.wilson(k, n, CONFIDENCE) if k is not None else (np.nan,) * 3
+    out[key], out[f"{key}_lo"], out[f"{key}_hi"] = p, lo, hi
+
+
+def _boot(out: dict, key: str, values: np.ndarray, statistic):
+    est, lo, hi = stats.bootstrap_ci(values, statistic, CONFIDENCE, RESAMPLES, BOOT_SEED)
+    out[key], out[f"{key}_lo"], out[f"{key}_hi"] = est, lo, hi
+
+
+def _nanstat(fn, x: np.ndarray) -> float:
+    x = stats.finite(x)
+    return float(fn(x)) if x.size else np.nan
+
+
+def _safety(frame: pd.DataFrame, out: dict):
+    n = len(frame)
+    _rate(out, "success", column(frame, "success") > 0, n)
+    _rate(out, "collided", column(frame, "collided") > 0, n)
+    for t in CLEARANCE_KEYS:
+        _rate(out, f"coll.{t}", column(frame, f"collisions.{t}") > 0, n)
+    clearance = column(frame, "min_clearance")
+    out["clear_finite"] = int(np.isfinite(clearance).sum())
+    _boot(out, "clear_med", clearance, stats.median)
+    _boot(out, "clear_p5", clearance, stats.p5)
+    _boot(out, "track", column(frame, "tracking_error_mean"), stats.mean)
+    _rate(out, "lost", _nan_events(frame, "target_lost_fraction"), n)
+    _rate(out, "ik", _nan_events(frame, "ik_unreachable_steps"), n)
+    _rate(out, "outside_dvb", _nan_events(frame, "payload_outside_dvb_steps"), n)
+    _rate(out, "nonfinite", _nan_events(frame, "nonfinite_steps"), n)
+    out["joint_speed_max"] = _nanstat(np.max, column(frame, "max_joint_speed"))
+
+
+def _nan_events(frame: pd.DataFrame, name: str) -> np.ndarray:
+    """``column > 0`` per environment, all NaN if the column is absent."""
+    x = column(frame, name)
+    return np.where(np.isnan(x), np.nan, x > 0)
+
+
+def _usage(frame: pd.DataFrame, out: dict):
+    """r_B usage (r_max − min r_B)/(r_max − r_min) and roll usage phi_max/phi_limit."""
+    r_min, r_max = column(frame, "r_min"), column(frame, "r_max")
+    span = np.where(r_max > r_min, r_max - r_min, np.nan)
+    r_use = (r_max - column(frame, "r_B.min")) / span
+    limit = column(frame, "phi_limit")
+    roll_use = column(frame, "phi_max") / np.where(limit > 0, limit, np.nan)
+    for key, x in (("rB_use", r_use), ("roll_use", roll_use)):
+        out[f"{key}_mean"] = _nanstat(np.mean, x)
+        out[f"{key}_max"] = _nanstat(np.max, x)
+
+
+def _solver(frame: pd.DataFrame, out: dict):
+    for layer in LAYERS:
+        solves = np.nansum(column(frame, f"{layer}.solves"))
+        for what in ("infeasible", "not_converged"):
+            bad = np.nansum(column(frame, f"{layer}.{what}"))
+            out[f"{layer}.{what}"] = bad / solves if solves > 0 else np.nan
+    for layer in RESIDUAL_LAYERS:
+        out[f"{layer}.res_p50"] = _nanstat(np.median, column(frame, f"{layer}.prim_res_p50"))
+        out[f"{layer}.res_p99"] = _nanstat(np.max, column(frame, f"{layer}.prim_res_p99"))
+
+
+def number(d: dict, *keys) -> float:
+    for k in keys:
+        d = d.get(k) if isinstance(d, dict) else None
+    return float(d) if isinstance(d, int | float) and not isinstance(d, bool) else np.nan
+
+
+def _timing(t: dict, dt: float, out: dict):
+    out["compile_s"] = number(t, "compile_s")
+    out["run_s"] = number(t, "run_s")
+    out["loop_env_steps_per_s"] = number(t, "env_steps_per_s")
+    out["lat_p50"] = number(t, "latency_ms", "p50")
+    out["lat_p99"] = number(t, "latency_ms", "p99")
+    out["throughput"] = number(t, "throughput_env_steps_per_s")
+    out["us_robot_step"] = number(t, "time_per_robot_step_us")
+    margin = number(t, "realtime_margin")
+    if np.isnan(margin) and out["lat_p50"] > 0:
+        margin = dt / (out["lat_p50"] * 1e-3)
+    out["margin"] = margin
+
+
+def cell_table(sweep: Sweep) -> pd.DataFrame:
+    """One row per finished cell (sweep order): ``cell``, ``label``, one
+    ``axis.<name>`` column per axis, ``n`` and the statistics (a rate or
+    bootstrap statistic ``x`` comes with ``x_lo`` and ``x_hi``)."""
+    rows = []
+    dt = number(sweep.meta, "dt")
+    for order, c in enumerate(sweep.finished):
+        frame, t = sweep.frames[c["id"]], sweep.timing[c["id"]]
+        out = {"cell": c["id"], "label": cell_label(c), "order": order, "n": len(frame)}
+        out.update({f"axis.{a}": c["values"][a] for a in sweep.axes})
+        _safety(frame, out)
+        _usage(frame, out)
+        _solver(frame, out)
+        _timing(t, number(t, "dt") if "dt" in t else dt, out)
+        rows.append(out)
+    return pd.DataFrame(rows)
+
+
+def cell_label(cell: dict) -> str:
+    if isinstance(cell.get("label"), str) and cell["label"]:
+        return cell["label"]
+    return ", ".join(f"{a}={value_text(v)}" for a, v in cell["values"].items())
+
+
+# --- the worst environments ----------------------------------------------------------------
+
+
+def rank_worst(frame: pd.DataFrame, count: int = WORST_COUNT) -> pd.DataFrame:
+    """The ``count`` worst rows of per-environment results: collided first,
+    then the smallest ``min_clearance`` (NaN counts as the smallest: a
+    diverged run), then the lowest ``env``; a ``cell_order`` column, where
+    present, breaks the remaining ties. The ranking sweep.py uses to choose
+    each cell's worst.npz."""
+    key = frame.assign(
+        _collided=-frame["collided"].astype(float),
+        _clear=frame["min_clearance"].astype(float).fillna(-np.inf),
+    )
+    by = ["_collided", "_clear", "env"] + (["cell_order"] if "cell_order" in frame else [])
+    ranked = key.sort_values(by, kind="mergesort").head(count)
+    return ranked.drop(columns=["_collided", "_clear"])
+
+
+def overall_worst(sweep: Sweep, count: int = WORST_COUNT) -> pd.DataFrame:
+    """The sweep's ``count`` worst environments over all finished cells, with
+    ``cell`` and ``cell_order`` columns."""
+    frames = [
+        sweep.frames[c["id"]].assign(cell=c["id"], cell_order=i)
+        for i, c in enumerate(sweep.finished)
+    ]
+    if not frames:
+        return pd.DataFrame()
+    return rank_worst(pd.concat(frames, ignore_index=True), count).reset_index(drop=True)
+
+
+# --- the worst cases' trajectories ------------------------------------------------------------
+
+NPZ_KEYS = (
+    "env",
+    "x_B",
+    "footprint",
+    "vertex_mask",
+    "x_k",
+    "robot_mask",
+    "base_radius",
+    "target",
+    "static_center",
+    "static_radius",
+    "static_mask",
+    "dynamic_position",
+    "dynamic_radius",
+    "dynamic_mask",
+    "clearance",
+)
+
+
+@dataclass(frozen=True)
+class WorstCase:
+    """One of the sweep's worst environments: where it is, its CSV row, and
+    its picture (``None`` where the cell's worst.npz does not hold it)."""
+
+    rank: int
+    cell: str
+    label: str
+    env: int
+    seed: int
+    row: dict
+    path: Path | None
+
+
+def read_worst(path: Path) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile, pickle and format errors all mean "corrupt"
+        raise ReportError(f"{path}: unreadable npz ({type(e).__name__}: {e})") from None
+    lacking = [k for k in NPZ_KEYS if k not in arrays]
+    if lacking:
+        raise ReportError(f"{path}: missing array(s) {', '.join(lacking)}")
+    W = arrays["env"].shape[0] if arrays["env"].ndim == 1 else -1
+    T = arrays["clearance"].shape[-1] if arrays["clearance"].ndim == 2 else -1
+    shapes = {"x_B": (W, T, 2), "target": (W, T, 2), "base_radius": (W,), "clearance": (W, T)}
+    for k, shape in shapes.items():
+        if arrays[k].shape != shape:
+            raise ReportError(f"{path}: {k} has shape {arrays[k].shape}, expected {shape}")
+    return arrays
+
+
+def worst_env(arrays: dict, w: int) -> dict:
+    """Environment ``w`` of a worst.npz with the padding removed."""
+    vm = arrays["vertex_mask"][w].astype(bool)
+    rm = arrays["robot_mask"][w].astype(bool)
+    sm = arrays["static_mask"][w].astype(bool)
+    dm = arrays["dynamic_mask"][w].astype(bool)
+    return dict(
+        x_B=arrays["x_B"][w].astype(float),
+        footprint=arrays["footprint"][w][:, vm].astype(float),
+        x_k=arrays["x_k"][w][:, rm].astype(float),
+        base_radius=float(arrays["base_radius"][w]),
+        target=arrays["target"][w].astype(float),
+        static_center=arrays["static_center"][w][sm].astype(float),
+        static_radius=arrays["static_radius"][w][sm].astype(float),
+        dynamic_position=arrays["dynamic_position"][w][:, dm].astype(float),
+        dynamic_radius=arrays["dynamic_radius"][w][dm].astype(float),
+        clearance=arrays["clearance"][w].astype(float),
+    )

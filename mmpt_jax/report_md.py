@@ -1,0 +1,388 @@
+"""The text of a sweep's ``report.md``: header, automatic findings, an
+overview table with one row per cell, the detail tables, the plots and the
+worst environments with their replay commands.
+
+Legend. Everything here formats :func:`mmpt_jax.report_data.cell_table`'s
+rows (a statistic ``x`` with its interval ``x_lo``, ``x_hi``): rates in
+percent with one decimal, ``95.0 [91.2, 97.6]``; lengths in metres to the
+millimetre, ``0.122 [0.101, 0.140]`` (``∞`` where nothing was there to
+measure against); other numbers to three significant digits; ``–`` where a
+value is missing. The text depends on the stored files alone, so a rebuild
+is byte-identical.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mmpt_jax import report_plots
+from mmpt_jax.benchtools import markdown_table
+from mmpt_jax.metrics import CLEARANCE_KEYS
+from mmpt_jax.report_data import (
+    BOOT_SEED,
+    CONFIDENCE,
+    LAYERS,
+    RESAMPLES,
+    RESIDUAL_LAYERS,
+    SUCCESS_FLOOR,
+    Sweep,
+    WorstCase,
+    cell_label,
+    column,
+)
+from mmpt_jax.report_plots import value_text
+
+# --- formatting -------------------------------------------------------------------------------
+
+
+def fmt_pct(p: float, lo: float, hi: float) -> str:
+    """A rate in percent with its interval: ``95.0 [91.2, 97.6]``."""
+    if np.isnan(p):
+        return "–"
+    return f"{100 * p:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def fmt_m(x: float) -> str:
+    """A length in metres to the millimetre (``∞`` for +inf, ``–`` for NaN)."""
+    if np.isnan(x):
+        return "–"
+    if np.isinf(x):
+        return "∞" if x > 0 else "−∞"
+    return f"{x:.3f}"
+
+
+def fmt_ci_m(est: float, lo: float, hi: float) -> str:
+    """A length with its bootstrap interval: ``0.122 [0.101, 0.140]``."""
+    return "–" if np.isnan(est) else f"{fmt_m(est)} [{fmt_m(lo)}, {fmt_m(hi)}]"
+
+
+def fmt_num(x: float) -> str:
+    """Three significant digits, whole numbers with thousands separators from 1000."""
+    if x is None or np.isnan(x):
+        return "–"
+    return f"{x:,.0f}" if abs(x) >= 1000 else f"{x:.3g}"
+
+
+def fmt_share(x: float) -> str:
+    """A plain share in percent, two decimals."""
+    return "–" if np.isnan(x) else f"{100 * x:.2f}"
+
+
+def _pair(a: float, b: float, spec: str = ".2f") -> str:
+    return "–" if np.isnan(a) else f"{a:{spec}} / {b:{spec}}"
+
+
+def display_dir(out_dir: Path) -> str:
+    """The directory as the report's commands name it: relative to the
+    working directory when inside it, else absolute."""
+    full = Path(out_dir).resolve()
+    rel = os.path.relpath(full)
+    return full.as_posix() if rel.startswith("..") else Path(rel).as_posix()
+
+
+def _ci(r, key: str) -> tuple[float, float, float]:
+    return r[key], r[f"{key}_lo"], r[f"{key}_hi"]
+
+
+# --- report.md -------------------------------------------------------------------------------
+
+
+def _list_text(values, limit: int = 10) -> str:
+    items = [value_text(v) for v in values]
+    more = f", … ({len(items) - limit} more)" if len(items) > limit else ""
+    return ", ".join(items[:limit]) + more
+
+
+def _settings_text(d) -> str:
+    if not isinstance(d, dict) or not d:
+        return "none"
+    return ", ".join(f"{k} = {value_text(v)}" for k, v in d.items())
+
+
+def _header(sweep: Sweep, dir_text: str) -> list[str]:
+    m = sweep.meta
+    digest = str(m.get("hash", ""))[:12]
+    n_fin, n_all = len(sweep.finished), len(sweep.cells)
+    cells = f"{n_fin} of {n_all} finished"
+    if sweep.missing:
+        ids = [f"`{c['id']}` ({cell_label(c)})" for c in sweep.missing]
+        more = f", … ({len(ids) - 10} more)" if len(ids) > 10 else ""
+        cells += f"; missing: {', '.join(ids[:10])}{more}"
+    return [
+        f"# Sweep report: `{m.get('name', sweep.out_dir.name)}`",
+        "",
+        f"From `{m.get('source', '?')}` (hash `{digest or '?'}`), base scenario "
+        f"`{m.get('base', '?')}`: {value_text(m.get('environments', '?'))} environments per "
+        f"cell, {value_text(m.get('steps', '?'))} steps of dt = {value_text(m.get('dt', '?'))} s, "
+        f"seed {value_text(m.get('seed', '?'))}.",
+        "",
+        *(f"* axis `{a}` ∈ {{{_list_text(v)}}}" for a, v in sweep.axes.items()),
+        f"* random environments: {_settings_text(m.get('random'))}",
+        f"* planner overrides: {_settings_text(m.get('planner'))}",
+        f"* cells: {cells}",
+        "",
+        f"Rates are shares of environments with {CONFIDENCE:.0%} Wilson score intervals; "
+        f"clearance and tracking statistics carry {CONFIDENCE:.0%} percentile-bootstrap "
+        f"intervals ({RESAMPLES} resamples, seed {BOOT_SEED}) over the environments where the "
+        f"value is finite. Rebuild with `mmpt report {dir_text}`.",
+    ]
+
+
+def _axis_finding(axis: str, sub: pd.DataFrame, prefix: str) -> str:
+    values = sub[f"axis.{axis}"].tolist()
+    below = sub[sub["success"] < SUCCESS_FLOOR]
+    floor = f"{SUCCESS_FLOOR:.0%}"
+    if len(below):
+        r = below.iloc[0]
+        at = value_text(r[f"axis.{axis}"])
+        return (
+            f"{prefix}success first falls below {floor} at {axis} = {at} "
+            f"({fmt_pct(*_ci(r, 'success'))} %)."
+        )
+    if sub["success"].isna().all():
+        return f"{prefix}no success rate (no environments)."
+    r = sub.loc[sub["success"].idxmin()]
+    span = value_text(values[0]) + ("" if len(values) == 1 else f" to {value_text(values[-1])}")
+    return (
+        f"{prefix}success stays at or above {floor} over {axis} = {span} (lowest "
+        f"{fmt_pct(*_ci(r, 'success'))} % at {axis} = {value_text(r[f'axis.{axis}'])})."
+    )
+
+
+def _axis_findings(sweep: Sweep, table: pd.DataFrame, most: int = 6) -> list[str]:
+    out = []
+    for axis in sweep.axes:
+        slices = report_plots._slices(table, sweep.axes, axis)
+        for label, sub in slices[:most]:
+            prefix = f"**{axis}**" + (f" (with {label})" if label else "") + ": "
+            out.append(_axis_finding(axis, sub, prefix))
+        if len(slices) > most:
+            out.append(f"**{axis}**: … and {len(slices) - most} more combinations (see the plots).")
+    return out
+
+
+def _collision_finding(sweep: Sweep) -> str:
+    frames = [sweep.frames[c["id"]] for c in sweep.finished]
+    total = sum(len(f) for f in frames)
+    counts = {
+        t: sum(int((column(f, f"collisions.{t}") > 0).sum()) for f in frames)
+        for t in CLEARANCE_KEYS
+    }
+    hit = sorted(((k, t) for t, k in counts.items() if k), key=lambda kt: (-kt[0], kt[1]))
+    if not hit:
+        return f"No collision of any type in the {total} environments of the finished cells."
+    parts = [f"{t} in {k} ({100 * k / total:.1f} %)" for k, t in hit]
+    return f"Environments with collisions, of {total}: " + ", ".join(parts) + "."
+
+
+def _extremes(table: pd.DataFrame) -> list[str]:
+    out = []
+    cell = lambda r: f"`{r['cell']}` ({r['label']})"
+    if table["clear_p5"].notna().any():
+        r = table.loc[table["clear_p5"].idxmin()]
+        out.append(
+            f"Tightest cell: {cell(r)}, 5th percentile of the minimum clearance "
+            f"{fmt_ci_m(*_ci(r, 'clear_p5'))} m."
+        )
+    if table["margin"].notna().any():
+        lo, hi = table.loc[table["margin"].idxmin()], table.loc[table["margin"].idxmax()]
+        out.append(
+            f"Real-time margin dt / latency p50 from {fmt_num(lo['margin'])}× in {cell(lo)} "
+            f"to {fmt_num(hi['margin'])}× in {cell(hi)}; time per robot-step "
+            f"{fmt_num(table['us_robot_step'].min())}–{fmt_num(table['us_robot_step'].max())} µs."
+        )
+    bad = [
+        (table[f"{layer}.{w}"].max(), layer, w)
+        for layer in LAYERS
+        for w in ("infeasible", "not_converged")
+        if table[f"{layer}.{w}"].notna().any()
+    ]
+    worst = max(bad, default=None)
+    if worst is not None and worst[0] > 0:
+        out.append(
+            f"Solver health: at worst {fmt_share(worst[0])} % of the {worst[1]} solves "
+            f"{worst[2].replace('_', ' ')}."
+        )
+    out.append(
+        f"Compile time {fmt_num(table['compile_s'].sum())} s in all, reported apart from "
+        f"{fmt_num(table['run_s'].sum())} s of closed-loop run time."
+    )
+    return out
+
+
+def findings(sweep: Sweep, table: pd.DataFrame) -> list[str]:
+    """The report's automatic findings, one sentence per bullet."""
+    if not len(table):
+        return ["No cell has finished yet."]
+    out = _axis_findings(sweep, table) + [_collision_finding(sweep)] + _extremes(table)
+    if sweep.missing:
+        out.append(
+            f"Partial sweep: {len(sweep.missing)} of {len(sweep.cells)} cells are missing; "
+            "these numbers cover the finished ones."
+        )
+    return out
+
+
+def _rows(sweep: Sweep, table: pd.DataFrame, cols: dict) -> str:
+    """A markdown table: ``cell`` and ``values`` columns, then ``cols`` (header -> r -> text)."""
+    rows = []
+    for r in table.to_dict("records"):
+        row = {"cell": f"`{r['cell']}`", "values": r["label"]}
+        row.update({h: f(r).replace("|", "\\|") for h, f in cols.items()})
+        rows.append(row)
+    columns = [("cell", "cell"), ("values", "values")] + [(h, h) for h in cols]
+    return markdown_table(rows, columns)
+
+
+def _overview(sweep, table) -> str:
+    return _rows(sweep, table, {
+        "envs": lambda r: str(r["n"]),
+        "success %": lambda r: fmt_pct(*_ci(r, "success")),
+        "any collision %": lambda r: fmt_pct(*_ci(r, "collided")),
+        "clearance median (m)": lambda r: fmt_ci_m(*_ci(r, "clear_med")),
+        "clearance p5 (m)": lambda r: fmt_ci_m(*_ci(r, "clear_p5")),
+        "tracking (m)": lambda r: fmt_ci_m(*_ci(r, "track")),
+        "latency p50 (ms)": lambda r: fmt_num(r["lat_p50"]),
+        "margin (×)": lambda r: fmt_num(r["margin"]),
+    })  # fmt: skip
+
+
+def _collisions(sweep, table) -> str:
+    return _rows(
+        sweep, table, {t: (lambda r, t=t: fmt_pct(*_ci(r, f"coll.{t}"))) for t in CLEARANCE_KEYS}
+    )
+
+
+def _quality(sweep, table) -> str:
+    return _rows(sweep, table, {
+        "finite clearances": lambda r: f"{r['clear_finite']} / {r['n']}",
+        "target lost %": lambda r: fmt_pct(*_ci(r, "lost")),
+        "r_B usage mean / max": lambda r: _pair(r["rB_use_mean"], r["rB_use_max"]),
+        "roll usage mean / max": lambda r: _pair(r["roll_use_mean"], r["roll_use_max"]),
+        "IK unreachable %": lambda r: fmt_pct(*_ci(r, "ik")),
+        "outside DVB %": lambda r: fmt_pct(*_ci(r, "outside_dvb")),
+        "non-finite %": lambda r: fmt_pct(*_ci(r, "nonfinite")),
+        "max joint speed (rad/s)": lambda r: fmt_num(r["joint_speed_max"]),
+    })  # fmt: skip
+
+
+def _solver_table(sweep, table) -> str:
+    cols = {}
+    for layer in LAYERS:
+        cols[f"{layer} infeasible %"] = lambda r, L=layer: fmt_share(r[f"{L}.infeasible"])
+        cols[f"{layer} not converged %"] = lambda r, L=layer: fmt_share(r[f"{L}.not_converged"])
+        if layer in RESIDUAL_LAYERS:
+            cols[f"{layer} residual p50 / p99"] = lambda r, L=layer: _pair(
+                r[f"{L}.res_p50"], r[f"{L}.res_p99"], ".1e"
+            )
+    return _rows(sweep, table, cols)
+
+
+def _time_table(sweep, table) -> str:
+    return _rows(sweep, table, {
+        "compile (s)": lambda r: fmt_num(r["compile_s"]),
+        "run (s)": lambda r: fmt_num(r["run_s"]),
+        "closed loop (env-steps/s)": lambda r: fmt_num(r["loop_env_steps_per_s"]),
+        "latency p50 (ms)": lambda r: fmt_num(r["lat_p50"]),
+        "latency p99 (ms)": lambda r: fmt_num(r["lat_p99"]),
+        "throughput (env-steps/s)": lambda r: fmt_num(r["throughput"]),
+        "per robot-step (µs)": lambda r: fmt_num(r["us_robot_step"]),
+        "real-time margin (×)": lambda r: fmt_num(r["margin"]),
+    })  # fmt: skip
+
+
+NOTES = {
+    "quality": (
+        "r_B usage is (r_max − min r_B) / (r_max − r_min) and roll usage max |φ| / φ_limit, "
+        "per environment (1 = the limit reached); target lost, IK unreachable, outside DVB and "
+        "non-finite count environments with at least one such step."
+    ),
+    "solver": (
+        "Shares of all the cell's solves of each layer; the residual columns are the median "
+        "over environments of each one's primal-residual p50, and the largest p99."
+    ),
+    "time": (
+        "Compile and run time are the closed-loop batch of all environments at the sweep's "
+        "padded shapes; latency (single environment) and throughput (the vmapped planning "
+        "step alone, batch = environments) at the cell's own shapes; margin = dt / latency p50."
+    ),
+}
+
+
+def _plots_section(sweep: Sweep, figures: list[Path]) -> list[str]:
+    out = ["## Plots", ""]
+    for axis in sweep.axes:
+        stem = report_plots.file_stem(axis)
+        mine = [
+            f
+            for f in figures
+            if f.stem.endswith(f"_{stem}")
+            and f.stem.split("_")[0] in ("rates", "clearance", "tracking", "timing")
+        ]
+        if mine:
+            out += [f"### Against `{axis}`", ""]
+            out += [f"![{f.stem.replace('_', ' ')}](plots/{f.name})" for f in mine] + [""]
+    return out
+
+
+def _case_text(c: WorstCase, dir_text: str) -> list[str]:
+    r = c.row
+    hits = [(t, int(r[f"collisions.{t}"])) for t in CLEARANCE_KEYS if r[f"collisions.{t}"] > 0]
+    what = (
+        "collided: " + ", ".join(f"{t} ({k} step{'s' * (k != 1)})" for t, k in hits)
+        if hits
+        else "no collision"
+    )
+    lost = r.get("target_lost_fraction", np.nan)
+    extra = "" if np.isnan(lost) else f", target lost {100 * lost:.1f} % of the steps"
+    picture = (
+        [f"![worst {c.rank}](gallery/{c.path.name})", ""]
+        if c.path is not None
+        else [f"(no stored trajectory in `cells/{c.cell}.worst.npz`)", ""]
+    )
+    return [
+        f"### {c.rank}. `{c.cell}` ({c.label}), env {c.env}, seed {c.seed}",
+        "",
+        *picture,
+        f"{what.capitalize()}; minimum clearance {fmt_m(float(r['min_clearance']))} m{extra}; "
+        f"success {int(r['success'])}. "
+        f"Replay: `mmpt simulate --replay {dir_text} {c.cell} {c.env}`",
+        "",
+    ]
+
+
+def markdown(sweep: Sweep, table: pd.DataFrame, cases: list[WorstCase], figures: list[Path]) -> str:
+    """The whole report.md."""
+    dir_text = display_dir(sweep.out_dir)
+    out = _header(sweep, dir_text) + ["", "## Findings", ""]
+    out += [f"* {s}" for s in findings(sweep, table)] + [""]
+    if not len(table):
+        return "\n".join(out)
+    out += ["## Overview", "", _overview(sweep, table), ""]
+    out += ["## Details", "", "### Collisions by type (% of environments with ≥ 1 step)", ""]
+    out += [_collisions(sweep, table), ""]
+    out += [
+        "### Clearance, limits and reachability",
+        "",
+        _quality(sweep, table),
+        "",
+        NOTES["quality"],
+        "",
+    ]
+    out += ["### Solver health", "", _solver_table(sweep, table), "", NOTES["solver"], ""]
+    out += ["### Time", "", _time_table(sweep, table), "", NOTES["time"], ""]
+    out += _plots_section(sweep, figures)
+    out += [
+        "## Worst environments",
+        "",
+        f"The {len(cases)} worst environments of the finished cells: collided first, then the "
+        "least minimum clearance, then the lowest env index.",
+        "",
+    ]
+    for c in cases:
+        out += _case_text(c, dir_text)
+    return "\n".join(out).rstrip("\n") + "\n"

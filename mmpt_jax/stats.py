@@ -1,0 +1,167 @@
+"""Interval estimates for the sweep reports: Wilson score intervals for rates
+and percentile-bootstrap intervals for everything else.
+
+Legend. A cell of a sweep runs ``n`` independent random environments; a
+*rate* is ``k / n`` with ``k`` the environments that show some event
+(success, a collision of one type, an unreachable step). Its interval is the
+Wilson score interval (Wilson 1927; Newcombe 1998, method 3), which, unlike
+the normal approximation, stays inside [0, 1] and keeps its coverage at
+``k = 0`` and ``k = n``, the two cases a safety sweep meets most. A
+*statistic* of a per-environment quantity (median or 5th percentile of the
+minimum clearance, mean tracking error) gets a percentile bootstrap interval
+(Efron & Tibshirani 1993, §13.3): resample the environments with
+replacement, recompute, take the ``α/2`` and ``1 − α/2`` quantiles.
+
+Non-finite values. A per-environment minimum clearance is ``+inf`` where the
+environment has nothing of that kind to collide with, and NaN where the
+closed loop diverged. Neither is a distance, so :func:`bootstrap_ci` drops
+every non-finite value before resampling; :func:`finite` gives the values it
+keeps, so a caller can report how many there were (the reports do). A
+diverged environment is not lost from the safety numbers: it is never a
+success (see the sweep's ``success`` column).
+
+Everything is NumPy and deterministic: a bootstrap with a fixed ``seed``
+returns the same interval, bit for bit, on every run.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from statistics import NormalDist
+from typing import NamedTuple
+
+import numpy as np
+
+# A bootstrap never materialises more than this many resampled values at once.
+_CHUNK_ELEMENTS = 1 << 22
+
+
+class Interval(NamedTuple):
+    """A point estimate with the ends of its confidence interval."""
+
+    estimate: float
+    lo: float
+    hi: float
+
+
+def _z(confidence: float) -> float:
+    """The two-sided standard-normal quantile z_{1 − α/2} for ``confidence`` = 1 − α."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    return NormalDist().inv_cdf(0.5 + 0.5 * confidence)
+
+
+def wilson(k, n, confidence: float = 0.95) -> Interval:
+    """Wilson score interval of the rate ``k / n``.
+
+    With ``z = z_{1−α/2}`` the interval is
+
+        centre ± half,  centre = (k + z²/2) / (n + z²),
+                        half   = z / (n + z²) · sqrt(k (n − k) / n + z²/4),
+
+    the set of rates ``p`` whose score test ``|k/n − p| ≤ z sqrt(p(1−p)/n)``
+    does not reject. The ends are exact at the extremes: ``lo = 0`` for
+    ``k = 0`` and ``hi = 1`` for ``k = n`` (the formula gives them up to
+    rounding). ``k`` and ``n`` broadcast like NumPy arrays; where ``n = 0``
+    every field is NaN (no environment, no estimate). Scalars in, floats out.
+
+    Raises ``ValueError`` for ``k < 0``, ``k > n``, ``n < 0`` or a confidence
+    outside (0, 1).
+    """
+    z = _z(confidence)
+    k_arr, n_arr = np.broadcast_arrays(np.asarray(k, float), np.asarray(n, float))
+    if np.any(n_arr < 0) or np.any(k_arr < 0) or np.any(k_arr > n_arr):
+        raise ValueError(f"need 0 <= k <= n, got k={k!r}, n={n!r}")
+    empty = n_arr == 0
+    n_safe = np.where(empty, 1.0, n_arr)
+    z2 = z * z
+    centre = (k_arr + 0.5 * z2) / (n_safe + z2)
+    half = z / (n_safe + z2) * np.sqrt(k_arr * (n_safe - k_arr) / n_safe + 0.25 * z2)
+    lo = np.where(k_arr == 0, 0.0, np.clip(centre - half, 0.0, 1.0))
+    hi = np.where(k_arr == n_arr, 1.0, np.clip(centre + half, 0.0, 1.0))
+    p = k_arr / n_safe
+    p, lo, hi = (np.where(empty, np.nan, x) for x in (p, lo, hi))
+    if p.ndim == 0:
+        return Interval(float(p), float(lo), float(hi))
+    return Interval(p, lo, hi)
+
+
+# --- statistics: reductions along an axis, as the bootstrap calls them -------------
+
+
+def mean(x, axis: int = -1):
+    """Arithmetic mean along ``axis``."""
+    return np.mean(x, axis=axis)
+
+
+def median(x, axis: int = -1):
+    """Median along ``axis`` (the mean of the two middle values for even sizes)."""
+    return np.median(x, axis=axis)
+
+
+def p5(x, axis: int = -1):
+    """5th percentile along ``axis``, linear interpolation between order
+    statistics (NumPy's default, ``method="linear"``)."""
+    return np.percentile(x, 5.0, axis=axis)
+
+
+def finite(values) -> np.ndarray:
+    """The finite entries of ``values``, flattened: what :func:`bootstrap_ci`
+    keeps (``+inf``, ``-inf`` and NaN dropped)."""
+    x = np.asarray(values, float).ravel()
+    return x[np.isfinite(x)]
+
+
+def _takes_axis(statistic: Callable) -> bool:
+    try:
+        return "axis" in inspect.signature(statistic).parameters
+    except (TypeError, ValueError):  # a builtin without a signature
+        return False
+
+
+def bootstrap_ci(
+    values,
+    statistic: Callable = median,
+    confidence: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> Interval:
+    """Percentile-bootstrap interval of ``statistic`` over the finite ``values``.
+
+    Non-finite entries are dropped first (see the module notes;
+    ``len(finite(values))`` is how many were kept). The estimate is
+    ``statistic`` of the kept values; the interval's ends are the ``α/2`` and
+    ``1 − α/2`` quantiles (linear interpolation) of ``statistic`` over
+    ``resamples`` resamples of the kept values drawn with replacement by
+    ``numpy.random.default_rng(seed)``, so a fixed seed gives a fixed answer.
+
+    ``statistic`` reduces a sample; if it takes an ``axis`` keyword
+    (``np.mean``, :func:`median`, :func:`p5`) all resamples are evaluated in
+    one call (``axis=-1``), otherwise one at a time. With no finite value the
+    answer is ``(nan, nan, nan)``; with one, or all equal, the interval
+    collapses onto the estimate.
+    """
+    _z(confidence)  # validates confidence
+    if resamples < 1:
+        raise ValueError(f"resamples must be positive, got {resamples!r}")
+    x = finite(values)
+    n = x.size
+    if n == 0:
+        return Interval(np.nan, np.nan, np.nan)
+    estimate = float(statistic(x))
+    rng = np.random.default_rng(seed)
+    vectorised = _takes_axis(statistic)
+    rows = max(1, _CHUNK_ELEMENTS // n)
+    stats = []
+    for start in range(0, resamples, rows):
+        idx = rng.integers(0, n, size=(min(rows, resamples - start), n))
+        sample = x[idx]
+        if vectorised:
+            stats.append(np.asarray(statistic(sample, axis=-1), float))
+        else:
+            stats.append(np.array([statistic(s) for s in sample], float))
+    boot = np.concatenate(stats)
+    alpha = 1.0 - confidence
+    lo, hi = np.percentile(boot, [100 * alpha / 2, 100 * (1 - alpha / 2)])
+    return Interval(estimate, float(lo), float(hi))

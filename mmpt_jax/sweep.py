@@ -1,0 +1,822 @@
+"""``mmpt sweep SWEEP.toml [--out DIR] [--resume]``: the planner over a grid of
+settings, each cell a vmapped batch of randomised environments.
+
+The sweep file (every key checked; anything wrong is one line and exit 2)::
+
+    name = "scalability_K"        # default: the file's stem
+    base = "paper"                # a built-in scenario or a scenario file (relative
+                                  # to the sweep file): system, target path, planner
+    environments = 128            # per cell
+    steps = 400
+    seed = 1
+    payload_length_per_column = 1.0   # optional: payload length max(L, this × ⌈K/2⌉)
+
+    [random]                      # how each environment's obstacles are drawn
+    static_density = 1.0          # static obstacles per 100 m² (scenarios.random_scenario)
+    dynamic_count = 2
+    dynamic_speed = 0.3           # m/s
+    dynamic_motion = "random_walk"
+
+    [grid]                        # the cells: the Cartesian product, in file order
+    robots = [2, 4, 8, 16, 32]    # also: horizon, payload_horizon, formation_horizon,
+                                  # static_density, dynamic_count, dynamic_speed and
+                                  # any planner parameter (Params.names())
+    [planner]                     # fixed overrides for every cell
+    k_s = 0.05
+
+    [timing]
+    latency_samples = 200         # single-environment planning-step calls per cell
+    throughput_repeats = 3        # timed calls of the vmapped step per cell
+
+Environment ``e`` of every cell has the scenario seed ``seed·10⁶ + e`` (and the
+rollout key ``jax.random.key`` of it), so cells differ only in their setting:
+comparisons between cells are paired. All cells are padded to common shapes
+(the largest K and obstacle counts), so cells that differ only in traced
+values share one compiled program; horizons change shapes and compile anew.
+JAX's persistent compilation cache keeps programs between runs.
+
+The output folder (default ``results/sweeps/<name>``)::
+
+    sweep.json            the parsed sweep, its hash, the cells
+    cells/<id>.csv        one row per environment (sweep.COLUMNS: metrics, solver health)
+    cells/<id>.worst.npz  compact trajectories of the cell's five worst environments
+    cells/<id>.json       timing and metadata, written last: the cell is finished
+    report.md, plots/, gallery/   (mmpt_jax.report, rebuilt by ``mmpt report DIR``)
+
+Every file is written to a temporary name and renamed, so a run killed at any
+moment loses at most the cell it was running; ``--resume`` skips finished
+cells and gives exactly the results of an uninterrupted run (timing aside).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mmpt_jax import scenarios
+from mmpt_jax.benchtools import use_host_devices, write_atomic
+from mmpt_jax.params import Dims, Params
+from mmpt_jax.scenarios import DIMS_KEYS, Scenario, ScenarioError
+
+FORMAT = "mmpt-sweep/1"
+SEED_STRIDE = 1_000_000
+WORST = 5  # trajectories kept per cell for the gallery
+RANDOM_KEYS = ("static_density", "dynamic_count", "dynamic_speed")
+RANDOM_DEFAULTS = {
+    "static_density": 1.0,
+    "dynamic_count": 2,
+    "dynamic_speed": 0.3,
+    "dynamic_motion": "random_walk",
+}
+SYSTEM_AXES = ("robots",)
+AXES = SYSTEM_AXES + DIMS_KEYS[:3] + RANDOM_KEYS  # besides planner parameters
+INT_AXES = {"robots": 2, "dynamic_count": 0} | dict.fromkeys(DIMS_KEYS, 1)
+LAYERS = ("dvb", "formation", "roll")
+INFEASIBLE = (3, 4, 5, 6)
+NOT_CONVERGED = (2, 7)
+
+
+class SweepError(Exception):
+    """Bad sweep input or output folder: one line, exit status 2."""
+
+
+# --- the sweep file -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed, validated sweep file."""
+
+    name: str
+    source: str
+    base: Scenario
+    environments: int
+    steps: int
+    seed: int
+    payload_length_per_column: float | None
+    random: dict[str, Any]
+    axes: dict[str, tuple]
+    planner: dict[str, float]
+    latency_samples: int = 200
+    throughput_repeats: int = 3
+
+    def cells(self) -> list[dict[str, Any]]:
+        """Every cell: ``{"id", "values", "label"}`` in grid order."""
+        names = list(self.axes)
+        out = []
+        for i, combo in enumerate(itertools.product(*self.axes.values())):
+            values = dict(zip(names, combo, strict=True))
+            label = ",".join(f"{k}={_fmt(v)}" for k, v in values.items())
+            out.append({"id": f"c{i:03d}", "values": values, "label": label})
+        return out
+
+    def canonical(self) -> dict:
+        """Everything that determines the results (what the hash covers)."""
+        return {
+            "format": FORMAT,
+            "name": self.name,
+            "base_scenario": scenario_to_dict(self.base),
+            "environments": self.environments,
+            "steps": self.steps,
+            "seed": self.seed,
+            "payload_length_per_column": self.payload_length_per_column,
+            "random": self.random,
+            "axes": {k: list(v) for k, v in self.axes.items()},
+            "planner": self.planner,
+        }
+
+    def digest(self) -> str:
+        text = json.dumps(self.canonical(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _fmt(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def scenario_to_dict(sc: Scenario) -> dict:
+    d = dataclasses.asdict(sc)
+    d.pop("phi_max_effective")
+    d.pop("notes")
+    return json.loads(json.dumps(d))  # tuples to lists
+
+
+def scenario_from_dict(d: dict) -> Scenario:
+    t = lambda x: tuple(t(v) for v in x) if isinstance(x, list) else x
+    static = tuple(
+        scenarios.StaticObstacle(t(o["center"]), o["radius"]) for o in d["static_obstacles"]
+    )
+    dynamic = tuple(
+        scenarios.DynamicObstacle(
+            t(o["position"]), t(o["velocity"]), o["radius"], o["motion"], o["heading_noise"]
+        )
+        for o in d["dynamic_obstacles"]
+    )
+    plain = {k: t(v) for k, v in d.items() if k not in ("static_obstacles", "dynamic_obstacles")}
+    return scenarios.validate(Scenario(**plain, static_obstacles=static, dynamic_obstacles=dynamic))
+
+
+def _fail(key: str, problem: str):
+    raise ScenarioError(key, problem)
+
+
+def _axis_values(name: str, values: Any) -> tuple:
+    key = f"grid.{name}"
+    if not isinstance(values, list) or not values:
+        _fail(key, "must be a non-empty list of values")
+    if name in INT_AXES:
+        out = tuple(
+            scenarios._integer(v, f"{key}[{i}]", minimum=INT_AXES[name])  # noqa: SLF001
+            for i, v in enumerate(values)
+        )
+    else:
+        zero_ok = name in RANDOM_KEYS or name in scenarios._MAY_BE_ZERO  # noqa: SLF001
+        out = tuple(
+            scenarios._number(v, f"{key}[{i}]", positive=not zero_ok, nonneg=True)  # noqa: SLF001
+            for i, v in enumerate(values)
+        )
+    if len(set(out)) != len(out):
+        _fail(key, "values must be distinct")
+    return out
+
+
+def _random(t: dict) -> dict[str, Any]:
+    allowed = (*RANDOM_KEYS, "dynamic_motion", "static_radius", "dynamic_radius")
+    scenarios._table(t, "random", allowed)  # noqa: SLF001
+    out = dict(RANDOM_DEFAULTS)
+    for k in ("static_density", "dynamic_speed"):
+        if k in t:
+            out[k] = scenarios._number(t[k], f"random.{k}", nonneg=True)  # noqa: SLF001
+    if "dynamic_count" in t:
+        out["dynamic_count"] = scenarios._integer(t["dynamic_count"], "random.dynamic_count", 0)  # noqa: SLF001
+    if "dynamic_motion" in t:
+        from mmpt_jax import world
+
+        if t["dynamic_motion"] not in world.MOTIONS:
+            _fail("random.dynamic_motion", f"must be one of {', '.join(world.MOTIONS)}")
+        out["dynamic_motion"] = t["dynamic_motion"]
+    for k in ("static_radius", "dynamic_radius"):
+        if k in t:
+            lo, hi = scenarios._vector(t[k], f"random.{k}", 2, positive=True)  # noqa: SLF001
+            if lo > hi:
+                _fail(f"random.{k}", f"must be [low, high] with low <= high, got {t[k]}")
+            out[k] = [lo, hi]
+    return out
+
+
+def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
+    """A :class:`Sweep` from a parsed TOML document (``source``: the file)."""
+    top = (
+        "name base environments steps seed payload_length_per_column "
+        "random grid planner timing".split()
+    )
+    scenarios._table(data, "", top, ("base", "environments", "steps", "grid"))  # noqa: SLF001
+    name = data.get("name", Path(source).stem)
+    if not isinstance(name, str) or not name or "/" in name:
+        _fail("name", f"must be a non-empty string without '/', got {name!r}")
+    base_ref = data["base"]
+    if not isinstance(base_ref, str):
+        _fail("base", f"must be a built-in scenario name or a file path, got {base_ref!r}")
+    if base_ref in scenarios.BUILTIN:
+        base = scenarios.BUILTIN[base_ref]()
+    else:
+        path = Path(source).parent / base_ref
+        if not path.exists():
+            _fail(
+                "base",
+                f"not a built-in scenario ({', '.join(scenarios.BUILTIN)}) "
+                f"and no such file: {path}",
+            )
+        base = scenarios.load_scenario(path)
+    if params_file is not None:
+        from mmpt_jax import paramfile
+
+        base = paramfile.apply(base, paramfile.load(params_file), params_file)
+    envs = scenarios._integer(data["environments"], "environments", minimum=1)  # noqa: SLF001
+    steps = scenarios._integer(data["steps"], "steps", minimum=1)  # noqa: SLF001
+    seed = scenarios._integer(data.get("seed", 0), "seed", minimum=0)  # noqa: SLF001
+    per_col = data.get("payload_length_per_column")
+    if per_col is not None:
+        per_col = scenarios._number(per_col, "payload_length_per_column", positive=True)  # noqa: SLF001
+    grid = scenarios._table(data["grid"], "grid", (*AXES, *Params.names()))  # noqa: SLF001
+    if not grid:
+        _fail("grid", "needs at least one axis")
+    axes = {k: _axis_values(k, v) for k, v in grid.items()}
+    planner = scenarios._planner(data.get("planner", {}))  # noqa: SLF001
+    for k in axes:
+        if k in planner:
+            _fail(f"planner.{k}", "is also a grid axis")
+    timing = scenarios._table(  # noqa: SLF001
+        data.get("timing", {}), "timing", ("latency_samples", "throughput_repeats")
+    )
+    sw = Sweep(
+        name=name,
+        source=str(source),
+        base=base,
+        environments=envs,
+        steps=steps,
+        seed=seed,
+        payload_length_per_column=per_col,
+        random=_random(data.get("random", {})),
+        axes=axes,
+        planner=planner,
+        latency_samples=scenarios._integer(  # noqa: SLF001
+            timing.get("latency_samples", 200), "timing.latency_samples", minimum=1
+        ),
+        throughput_repeats=scenarios._integer(  # noqa: SLF001
+            timing.get("throughput_repeats", 3), "timing.throughput_repeats", minimum=1
+        ),
+    )
+    for cell in sw.cells():  # every cell must make a valid scenario
+        try:
+            cell_base(sw, cell["values"])
+            environment(sw, cell["values"], 0)
+        except ScenarioError as e:
+            raise ScenarioError("grid", f"cell {cell['label']}: {e}") from None
+    return sw
+
+
+def load(path: str | Path, params_file: str | None = None) -> Sweep:
+    """Read and validate a sweep file; ScenarioError names the file and key."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError("", "sweep file not found", str(path)) from None
+    except OSError as e:
+        raise ScenarioError("", f"cannot read: {e.strerror or e}", str(path)) from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
+    try:
+        return parse(data, str(path), params_file)
+    except ScenarioError as e:
+        if e.args and str(e).startswith(str(path)):
+            raise
+        raise ScenarioError(e.key, e.problem, str(path)) from None
+
+
+# --- cells and environments -----------------------------------------------------------
+
+
+def cell_base(sw: Sweep, values: dict[str, Any]) -> Scenario:
+    """The base scenario with the sweep's and the cell's settings applied."""
+    robots = int(values.get("robots", sw.base.robots))
+    L, W, T = sw.base.payload_size
+    if sw.payload_length_per_column is not None:
+        L = max(L, sw.payload_length_per_column * math.ceil(robots / 2))
+    planner = dict(sw.base.planner) | sw.planner
+    planner |= {k: v for k, v in values.items() if k not in SYSTEM_AXES + RANDOM_KEYS}
+    try:
+        Dims(**{k: int(planner.get(k, getattr(Dims(), k))) for k in DIMS_KEYS})
+    except ValueError as e:
+        _fail("grid", str(e))
+    return sw.base.replace(
+        robots=robots, payload_size=(L, W, T), planner=planner, phi_max_effective=None
+    )
+
+
+def env_seed(sw: Sweep, env: int) -> int:
+    return sw.seed * SEED_STRIDE + int(env)
+
+
+def environment(sw: Sweep, values: dict[str, Any], env: int, base: Scenario | None = None):
+    """Environment ``env`` of the cell with ``values`` (a validated Scenario)."""
+    base = cell_base(sw, values) if base is None else base
+    r = sw.random | {k: values[k] for k in RANDOM_KEYS if k in values}
+    extra = {k: tuple(r[k]) for k in ("static_radius", "dynamic_radius") if k in r}
+    sc = scenarios.random_scenario(
+        env_seed(sw, env),
+        base,
+        float(r["static_density"]),
+        int(r["dynamic_count"]),
+        float(r["dynamic_speed"]),
+        dynamic_motion=r["dynamic_motion"],
+        **extra,
+    )
+    return sc.replace(steps=sw.steps, name=f"{sw.name}-{env}")
+
+
+def common_dims(cell_scenarios: list[list[Scenario]]) -> dict[str, int]:
+    """Robot and obstacle padding shared by every cell."""
+    flat = [sc for cell in cell_scenarios for sc in cell]
+    return {
+        "k_max": max(sc.robots for sc in flat),
+        "n_static": max([1] + [len(sc.static_obstacles) for sc in flat]),
+        "n_dynamic": max([1] + [len(sc.dynamic_obstacles) for sc in flat]),
+    }
+
+
+def cell_dims(scs: list[Scenario], padding: dict[str, int] | None) -> Dims:
+    d = scenarios.dims_for(scs)
+    return d if padding is None else dataclasses.replace(d, **padding)
+
+
+# --- one cell -------------------------------------------------------------------------
+
+
+def _emit(trace):
+    """What the sweep's scan keeps per step: metrics and a compact trajectory."""
+    s, w = trace.state, trace.world
+    return {
+        "metrics": trace.metrics,
+        "x_B": s.x_B,
+        "psi_B": s.psi_B,
+        "phi": s.phi,
+        "x_k": s.x_k,
+        "target": w.target,
+        "dyn_p": w.dyn_p,
+    }
+
+
+def _count(codes, values, mask=None):
+    hit = np.isin(codes, values)
+    if mask is not None:
+        hit &= mask
+    return hit.reshape(hit.shape[0], -1).sum(axis=1)
+
+
+def cell_table(out: dict, scs: list[Scenario], init) -> dict[str, np.ndarray]:
+    """Per-environment columns (sweep.COLUMNS) from a cell's emitted trace."""
+    import jax
+
+    from mmpt_jax import metrics, system
+
+    m = jax.tree_util.tree_map(np.asarray, out["metrics"])
+    per = metrics.per_environment(m)
+    B = len(scs)
+    clear = np.stack([per[f"min_clearance.{k}"] for k in metrics.CLEARANCE_KEYS], 1)
+    coll = np.stack([per[f"collisions.{k}"] for k in metrics.CLEARANCE_KEYS], 1)
+    collided = coll.sum(1) > 0
+    success = (~collided) & (per["target_lost_fraction"] == 0) & (per["nonfinite_steps"] == 0)
+    p = init.params
+    rm = np.asarray(init.env.robot_mask)
+    sys_b = jax.vmap(system.make_system, in_axes=(None if np.ndim(p.dt) == 0 else 0, 0))(
+        p, init.env.robot_mask
+    )
+    cols = {
+        "env": np.arange(B),
+        "seed": np.array([sc.seed for sc in scs]),
+        "robots": rm.sum(1),
+        "n_static": np.array([len(sc.static_obstacles) for sc in scs]),
+        "n_dynamic": np.array([len(sc.dynamic_obstacles) for sc in scs]),
+    }
+    for k in metrics.CLEARANCE_KEYS:
+        cols[f"collisions.{k}"] = per[f"collisions.{k}"]
+        cols[f"min_clearance.{k}"] = per[f"min_clearance.{k}"]
+    cols |= {
+        "min_clearance": clear.min(1),
+        "collided": collided.astype(int),
+        "success": success.astype(int),
+    }
+    skip = {f"{a}.{k}" for a in ("collisions", "min_clearance") for k in metrics.CLEARANCE_KEYS}
+    cols |= {k: v for k, v in per.items() if k not in skip}
+    cols["r_min"] = np.broadcast_to(np.asarray(sys_b.r_min), (B,))
+    cols["r_max"] = np.broadcast_to(np.asarray(sys_b.r_max), (B,))
+    cols["phi_limit"] = np.array([sc.phi_max_effective for sc in scs])
+    cols["dvb_effort_mean"] = m.dvb_effort.mean(1)
+    cols["base_effort_mean"] = m.base_effort.mean(1)
+    fmask = m.robot_mask & (m.form_status != -1)
+    for layer, codes, mask in (
+        ("dvb", m.dvb_status, m.dvb_status != -1),
+        ("formation", m.form_status, fmask),
+        ("roll", m.roll_status, m.roll_status != -1),
+    ):
+        cols[f"{layer}.solves"] = mask.reshape(B, -1).sum(1)
+        cols[f"{layer}.infeasible"] = _count(codes, INFEASIBLE, mask)
+        cols[f"{layer}.not_converged"] = _count(codes, NOT_CONVERGED, mask)
+    for layer, res in (("dvb", m.dvb_prim_res), ("formation", m.form_prim_res)):
+        cols[f"{layer}.prim_res_p50"] = np.percentile(res, 50, axis=1)
+        cols[f"{layer}.prim_res_p99"] = np.percentile(res, 99, axis=1)
+    return cols
+
+
+def worst_envs(cols: dict[str, np.ndarray], n: int = WORST) -> np.ndarray:
+    """Indices of the ``n`` worst environments: collided first, then least clearance."""
+    order = np.lexsort((cols["env"], cols["min_clearance"], -cols["collided"]))
+    return order[:n]
+
+
+def worst_arrays(out: dict, init, idx: np.ndarray, cols) -> dict[str, np.ndarray]:
+    """The compact trajectories of environments ``idx`` (cells/<id>.worst.npz)."""
+    import jax
+    import jax.numpy as jnp
+
+    from mmpt_jax import metrics, system
+
+    take = lambda x: np.asarray(x)[idx]
+    p = init.params
+    p_i = p if np.ndim(p.dt) == 0 else jax.tree_util.tree_map(lambda x: x[idx[0]], p)
+    sys0 = system.make_system(p_i, jnp.asarray(init.env.robot_mask[idx[0]]))
+
+    def foot(x_B, psi_B, phi):
+        pts = metrics.payload_world(sys0.vertices, x_B, psi_B, phi, p_i.payload_height)
+        return pts[:, :2]
+
+    foot_bt = jax.vmap(jax.vmap(foot))
+    env = init.env
+    m = out["metrics"]
+    clear = np.stack([np.asarray(getattr(m, k))[idx] for k in metrics.CLEARANCE_KEYS], -1)
+    return {
+        "env": cols["env"][idx],
+        "seed": cols["seed"][idx],
+        "x_B": take(out["x_B"]),
+        "psi_B": take(out["psi_B"]),
+        "footprint": np.asarray(foot_bt(take(out["x_B"]), take(out["psi_B"]), take(out["phi"]))),
+        "vertex_mask": np.broadcast_to(
+            np.asarray(sys0.vertex_mask), (len(idx), sys0.vertex_mask.shape[0])
+        ),
+        "x_k": take(out["x_k"]),
+        "robot_mask": take(env.robot_mask),
+        "base_radius": np.full(len(idx), float(p_i.base_radius)),
+        "target": take(out["target"]),
+        "static_center": take(env.static_c),
+        "static_radius": take(env.static_r),
+        "static_mask": take(env.static_mask),
+        "dynamic_position": take(out["dyn_p"]),
+        "dynamic_radius": take(init.world.dyn_r),
+        "dynamic_mask": take(init.world.dyn_mask),
+        "clearance": clear.min(-1),
+    }
+
+
+def _shared_params(init):
+    """Un-batch the parameters when every environment has the same ones."""
+    import jax
+
+    leaves = jax.tree_util.tree_leaves(init.params)
+    if all(bool(np.all(np.asarray(x) == np.asarray(x)[0])) for x in leaves):
+        return init._replace(params=jax.tree_util.tree_map(lambda x: x[0], init.params))
+    return init
+
+
+def measure_timing(sw: Sweep, scs: list[Scenario]) -> dict[str, Any]:
+    """Planning-step latency (one environment, jitted) and batched throughput
+    (vmapped over the cell's environments) at the cell's own, unpadded shapes."""
+    import jax
+
+    from mmpt_jax import planner, rollout, world
+    from mmpt_jax.benchtools import time_call
+
+    dims = scenarios.dims_for(scs)
+    t0 = time.perf_counter()
+    one = scenarios.to_arrays(scs[0], dims)
+    step = jax.jit(planner.plan_step)
+    perceive = jax.jit(world.perceive)
+    advance = jax.jit(world.world_step)
+    state = jax.jit(rollout.start)(*one)
+    w, key = one.world, jax.random.key(scs[0].seed)
+    jax.block_until_ready(step(one.params, perceive(w, one.env), state))
+    lat = []
+    for i in range(sw.latency_samples):
+        env = jax.block_until_ready(perceive(w, one.env))
+        t = time.perf_counter()
+        state, _ = jax.block_until_ready(step(one.params, env, state))
+        lat.append((time.perf_counter() - t) * 1e3)
+        w = advance(w, jax.random.fold_in(key, i), state.x_B, one.params.dt)
+    batch = _shared_params(scenarios.batch_arrays(scs, dims))
+    p_axis = None if np.ndim(batch.params.dt) == 0 else 0
+    states = jax.jit(jax.vmap(rollout.start, in_axes=(p_axis, 0, 0, 0, 0)))(*batch)
+    envs = jax.vmap(world.perceive)(batch.world, batch.env)
+    vstep = jax.jit(jax.vmap(planner.plan_step, in_axes=(p_axis, 0, 0)))
+    sec = time_call(vstep, batch.params, envs, states, repeats=sw.throughput_repeats)
+    throughput = len(scs) / sec
+    lat = np.asarray(lat)
+    p50 = float(np.percentile(lat, 50))
+    dt = float(scs[0].dt)
+    return {
+        "latency_ms": {
+            "p50": p50,
+            "p99": float(np.percentile(lat, 99)),
+            "samples": int(lat.size),
+        },
+        "throughput_env_steps_per_s": throughput,
+        "time_per_robot_step_us": 1e6 / throughput / scs[0].robots,
+        "realtime_margin": dt / (p50 * 1e-3),
+        "dt": dt,
+        "timing_s": time.perf_counter() - t0,
+    }
+
+
+def _write_table(path: Path, cols: dict[str, np.ndarray]) -> None:
+    import pandas as pd
+
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    pd.DataFrame(cols).to_csv(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def _write_npz(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def cell_files(out: Path, cid: str) -> tuple[Path, Path, Path]:
+    d = out / "cells"
+    return d / f"{cid}.csv", d / f"{cid}.worst.npz", d / f"{cid}.json"
+
+
+def is_finished(out: Path, cid: str, digest: str) -> bool:
+    csv, npz, meta = cell_files(out, cid)
+    if not (csv.exists() and npz.exists() and meta.exists()):
+        return False
+    try:
+        return json.loads(meta.read_text()).get("hash") == digest
+    except (OSError, ValueError):
+        return False
+
+
+def run_cell(sw, cell, scs, padding, runner, out: Path, progress=None, timing=True) -> dict:
+    """Run one cell's batch, write its three files (the .json last); its metadata."""
+    import jax
+
+    dims = cell_dims(scs, padding)
+    init = _shared_params(scenarios.batch_arrays(scs, dims))
+    keys = jax.vmap(jax.random.key)(np.array([sc.seed for sc in scs], np.uint32))
+    before = runner.compile_s
+    t0 = time.perf_counter()
+    trace = runner.run(init, keys, sw.steps, progress=progress, emit=_emit)
+    compile_s = runner.compile_s - before
+    run_s = time.perf_counter() - t0 - compile_s
+    cols = cell_table(trace, scs, init)
+    idx = worst_envs(cols)
+    csv, npz, meta_path = cell_files(out, cell["id"])
+    csv.parent.mkdir(parents=True, exist_ok=True)
+    _write_table(csv, cols)
+    _write_npz(npz, worst_arrays(trace, init, idx, cols))
+    meta = {
+        "id": cell["id"],
+        "values": cell["values"],
+        "label": cell["label"],
+        "hash": sw.digest(),
+        "environments": len(scs),
+        "steps": sw.steps,
+        "robots": scs[0].robots,
+        "dims": dataclasses.asdict(dims),
+        "devices": jax.local_device_count(),
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "env_steps_per_s": len(scs) * sw.steps / run_s,
+    }
+    if timing:
+        meta |= measure_timing(sw, scs)
+    write_atomic(meta_path, json.dumps(meta, indent=2))
+    return meta | {"success_rate": float(np.mean(cols["success"]))}
+
+
+def sweep_json(sw: Sweep, padding: dict[str, int]) -> dict:
+    return sw.canonical() | {
+        "source": sw.source,
+        "hash": sw.digest(),
+        "base": sw.base.name,
+        "dt": float(sw.base.dt),
+        "padding": padding,
+        "cells": sw.cells(),
+    }
+
+
+def prepare_out(out: Path, sw: Sweep, resume: bool) -> None:
+    """Check the folder holds nothing but this sweep; write sweep.json."""
+    path = out / "sweep.json"
+    if path.exists():
+        try:
+            old = json.loads(path.read_text()).get("hash")
+        except (OSError, ValueError):
+            raise SweepError(f"{path}: unreadable; remove it or choose another --out") from None
+        if old != sw.digest():
+            raise SweepError(
+                f"{out} holds a different sweep (hash {old}, this one {sw.digest()}); "
+                "choose another --out or remove it"
+            )
+    elif resume and out.exists() and any(out.iterdir()):
+        raise SweepError(f"{out}: --resume given but there is no sweep.json in it")
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def enable_cache(path: str | None) -> None:
+    """JAX's persistent compilation cache (``--cache-dir``; '' disables)."""
+    import jax
+
+    if path == "":
+        return
+    path = path or os.environ.get("MMPT_CACHE_DIR") or str(Path.home() / ".cache" / "mmpt_jax")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def run(sw: Sweep, out: Path, resume: bool = False, timing: bool = True, build_report=True):
+    """Run every unfinished cell of ``sw`` into ``out``; returns the cells' metadata."""
+    from tqdm import tqdm
+
+    from mmpt_jax import rollout
+
+    cells = sw.cells()
+    all_scs = []
+    for cell in cells:
+        base = cell_base(sw, cell["values"])
+        all_scs.append([environment(sw, cell["values"], e, base) for e in range(sw.environments)])
+    padding = common_dims(all_scs)
+    prepare_out(out, sw, resume)
+    write_atomic(out / "sweep.json", json.dumps(sweep_json(sw, padding), indent=2))
+    digest = sw.digest()
+    todo = [i for i, c in enumerate(cells) if not (resume and is_finished(out, c["id"], digest))]
+    skipped = len(cells) - len(todo)
+    if skipped:
+        print(f"{sw.name}: resuming, {skipped} of {len(cells)} cells already finished")
+    runner = rollout.Runner(chunk=min(50, sw.steps))
+    metas = []
+    total = len(todo) * sw.steps
+    with tqdm(total=total, unit="step", desc=sw.name, file=sys.stderr, smoothing=0.1) as bar:
+        for n, i in enumerate(todo):
+            cell = cells[i]
+            bar.set_description(f"{sw.name} cell {n + 1}/{len(todo)} {cell['label']}")
+            meta = run_cell(sw, cell, all_scs[i], padding, runner, out, bar.update, timing)
+            metas.append(meta)
+            bar.write(_cell_line(meta))
+    written = []
+    if build_report:
+        from mmpt_jax import report
+
+        written = report.build(out)
+    return metas, written
+
+
+def _cell_line(m: dict) -> str:
+    line = (
+        f"  {m['id']} {m['label']}: success {100 * m['success_rate']:.1f} %, "
+        f"run {m['run_s']:.1f} s ({m['env_steps_per_s']:.0f} env-steps/s), "
+        f"compile {m['compile_s']:.1f} s"
+    )
+    if "latency_ms" in m:
+        line += f", latency p50 {m['latency_ms']['p50']:.2f} ms"
+    return line
+
+
+# --- command line ---------------------------------------------------------------------
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mmpt sweep", description=__doc__.split("\n\n")[0])
+    ap.add_argument("sweep", help="the sweep file (TOML)")
+    ap.add_argument("--out", type=Path, help="output folder (default results/sweeps/<name>)")
+    ap.add_argument("--resume", action="store_true", help="skip the cells already finished")
+    ap.add_argument("--params", help="a planner-parameter file (mmpt tune's output)")
+    ap.add_argument(
+        "--devices",
+        type=int,
+        default=2,
+        help="host (CPU) devices to shard each batch over (default 2; ignored on GPU)",
+    )
+    ap.add_argument(
+        "--cache-dir",
+        help="persistent compilation cache (default $MMPT_CACHE_DIR or ~/.cache/mmpt_jax; "
+        "'' disables)",
+    )
+    ap.add_argument("--no-timing", action="store_true", help="skip the per-cell timing")
+    ap.add_argument("--no-report", action="store_true", help="do not build report.md")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    if args.devices < 1:
+        print("mmpt sweep: error: --devices must be at least 1", file=sys.stderr)
+        return 2
+    use_host_devices(args.devices)
+    try:
+        sw = load(args.sweep, args.params)
+        out = args.out or Path("results") / "sweeps" / sw.name
+        enable_cache(args.cache_dir)
+        t0 = time.perf_counter()
+        metas, written = run(sw, out, args.resume, not args.no_timing, not args.no_report)
+    except (ScenarioError, SweepError) as e:
+        print(f"mmpt sweep: error: {e}", file=sys.stderr)
+        return 2
+    compile_s = sum(m["compile_s"] for m in metas)
+    run_s = sum(m["run_s"] for m in metas)
+    print(
+        f"{sw.name}: {len(metas)} cells in {time.perf_counter() - t0:.0f} s "
+        f"(closed-loop runs {run_s:.0f} s, compilation {compile_s:.0f} s) -> {out}"
+    )
+    for p in written:
+        print(f"  wrote {p}")
+    return 0
+
+
+# --- reading a sweep folder back --------------------------------------------------------
+
+
+def from_json(d: dict) -> Sweep:
+    """The :class:`Sweep` stored in a folder's ``sweep.json``."""
+    if d.get("format") != FORMAT:
+        raise SweepError(f"not a {FORMAT} sweep.json (format {d.get('format')!r})")
+    return Sweep(
+        name=d["name"],
+        source=d.get("source", ""),
+        base=scenario_from_dict(d["base_scenario"]),
+        environments=int(d["environments"]),
+        steps=int(d["steps"]),
+        seed=int(d["seed"]),
+        payload_length_per_column=d["payload_length_per_column"],
+        random=d["random"],
+        axes={k: tuple(v) for k, v in d["axes"].items()},
+        planner=d["planner"],
+    )
+
+
+def load_folder(folder: str | Path) -> tuple[Sweep, dict]:
+    """A sweep folder's Sweep and its sweep.json; SweepError (one line) if it is none."""
+    path = Path(folder) / "sweep.json"
+    try:
+        d = json.loads(path.read_text())
+        return from_json(d), d
+    except FileNotFoundError:
+        raise SweepError(f"{folder}: not a sweep folder (no sweep.json)") from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SweepError(f"{path}: unreadable sweep.json ({e})") from None
+
+
+def replay_setup(folder: str | Path, cell: str, env: str):
+    """(scenario, seed, dims, stored row) of environment ``env`` of ``cell``
+    (an id like c003, an index or a label) in the sweep folder."""
+    sw, d = load_folder(folder)
+    cells = d["cells"]
+    match = [c for c in cells if cell in (c["id"], c["label"], str(cells.index(c)))]
+    if not match:
+        ids = ", ".join(c["id"] for c in cells[:6]) + (", ..." if len(cells) > 6 else "")
+        raise SweepError(f"{folder}: no cell {cell!r} (cells: {ids})")
+    c = match[0]
+    try:
+        e = int(env)
+    except ValueError:
+        raise SweepError(f"ENV must be an environment index, got {env!r}") from None
+    if not 0 <= e < sw.environments:
+        raise SweepError(f"ENV must be in 0..{sw.environments - 1}, got {e}")
+    sc = environment(sw, c["values"], e)
+    meta_path = cell_files(Path(folder), c["id"])[2]
+    if meta_path.exists():
+        dims = Dims(**json.loads(meta_path.read_text())["dims"])
+    else:
+        dims = cell_dims([sc], d["padding"])
+    row = None
+    csv = cell_files(Path(folder), c["id"])[0]
+    if csv.exists():
+        import pandas as pd
+
+        table = pd.read_csv(csv)
+        hit = table[table["env"] == e]
+        row = hit.iloc[0].to_dict() if len(hit) else None
+    return sc.replace(name=f"{sw.name}-{c['id']}-env{e}"), env_seed(sw, e), dims, row
