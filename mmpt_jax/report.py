@@ -17,9 +17,14 @@ tracking error with percentile-bootstrap 95 % intervals
 (compile time apart from run time). Out come ``report.md`` (header,
 automatic findings, an overview table, detail tables, plots, the five worst
 environments with their replay commands), ``plots/*.png`` against every
-swept axis and ``gallery/worst_<rank>.png`` (:mod:`mmpt_jax.report_plots`);
-every file is written atomically and the markdown is a pure function of the
-stored files (a second build is byte-identical).
+swept axis and ``gallery/worst_<rank>.png``; every file is written
+atomically and the markdown is a pure function of the stored files (a
+second build is byte-identical).
+
+Modules: :mod:`mmpt_jax.report_data` reads the directory and computes the
+per-cell table, :mod:`mmpt_jax.report_md` writes the text,
+:mod:`mmpt_jax.report_plots` draws; this one puts them together
+(:func:`build`) and is the command line (:func:`main`).
 """
 
 from __future__ import annotations
@@ -88,8 +93,8 @@ def build(out_dir: Path) -> list[Path]:
     out_dir = Path(out_dir)
     sweep = load(out_dir)
     table = cell_table(sweep)
-    figures = report_plots.axis_plots(table, sweep.axes, out_dir / "plots") if len(table) else []
     cases = worst_cases(sweep, overall_worst(sweep), out_dir / "gallery")
+    figures = report_plots.axis_plots(table, sweep.axes, out_dir / "plots") if len(table) else []
     write_atomic(out_dir / "report.md", markdown(sweep, table, cases, figures))
     return [out_dir / "report.md", *figures, *(c.path for c in cases if c.path is not None)]
 

@@ -169,10 +169,12 @@ def column(frame: pd.DataFrame, name: str) -> np.ndarray:
     return frame[name].to_numpy(float)
 
 
-def _rate(out: dict, key: str, events: np.ndarray, n: int):
-    """Store the Wilson interval of the share of environments with ``events``."""
-    k = int(np.sum(events)) if not np.all(np.isnan(events)) else None
-    p, lo, hi = stats.wilson(k, n, CONFIDENCE) if k is not None else (np.nan,) * 3
+def _rate(out: dict, key: str, events: np.ndarray):
+    """Store the Wilson interval of the share of environments with ``events``
+    (1/0 per environment; NaN entries, where a column is absent, are left out)."""
+    events = np.asarray(events, float)
+    known = ~np.isnan(events)
+    p, lo, hi = stats.wilson(int(events[known].sum()), int(known.sum()), CONFIDENCE)
     out[key], out[f"{key}_lo"], out[f"{key}_hi"] = p, lo, hi
 
 
@@ -187,20 +189,19 @@ def _nanstat(fn, x: np.ndarray) -> float:
 
 
 def _safety(frame: pd.DataFrame, out: dict):
-    n = len(frame)
-    _rate(out, "success", column(frame, "success") > 0, n)
-    _rate(out, "collided", column(frame, "collided") > 0, n)
+    _rate(out, "success", column(frame, "success") > 0)
+    _rate(out, "collided", column(frame, "collided") > 0)
     for t in CLEARANCE_KEYS:
-        _rate(out, f"coll.{t}", column(frame, f"collisions.{t}") > 0, n)
+        _rate(out, f"coll.{t}", column(frame, f"collisions.{t}") > 0)
     clearance = column(frame, "min_clearance")
     out["clear_finite"] = int(np.isfinite(clearance).sum())
     _boot(out, "clear_med", clearance, stats.median)
     _boot(out, "clear_p5", clearance, stats.p5)
     _boot(out, "track", column(frame, "tracking_error_mean"), stats.mean)
-    _rate(out, "lost", _nan_events(frame, "target_lost_fraction"), n)
-    _rate(out, "ik", _nan_events(frame, "ik_unreachable_steps"), n)
-    _rate(out, "outside_dvb", _nan_events(frame, "payload_outside_dvb_steps"), n)
-    _rate(out, "nonfinite", _nan_events(frame, "nonfinite_steps"), n)
+    _rate(out, "lost", _nan_events(frame, "target_lost_fraction"))
+    _rate(out, "ik", _nan_events(frame, "ik_unreachable_steps"))
+    _rate(out, "outside_dvb", _nan_events(frame, "payload_outside_dvb_steps"))
+    _rate(out, "nonfinite", _nan_events(frame, "nonfinite_steps"))
     out["joint_speed_max"] = _nanstat(np.max, column(frame, "max_joint_speed"))
 
 

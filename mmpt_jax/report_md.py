@@ -125,23 +125,29 @@ def _header(sweep: Sweep, dir_text: str) -> list[str]:
         f"* planner overrides: {_settings_text(m.get('planner'))}",
         f"* cells: {cells}",
         "",
-        f"Rates are shares of environments with {CONFIDENCE:.0%} Wilson score intervals; "
-        f"clearance and tracking statistics carry {CONFIDENCE:.0%} percentile-bootstrap "
+        f"Rates are shares of environments with {100 * CONFIDENCE:g} % Wilson score intervals; "
+        f"clearance and tracking statistics carry {100 * CONFIDENCE:g} % percentile-bootstrap "
         f"intervals ({RESAMPLES} resamples, seed {BOOT_SEED}) over the environments where the "
         f"value is finite. Rebuild with `mmpt report {dir_text}`.",
     ]
 
 
+def _pct_sentence(r, key: str) -> str:
+    """A rate for running text: ``80.0 % [58.4, 91.9]``."""
+    p, lo, hi = _ci(r, key)
+    return f"{100 * p:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
 def _axis_finding(axis: str, sub: pd.DataFrame, prefix: str) -> str:
     values = sub[f"axis.{axis}"].tolist()
     below = sub[sub["success"] < SUCCESS_FLOOR]
-    floor = f"{SUCCESS_FLOOR:.0%}"
+    floor = f"{100 * SUCCESS_FLOOR:g} %"
     if len(below):
         r = below.iloc[0]
         at = value_text(r[f"axis.{axis}"])
         return (
             f"{prefix}success first falls below {floor} at {axis} = {at} "
-            f"({fmt_pct(*_ci(r, 'success'))} %)."
+            f"({_pct_sentence(r, 'success')})."
         )
     if sub["success"].isna().all():
         return f"{prefix}no success rate (no environments)."
@@ -149,14 +155,14 @@ def _axis_finding(axis: str, sub: pd.DataFrame, prefix: str) -> str:
     span = value_text(values[0]) + ("" if len(values) == 1 else f" to {value_text(values[-1])}")
     return (
         f"{prefix}success stays at or above {floor} over {axis} = {span} (lowest "
-        f"{fmt_pct(*_ci(r, 'success'))} % at {axis} = {value_text(r[f'axis.{axis}'])})."
+        f"{_pct_sentence(r, 'success')} at {axis} = {value_text(r[f'axis.{axis}'])})."
     )
 
 
 def _axis_findings(sweep: Sweep, table: pd.DataFrame, most: int = 6) -> list[str]:
     out = []
     for axis in sweep.axes:
-        slices = report_plots._slices(table, sweep.axes, axis)
+        slices = report_plots.slices_along(table, sweep.axes, axis)
         for label, sub in slices[:most]:
             prefix = f"**{axis}**" + (f" (with {label})" if label else "") + ": "
             out.append(_axis_finding(axis, sub, prefix))
@@ -193,7 +199,7 @@ def _extremes(table: pd.DataFrame) -> list[str]:
         out.append(
             f"Real-time margin dt / latency p50 from {fmt_num(lo['margin'])}× in {cell(lo)} "
             f"to {fmt_num(hi['margin'])}× in {cell(hi)}; time per robot-step "
-            f"{fmt_num(table['us_robot_step'].min())}–{fmt_num(table['us_robot_step'].max())} µs."
+            f"{_span(table['us_robot_step'])} µs."
         )
     bad = [
         (table[f"{layer}.{w}"].max(), layer, w)
@@ -212,6 +218,11 @@ def _extremes(table: pd.DataFrame) -> list[str]:
         f"{fmt_num(table['run_s'].sum())} s of closed-loop run time."
     )
     return out
+
+
+def _span(values: pd.Series) -> str:
+    lo, hi = fmt_num(values.min()), fmt_num(values.max())
+    return lo if lo == hi else f"{lo}–{hi}"
 
 
 def findings(sweep: Sweep, table: pd.DataFrame) -> list[str]:
@@ -329,6 +340,15 @@ def _plots_section(sweep: Sweep, figures: list[Path]) -> list[str]:
     return out
 
 
+def _clearance_text(r: dict) -> str:
+    c = float(r["min_clearance"])
+    if np.isnan(c):
+        steps = r.get("nonfinite_steps", np.nan)
+        why = "" if np.isnan(steps) else f": {int(steps)} non-finite steps"
+        return f"minimum clearance undefined{why}"
+    return f"minimum clearance {fmt_m(c)} m"
+
+
 def _case_text(c: WorstCase, dir_text: str) -> list[str]:
     r = c.row
     hits = [(t, int(r[f"collisions.{t}"])) for t in CLEARANCE_KEYS if r[f"collisions.{t}"] > 0]
@@ -348,7 +368,7 @@ def _case_text(c: WorstCase, dir_text: str) -> list[str]:
         f"### {c.rank}. `{c.cell}` ({c.label}), env {c.env}, seed {c.seed}",
         "",
         *picture,
-        f"{what.capitalize()}; minimum clearance {fmt_m(float(r['min_clearance']))} m{extra}; "
+        f"{what.capitalize()}; {_clearance_text(r)}{extra}; "
         f"success {int(r['success'])}. "
         f"Replay: `mmpt simulate --replay {dir_text} {c.cell} {c.env}`",
         "",

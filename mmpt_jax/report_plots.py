@@ -116,7 +116,7 @@ class _Axis:
         ax.set_xlabel(self.name)
 
 
-def _slices(table: pd.DataFrame, axes: dict, name: str) -> list[tuple[str, pd.DataFrame]]:
+def slices_along(table: pd.DataFrame, axes: dict, name: str) -> list[tuple[str, pd.DataFrame]]:
     """(label, rows sorted along ``name``) for every combination of the other
     axes' values present, in the sweep's order."""
     others = [a for a in axes if a != name]
@@ -252,7 +252,7 @@ def axis_plots(table: pd.DataFrame, axes: dict, out_dir: Path) -> list[Path]:
     written = []
     with matplotlib.rc_context(STYLE):
         for name, values in axes.items():
-            axis, slices = _Axis(name, values), _slices(table, axes, name)
+            axis, slices = _Axis(name, values), slices_along(table, axes, name)
             stem = file_stem(name)
             for kind, draw in (
                 ("rates", _rates),

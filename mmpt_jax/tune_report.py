@@ -1,0 +1,141 @@
+"""Held-out evaluation of ``mmpt tune``: per-environment results, paired
+differences with bootstrap intervals, the report and the loss curve.
+
+Legend. A *before/after* comparison runs the same held-out scenarios (same
+obstacles, same world PRNG keys) with the SPEC defaults and with the tuned
+parameters; every quantity is a per-environment value, and its change is the
+mean of the paired differences ``after − before`` with a 95 % percentile
+bootstrap interval over environments (``BOOTSTRAP`` resamples, fixed seed).
+*success*: no collision of any type (SPEC §3) and the target never lost;
+*collisions*: collision steps summed over the types; *clearance*: the
+smallest clearance of the run (m); *tracking*: mean ``‖x_B − x_Bd‖`` (m);
+*effort*: mean ``‖u_B(0)‖ + max_k ‖u_k(0) + f_k‖`` (m/s); *loss*: the tuning
+loss of :mod:`mmpt_jax.tune_grad` on the same run.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mmpt_jax import metrics, rollout, scenarios
+from mmpt_jax.benchtools import markdown_table
+from mmpt_jax.tune_grad import TERMS, LossWeights, step_terms
+
+BOOTSTRAP = 10_000
+QUANTITIES = (
+    ("loss", "loss", "lower"),
+    ("success", "success (fraction)", "higher"),
+    ("collisions", "collision steps", "lower"),
+    ("clearance", "min clearance (m)", "higher"),
+    ("tracking", "tracking error (m)", "lower"),
+    ("effort", "effort (m/s)", "lower"),
+)
+
+
+def run_batch(scs, dims, steps: int, w: LossWeights, chunk_envs: int) -> dict[str, np.ndarray]:
+    """Closed-loop runs of ``scs`` (in groups of ``chunk_envs``, the last one
+    padded by repetition, so one compiled program serves every group);
+    returns the per-environment quantities and loss terms."""
+    groups = [scs[i : i + chunk_envs] for i in range(0, len(scs), chunk_envs)]
+    runner = rollout.Runner(chunk=min(50, steps))
+    parts = []
+    for g in groups:
+        padded = list(g) + [g[-1]] * (chunk_envs - len(g))
+        init = scenarios.batch_arrays(padded, dims)
+        init = init._replace(params=jax.tree_util.tree_map(lambda x: x[0], init.params))
+        keys = jnp.stack([jax.random.key(sc.seed) for sc in padded])
+        trace = runner.run(init, keys, steps)
+        parts.append(jax.tree_util.tree_map(lambda x: x[: len(g)], trace.metrics))
+    m = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+    return per_environment(m, w)
+
+
+def per_environment(m: metrics.Metrics, w: LossWeights) -> dict[str, np.ndarray]:
+    """Per-environment quantities from metrics with leading axes (B, T)."""
+    pe = metrics.per_environment(m)
+    coll = sum(pe[f"collisions.{k}"] for k in metrics.CLEARANCE_KEYS)
+    clear = np.min([pe[f"min_clearance.{k}"] for k in metrics.CLEARANCE_KEYS], 0)
+    terms = jax.tree_util.tree_map(
+        lambda x: np.asarray(x).mean(1), step_terms(jax.tree_util.tree_map(jnp.asarray, m), w)
+    )
+    out = {f"term.{k}": terms[k] for k in TERMS}
+    out["loss"] = sum(float(getattr(w, k)) * terms[k] for k in TERMS)
+    out["success"] = ((coll == 0) & (pe["target_lost_fraction"] == 0)).astype(float)
+    out["collisions"] = coll.astype(float)
+    out["clearance"] = clear
+    out["tracking"] = pe["tracking_error_mean"]
+    out["effort"] = np.mean(np.asarray(m.dvb_effort) + np.asarray(m.base_effort), 1)
+    return out
+
+
+def paired(before: np.ndarray, after: np.ndarray, seed: int = 0) -> dict[str, float]:
+    """Means, the mean paired difference and its 95 % bootstrap interval."""
+    d = np.asarray(after, float) - np.asarray(before, float)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, d.size, (BOOTSTRAP, d.size))
+    lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
+    return {
+        "before": float(np.mean(before)),
+        "after": float(np.mean(after)),
+        "diff": float(d.mean()),
+        "ci_low": float(lo),
+        "ci_high": float(hi),
+    }
+
+
+def compare(before: dict, after: dict) -> dict[str, dict[str, float]]:
+    return {k: paired(before[k], after[k]) for k, _, _ in QUANTITIES}
+
+
+def table(cmp: dict) -> str:
+    """The before/after table in markdown."""
+    rows = []
+    for key, label, better in QUANTITIES:
+        c = cmp[key]
+        rows.append({
+            "q": f"{label} ({better} is better)",
+            "b": f"{c['before']:.4g}",
+            "a": f"{c['after']:.4g}",
+            "d": f"{c['diff']:+.4g}",
+            "ci": f"[{c['ci_low']:+.4g}, {c['ci_high']:+.4g}]",
+        })  # fmt: skip
+    cols = [("q", "quantity"), ("b", "defaults"), ("a", "tuned"), ("d", "paired diff"),
+            ("ci", "95 % CI")]  # fmt: skip
+    return markdown_table(rows, cols)
+
+
+def write_png_atomic(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, path)
+
+
+def plot_curve(history: list[dict], path: Path) -> None:
+    """Training loss per iteration and validation loss where evaluated."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.6))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    it = [h["iteration"] for h in history if h["train_loss"] is not None]
+    ax.plot(it, [h["train_loss"] for h in history if h["train_loss"] is not None],
+            label="training batch")  # fmt: skip
+    val = [h for h in history if h["val_loss"] is not None]
+    ax.plot([h["iteration"] for h in val], [h["val_loss"] for h in val], "o-",
+            label="validation")  # fmt: skip
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    write_png_atomic(fig, path)

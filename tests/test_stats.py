@@ -1,0 +1,157 @@
+"""The report's interval estimates (mmpt_jax.stats) against hand-computed
+values and SciPy: Wilson score intervals against the formula worked by hand
+and ``scipy.stats.binomtest(...).proportion_ci(method="wilson")``; the
+percentile bootstrap against ``scipy.stats.bootstrap(method="percentile")``
+within Monte-Carlo tolerance, and bit-for-bit for a fixed seed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from mmpt_jax import stats
+
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+
+
+def _wilson_by_hand(k: int, n: int, z: float = Z95) -> tuple[float, float, float]:
+    """Wilson (1927) in its textbook form, (p + z²/2n ± z √(p(1−p)/n + z²/4n²)) / (1 + z²/n)."""
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return p, max(0.0, centre - half), min(1.0, centre + half)
+
+
+# k, n and the interval to four decimals, worked out on paper
+HAND = [
+    (0, 10, 0.0, 0.2775),
+    (5, 10, 0.2366, 0.7634),
+    (10, 10, 0.7225, 1.0),
+    (81, 263, 0.2553, 0.3662),
+]
+
+
+@pytest.mark.parametrize("k, n, lo4, hi4", HAND)
+def test_wilson_hand_values_and_scipy(k, n, lo4, hi4):
+    p, lo, hi = stats.wilson(k, n)
+    assert p == k / n
+    assert (round(lo, 4), round(hi, 4)) == (lo4, hi4)
+    np.testing.assert_allclose((p, lo, hi), _wilson_by_hand(k, n), rtol=0, atol=1e-12)
+    ref = sps.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    np.testing.assert_allclose((lo, hi), (ref.low, ref.high), rtol=0, atol=1e-12)
+
+
+def test_wilson_ends_are_exact():
+    assert stats.wilson(0, 37).lo == 0.0 and stats.wilson(37, 37).hi == 1.0
+    assert stats.wilson(0, 37).hi > 0.0 and stats.wilson(37, 37).lo < 1.0
+
+
+@pytest.mark.parametrize("confidence", [0.5, 0.9, 0.99])
+def test_wilson_other_confidences(confidence):
+    z = sps.norm.ppf(0.5 + confidence / 2)
+    for k, n in [(3, 17), (40, 128), (127, 128)]:
+        _, lo, hi = stats.wilson(k, n, confidence)
+        np.testing.assert_allclose((lo, hi), _wilson_by_hand(k, n, z)[1:], atol=1e-12)
+        ref = sps.binomtest(k, n).proportion_ci(confidence_level=confidence, method="wilson")
+        np.testing.assert_allclose((lo, hi), (ref.low, ref.high), atol=1e-12)
+
+
+def test_wilson_vectorised_and_empty():
+    k = np.array([0, 5, 10, 81, 0])
+    n = np.array([10, 10, 10, 263, 0])
+    p, lo, hi = stats.wilson(k, n)
+    assert p.shape == lo.shape == hi.shape == (5,)
+    for i in range(4):
+        assert (p[i], lo[i], hi[i]) == tuple(stats.wilson(int(k[i]), int(n[i])))
+    assert np.isnan([p[4], lo[4], hi[4]]).all()
+    assert all(math.isnan(x) for x in stats.wilson(0, 0))
+    assert isinstance(stats.wilson(3, 9).lo, float)
+
+
+@pytest.mark.parametrize("k, n", [(-1, 10), (11, 10), (1, -1)])
+def test_wilson_rejects_impossible_counts(k, n):
+    with pytest.raises(ValueError, match="0 <= k <= n"):
+        stats.wilson(k, n)
+
+
+@pytest.mark.parametrize("confidence", [0.0, 1.0, 95])
+def test_confidence_must_be_a_probability(confidence):
+    with pytest.raises(ValueError, match="confidence"):
+        stats.wilson(1, 2, confidence)
+    with pytest.raises(ValueError, match="confidence"):
+        stats.bootstrap_ci([1.0, 2.0], confidence=confidence)
+
+
+def test_statistics_hand_values():
+    x = np.array([4.0, 1.0, 3.0, 2.0])
+    assert stats.median(x) == 2.5
+    assert stats.mean(x) == 2.5
+    # linear interpolation: position 0.05·(4 − 1) = 0.15 between 1 and 2
+    assert stats.p5(x) == pytest.approx(1.15, abs=1e-12)
+    assert stats.p5(np.arange(101.0)) == pytest.approx(5.0, abs=1e-12)
+    np.testing.assert_array_equal(stats.median(np.array([[1.0, 2, 9], [0, 0, 3]])), [2.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "statistic, scipy_statistic",
+    [
+        (stats.mean, np.mean),
+        (stats.median, np.median),
+        (stats.p5, lambda x, axis: stats.p5(x, axis)),
+    ],
+)
+def test_bootstrap_matches_scipy_percentile(statistic, scipy_statistic):
+    x = np.random.default_rng(7).normal(1.0, 0.5, 200)
+    est, lo, hi = stats.bootstrap_ci(x, statistic, resamples=4000, seed=1)
+    ref = sps.bootstrap(
+        (x,), scipy_statistic, n_resamples=4000, method="percentile", random_state=2
+    ).confidence_interval
+    assert est == pytest.approx(float(statistic(x)), abs=0)
+    width = ref.high - ref.low
+    # Monte-Carlo tolerance: two independent sets of 4000 resamples
+    assert lo == pytest.approx(ref.low, abs=0.15 * width)
+    assert hi == pytest.approx(ref.high, abs=0.15 * width)
+    assert lo <= est <= hi
+
+
+def test_bootstrap_is_deterministic_for_a_seed():
+    x = np.random.default_rng(3).exponential(1.0, 128)
+    for statistic in (stats.mean, stats.median, stats.p5):
+        a = stats.bootstrap_ci(x, statistic, seed=5)
+        assert a == stats.bootstrap_ci(x.copy(), statistic, seed=5)
+    # the median's bootstrap distribution is lumpy (order statistics); the mean's is not
+    assert stats.bootstrap_ci(x, stats.mean, seed=5) != stats.bootstrap_ci(x, stats.mean, seed=6)
+
+
+def test_bootstrap_chunking_does_not_change_the_draws(monkeypatch):
+    x = np.random.default_rng(4).normal(size=300)
+    whole = stats.bootstrap_ci(x, stats.p5, resamples=500, seed=2)
+    monkeypatch.setattr(stats, "_CHUNK_ELEMENTS", 300 * 7)  # 7 resamples per chunk
+    assert stats.bootstrap_ci(x, stats.p5, resamples=500, seed=2) == whole
+
+
+def test_bootstrap_statistic_without_axis_matches_vectorised():
+    x = np.random.default_rng(5).normal(size=64)
+    fast = stats.bootstrap_ci(x, stats.mean, resamples=300, seed=9)
+    slow = stats.bootstrap_ci(x, lambda s: float(np.mean(s)), resamples=300, seed=9)
+    np.testing.assert_allclose(slow, fast, rtol=1e-12)
+
+
+def test_bootstrap_drops_non_finite_values():
+    finite = np.random.default_rng(6).uniform(0.1, 2.0, 50)
+    mixed = np.concatenate([finite[:20], [np.inf, np.nan], finite[20:], [-np.inf, np.inf]])
+    assert stats.finite(mixed).size == 50
+    np.testing.assert_array_equal(stats.finite(mixed), finite)
+    assert stats.bootstrap_ci(mixed, stats.median) == stats.bootstrap_ci(finite, stats.median)
+
+
+def test_bootstrap_edge_cases():
+    assert all(math.isnan(v) for v in stats.bootstrap_ci([np.inf, np.nan]))
+    assert all(math.isnan(v) for v in stats.bootstrap_ci([]))
+    assert tuple(stats.bootstrap_ci([0.25])) == (0.25, 0.25, 0.25)
+    assert tuple(stats.bootstrap_ci(np.full(30, -0.5), stats.p5)) == (-0.5, -0.5, -0.5)
+    with pytest.raises(ValueError, match="resamples"):
+        stats.bootstrap_ci([1.0, 2.0], resamples=0)

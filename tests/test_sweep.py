@@ -1,0 +1,286 @@
+"""``mmpt sweep``: validation in one line, the per-environment table, resume after
+SIGKILL equal to an uninterrupted run, sharded equal to unsharded, replay."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mmpt_jax import cli, sweep
+
+TINY = """
+name = "tiny"
+base = "paper"
+environments = 4
+steps = 24
+seed = 5
+payload_length_per_column = 1.0
+[random]
+static_density = 1.5
+dynamic_count = 2
+dynamic_speed = 0.4
+[grid]
+robots = [2, 3, 4]
+[planner]
+horizon = 6
+payload_horizon = 3
+formation_horizon = 3
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# --- validation -------------------------------------------------------------------------
+
+BAD = {
+    "unknown_key": ("envs = 3\n", "unknown key"),
+    "unknown_axis": ("[grid]\nrobot = [2, 4]\n", "grid.robot: unknown key (did you mean 'robots'"),
+    "empty_axis": ("[grid]\nrobots = []\n", "grid.robots: must be a non-empty list"),
+    "one_robot": ("[grid]\nrobots = [1, 2]\n", "grid.robots[0]: must be at least 2"),
+    "repeated": ("[grid]\nrobots = [2, 2]\n", "grid.robots: values must be distinct"),
+    "negative_density": ("[grid]\nstatic_density = [-1.0]\n", "must not be negative"),
+    "inner_horizon": ("[grid]\nhorizon = [3, 6]\n", "payload_horizon must not exceed horizon"),
+    "param_axis": ("[grid]\nk_s = [0.05, -0.1]\n", "grid.k_s[1]: must be positive"),
+    "bad_motion": (
+        '[random]\ndynamic_motion = "teleport"\n[grid]\nrobots = [2]\n',
+        "random.dynamic_motion: must be one of",
+    ),
+    "both": ("[planner]\nk_s = 0.1\n[grid]\nk_s = [0.1]\n", "planner.k_s: is also a grid axis"),
+    "too_many_robots": ("[grid]\nrobots = [6, 40]\n", "cell robots=40"),
+}
+HEAD = 'base = "paper"\nenvironments = 2\nsteps = 5\n'
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_sweep_files_are_refused_in_one_line(case, tmp_path, capsys):
+    body, expected = BAD[case]
+    if "[grid]" not in body:
+        body += "[grid]\nrobots = [2]\n"
+    path = write(tmp_path, HEAD + body)
+    code = cli.main(["sweep", str(path), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert expected in err and str(path) in err
+
+
+def test_missing_file_and_missing_base(tmp_path, capsys):
+    assert cli.main(["sweep", str(tmp_path / "nope.toml")]) == 2
+    assert "sweep file not found" in capsys.readouterr().err
+    path = write(
+        tmp_path, 'base = "nowhere.toml"\nenvironments = 2\nsteps = 5\n[grid]\nrobots=[2]\n'
+    )
+    assert cli.main(["sweep", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "base: not a built-in scenario" in err and len(err.strip().splitlines()) == 1
+
+
+def test_folder_of_another_sweep_is_refused(tmp_path, capsys):
+    a = sweep.load(write(tmp_path, TINY))
+    b = sweep.load(write(tmp_path, TINY.replace("seed = 5", "seed = 6"), "b.toml"))
+    out = tmp_path / "out"
+    sweep.prepare_out(out, a, resume=False)
+    (out / "sweep.json").write_text(json.dumps({"hash": a.digest()}))
+    sweep.prepare_out(out, a, resume=True)  # the same sweep: fine
+    with pytest.raises(sweep.SweepError, match="holds a different sweep"):
+        sweep.prepare_out(out, b, resume=True)
+
+
+def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
+    text = TINY.replace("robots = [2, 3, 4]", "robots = [2, 4]\nstatic_density = [0.0, 2.0]")
+    sw = sweep.load(write(tmp_path, text))
+    cells = sw.cells()
+    assert [c["label"] for c in cells] == [
+        "robots=2,static_density=0",
+        "robots=2,static_density=2",
+        "robots=4,static_density=0",
+        "robots=4,static_density=2",
+    ]
+    a = sweep.environment(sw, cells[1]["values"], 3)
+    b = sweep.environment(sw, cells[3]["values"], 3)
+    assert a.seed == b.seed == 5 * sweep.SEED_STRIDE + 3
+    assert (a.robots, b.robots) == (2, 4)
+    assert not sweep.environment(sw, cells[0]["values"], 3).static_obstacles
+    assert len(a.static_obstacles) > 0
+    # a longer payload for more robots (1 m per column, never below the paper's 3 m)
+    assert sweep.cell_base(sw, {"robots": 8}).payload_size[0] == 4.0
+    assert sweep.cell_base(sw, {"robots": 2}).payload_size[0] == 3.0
+
+
+# --- the per-environment table ------------------------------------------------------------
+
+
+def test_cell_table_counts_by_hand(tmp_path):
+    """Success, collision and solver-health columns from hand-made metrics."""
+    from mmpt_jax import metrics, scenarios
+
+    sw = sweep.load(write(tmp_path, TINY))
+    scs = [sweep.environment(sw, {"robots": 3}, e) for e in range(2)]
+    init = sweep._shared_params(scenarios.batch_arrays(scs, sweep.cell_dims(scs, None)))
+    B, T, K = 2, 3, 3
+    ones = np.ones((B, T), np.float32)
+    fields = {k: ones.copy() for k in metrics.CLEARANCE_KEYS}
+    fields["arm_arm"][1, 2] = -0.01  # env 1 collides once
+    fields["base_static"][0] = np.inf  # env 0 has nothing static near
+    lost = np.zeros((B, T), bool)
+    lost[0, 1] = True  # env 0 loses the target once
+    dvb_status = np.ones((B, T), np.int32)
+    dvb_status[0, 0] = 7  # one DVB solve hit max_iter
+    form_status = np.ones((B, T, K), np.int32)
+    form_status[1, :, 0] = 3  # robot 0 of env 1 infeasible for 3 steps
+    m = metrics.Metrics(
+        **fields,
+        target_clearance=ones,
+        dvb_excess=0 * ones,
+        ik_unreachable=np.zeros((B, T), np.int32),
+        ik_flagged=np.zeros((B, T), np.int32),
+        grasp_error=0 * ones,
+        tracking_error=np.array([[0.1, 0.2, 0.3], [1.0, 1.0, 1.0]], np.float32),
+        target_distance=ones,
+        target_lost=lost,
+        joint_speed=np.zeros((B, T, K), np.float32),
+        dvb_effort=ones,
+        base_effort=2 * ones,
+        r_B=ones,
+        w_B=ones,
+        phi=0 * ones,
+        dvb_status=dvb_status,
+        roll_status=-np.ones((B, T), np.int32),
+        form_status=form_status,
+        dvb_prim_res=np.array([[1e-6, 2e-6, 3e-6], [0, 0, 0]], np.float32),
+        form_prim_res=0 * ones,
+        robot_mask=np.ones((B, T, K), bool),
+        finite=np.ones((B, T), bool),
+    )
+    cols = sweep.cell_table({"metrics": m}, scs, init)
+    assert list(cols["collisions.arm_arm"]) == [0, 1]
+    assert list(cols["collided"]) == [0, 1]
+    assert list(cols["success"]) == [0, 0]  # env 0 lost the target, env 1 collided
+    assert cols["min_clearance.base_static"][0] == np.inf
+    assert cols["min_clearance"][1] == pytest.approx(-0.01)
+    assert cols["tracking_error_mean"][0] == pytest.approx(0.2)
+    assert list(cols["dvb.solves"]) == [3, 3]
+    assert list(cols["dvb.not_converged"]) == [1, 0]
+    assert list(cols["formation.solves"]) == [9, 9]
+    assert list(cols["formation.infeasible"]) == [0, 3]
+    assert list(cols["roll.solves"]) == [0, 0]
+    assert cols["dvb.prim_res_p50"][0] == pytest.approx(2e-6)
+    assert cols["phi_limit"][0] == pytest.approx(scs[0].phi_max_effective)
+    assert cols["r_min"][0] < cols["r_max"][0]
+    order = sweep.worst_envs(cols)
+    assert list(order) == [1, 0]
+
+
+# --- resume after SIGKILL, sharding, replay ----------------------------------------------
+
+
+def _cmd(path: Path, out: Path, cache: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "mmpt_jax.cli",
+        "sweep",
+        str(path),
+        "--out",
+        str(out),
+        "--cache-dir",
+        str(cache),
+        "--no-timing",
+        "--no-report",
+        *extra,
+    ]
+
+
+def _run(cmd: list[str]) -> None:
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def _cells(out: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted((out / "cells").glob("c*.csv"))}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """An uninterrupted run of the tiny sweep on two host devices."""
+    d = tmp_path_factory.mktemp("sweep")
+    path = write(d, TINY)
+    out, cache = d / "full", d / "cache"
+    _run(_cmd(path, out, cache))
+    return path, out, cache
+
+
+def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, tmp_path):
+    path, full, cache = tiny
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _cmd(path, out, cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    first = out / "cells" / "c000.json"
+    deadline = time.monotonic() + 300
+    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert first.exists(), "the sweep never finished its first cell"
+    finished = [c for c in ("c000", "c001", "c002") if (out / "cells" / f"{c}.json").exists()]
+    assert len(finished) < 3, "killed too late: every cell had finished"
+    _run(_cmd(path, out, cache, "--resume"))
+    assert _cells(out) == _cells(full)
+    for c in ("c000", "c001", "c002"):
+        a = np.load(out / "cells" / f"{c}.worst.npz")
+        b = np.load(full / "cells" / f"{c}.worst.npz")
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_sharded_and_unsharded_runs_agree(tiny, tmp_path):
+    path, full, cache = tiny
+    one = tmp_path / "one"
+    _run(_cmd(path, one, cache, "--devices", "1"))
+    assert json.loads((one / "cells" / "c000.json").read_text())["devices"] == 1
+    assert json.loads((full / "cells" / "c000.json").read_text())["devices"] == 2
+    for name in _cells(full):
+        a = pd.read_csv(full / "cells" / name)
+        b = pd.read_csv(one / "cells" / name)
+        assert list(a.columns) == list(b.columns)
+        counts = [c for c in a.columns if c.startswith("collisions.") or c.endswith("solves")]
+        assert (
+            (a[counts + ["success", "seed", "env"]] == b[counts + ["success", "seed", "env"]])
+            .all()
+            .all()
+        )
+        for c in ("min_clearance", "tracking_error_mean", "r_B.min", "max_joint_speed"):
+            np.testing.assert_allclose(a[c], b[c], rtol=1e-4, atol=1e-4, err_msg=c)
+
+
+def test_replay_reproduces_the_stored_environment(tiny, tmp_path, capsys):
+    _, full, _ = tiny
+    out = tmp_path / "replay"
+    code = cli.main(
+        ["simulate", "--replay", str(full), "c002", "1", "--out", str(out), "--no-pictures"]
+    )
+    assert code == 0
+    row = pd.read_csv(full / "cells" / "c002.csv").iloc[1]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["robots"] == 4 and s["steps"] == 24
+    assert s["tracking_error_mean"] == pytest.approx(row["tracking_error_mean"], rel=1e-4)
+    assert s["r_B"]["min"] == pytest.approx(row["r_B.min"], rel=1e-4)
+    assert "stored in the sweep" in capsys.readouterr().out
+    assert cli.main(["simulate", "--replay", str(full), "c009", "1"]) == 2
+    assert cli.main(["simulate", "--replay", str(full), "c000", "99"]) == 2
+    assert cli.main(["simulate", "--replay", str(tmp_path), "c000", "0"]) == 2
