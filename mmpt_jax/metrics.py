@@ -255,7 +255,7 @@ class Metrics:
     | joint_speed        | (K,)  | each robot's fastest joint (rad/s; 0 if absent)  |
     | dvb_effort, base_effort | () | ‖u_B(0)‖, largest ‖u_k(0) + f_k‖ (m/s)       |
     | r_B, w_B, phi      | ()    | executed DVB scale, width, payload roll          |
-    | dvb_status, roll_status | () | QP / solver status codes (-1: not reported)  |
+    | dvb_status, roll_status | () | status codes (-1: none; roll: 1 contained, 3 not) |
     | form_status        | (K,)  | each robot's formation QP status                 |
     | dvb_prim_res, form_prim_res | () | DVB and worst formation primal residual |
     | robot_mask         | (K,)  | which robots exist                               |
@@ -297,6 +297,15 @@ def _info_field(info, name: str, shape=()):
     if value is None:
         return jnp.full(shape, -1, jnp.int32 if name == "status" else jnp.float32)
     return jnp.asarray(value)
+
+
+def _roll_status(info):
+    """The roll's projected gradient has no OSQP status: 1 (solved) when its plan
+    keeps the payload in the DVB, 3 (primal infeasible) when it cannot."""
+    feasible = getattr(info, "feasible", None)
+    if feasible is None:
+        return _info_field(info, "status").astype(jnp.int32)
+    return jnp.where(feasible, 1, 3).astype(jnp.int32)
 
 
 def _target_clearance(params, pts, vm, x_k, rm, x_T):
@@ -347,7 +356,7 @@ def step_metrics(params, sys, env, state_prev, state_new, record) -> Metrics:
         w_B=s.w_B,
         phi=s.phi,
         dvb_status=_info_field(record.dvb.info, "status").astype(jnp.int32),
-        roll_status=_info_field(record.roll_info, "status").astype(jnp.int32),
+        roll_status=_roll_status(record.roll_info),
         form_status=jnp.where(rm, _info_field(form_info, "status", rm.shape), -1).astype(jnp.int32),
         dvb_prim_res=_info_field(record.dvb.info, "prim_res").astype(jnp.float32),
         form_prim_res=jnp.max(jnp.where(rm, _info_field(form_info, "prim_res", rm.shape), 0.0)),

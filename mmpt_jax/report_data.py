@@ -38,8 +38,9 @@ SUCCESS_FLOOR = 0.95  # the findings say where success first falls below this
 WORST_COUNT = 5
 LAYERS = ("dvb", "formation", "roll")
 RESIDUAL_LAYERS = ("dvb", "formation")
-# Columns every cell CSV must have; any other listed column may be absent (its
-# numbers then read "–").
+# Columns every cell CSV must have; the OPTIONAL ones may be absent (their
+# numbers then read "–"). Both must be numeric where present; any other column
+# is ignored.
 REQUIRED = (
     "env",
     "seed",
@@ -47,6 +48,22 @@ REQUIRED = (
     "collided",
     "min_clearance",
     *(f"collisions.{t}" for t in CLEARANCE_KEYS),
+)
+OPTIONAL = (
+    *(f"min_clearance.{t}" for t in CLEARANCE_KEYS),
+    "tracking_error_mean",
+    "target_lost_fraction",
+    "ik_unreachable_steps",
+    "payload_outside_dvb_steps",
+    "max_joint_speed",
+    "r_B.min",
+    "r_min",
+    "r_max",
+    "phi_max",
+    "phi_limit",
+    "nonfinite_steps",
+    *(f"{layer}.{what}" for layer in LAYERS for what in ("solves", "infeasible", "not_converged")),
+    *(f"{layer}.prim_res_{q}" for layer in RESIDUAL_LAYERS for q in ("p50", "p99")),
 )
 
 
@@ -110,12 +127,20 @@ def _check_meta(meta, path: Path) -> tuple[dict, list]:
             raise ReportError(f"{path}: axes.{name} must be a non-empty list of values")
     if not isinstance(cells, list):
         raise ReportError(f"{path}: 'cells' must be a list")
+    seen = set()
     for i, c in enumerate(cells):
         ok = isinstance(c, dict) and isinstance(c.get("id"), str) and c["id"]
         if not ok or "/" in c["id"] or not isinstance(c.get("values"), dict):
             raise ReportError(f"{path}: cells[{i}] needs an 'id' (a file name) and 'values'")
-        if set(c["values"]) != set(axes):
-            raise ReportError(f"{path}: cells[{i}].values must name exactly the axes {list(axes)}")
+        if c["id"] in seen:
+            raise ReportError(f"{path}: cells[{i}]: duplicate id {c['id']!r}")
+        seen.add(c["id"])
+        for name, values in axes.items():
+            if name not in c["values"] or c["values"][name] not in values:
+                got = c["values"].get(name, "nothing")
+                raise ReportError(
+                    f"{path}: cells[{i}].values.{name} is {got!r}, not in axes.{name}"
+                )
     return axes, cells
 
 
@@ -128,7 +153,7 @@ def _read_csv(path: Path) -> pd.DataFrame:
     lacking = [c for c in REQUIRED if c not in frame.columns]
     if lacking:
         raise ReportError(f"{path}: missing column(s) {', '.join(lacking)}")
-    for col in frame.columns:
+    for col in [c for c in (*REQUIRED, *OPTIONAL) if c in frame.columns]:
         try:
             frame[col] = pd.to_numeric(frame[col])
         except (ValueError, TypeError):

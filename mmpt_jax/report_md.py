@@ -381,7 +381,7 @@ def markdown(sweep: Sweep, table: pd.DataFrame, cases: list[WorstCase], figures:
     out = _header(sweep, dir_text) + ["", "## Findings", ""]
     out += [f"* {s}" for s in findings(sweep, table)] + [""]
     if not len(table):
-        return "\n".join(out)
+        return "\n".join(out).rstrip("\n") + "\n"
     out += ["## Overview", "", _overview(sweep, table), ""]
     out += ["## Details", "", "### Collisions by type (% of environments with ≥ 1 step)", ""]
     out += [_collisions(sweep, table), ""]

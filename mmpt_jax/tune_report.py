@@ -38,17 +38,17 @@ QUANTITIES = (
 )
 
 
-def run_batch(scs, dims, steps: int, w: LossWeights, chunk_envs: int) -> dict[str, np.ndarray]:
-    """Closed-loop runs of ``scs`` (in groups of ``chunk_envs``, the last one
-    padded by repetition, so one compiled program serves every group);
+def run_batch(scs, params, steps: int, w: LossWeights, chunk_envs: int) -> dict[str, np.ndarray]:
+    """Closed-loop runs of ``scs`` with the shared planner ``params`` (arrays;
+    their dims size every environment), in groups of ``chunk_envs`` (the last
+    one padded by repetition, so one compiled program serves every group);
     returns the per-environment quantities and loss terms."""
     groups = [scs[i : i + chunk_envs] for i in range(0, len(scs), chunk_envs)]
     runner = rollout.Runner(chunk=min(50, steps))
     parts = []
     for g in groups:
         padded = list(g) + [g[-1]] * (chunk_envs - len(g))
-        init = scenarios.batch_arrays(padded, dims)
-        init = init._replace(params=jax.tree_util.tree_map(lambda x: x[0], init.params))
+        init = scenarios.batch_arrays(padded, params.dims)._replace(params=params)
         keys = jnp.stack([jax.random.key(sc.seed) for sc in padded])
         trace = runner.run(init, keys, steps)
         parts.append(jax.tree_util.tree_map(lambda x: x[: len(g)], trace.metrics))
