@@ -158,6 +158,8 @@ def _read_csv(path: Path) -> pd.DataFrame:
             frame[col] = pd.to_numeric(frame[col])
         except (ValueError, TypeError):
             raise ReportError(f"{path}: column {col!r} is not numeric") from None
+    if frame[["env", "seed"]].isna().any(axis=None):
+        raise ReportError(f"{path}: empty env or seed entries")
     return frame
 
 

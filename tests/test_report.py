@@ -281,6 +281,21 @@ def test_rebuild_is_byte_identical(built):
     assert (out / "report.md").read_bytes() == first
 
 
+def test_single_axis_sweep(tmp_path):
+    """One axis over a factor 8 (a log-scale x axis), every cell finished."""
+    frames, _ = write_sweep(tmp_path, axes={"robots": [2, 4, 8, 16]}, missing=(), seed=3)
+    written = report.build(tmp_path)
+    assert written[0] == tmp_path / "report.md"
+    assert {p.name for p in written[1:5]} == {
+        f"{kind}_robots.png" for kind in ("rates", "clearance", "tracking", "timing")
+    }
+    assert all(p.is_file() and p.stat().st_size > 10_000 for p in written)
+    md = (tmp_path / "report.md").read_text()
+    assert "cells: 4 of 4 finished" in md and "missing" not in md
+    for cid, f in frames.items():
+        assert _pct(int(f["success"].sum()), len(f)) in _row(md, "## Overview", cid)
+
+
 def test_no_finished_cell_still_reports(tmp_path, capsys):
     write_sweep(tmp_path, axes={"robots": [2, 4]}, missing=("c000", "c001"))
     assert report.main([str(tmp_path)]) == 0
@@ -290,6 +305,18 @@ def test_no_finished_cell_still_reports(tmp_path, capsys):
 
 def _corrupt_csv(d):
     (d / "cells" / "c000.csv").write_text("env,seed\n0,1\n")
+
+
+def _foreign_value(d):
+    meta = json.loads((d / "sweep.json").read_text())
+    meta["cells"][0]["values"]["robots"] = 3
+    (d / "sweep.json").write_text(json.dumps(meta))
+
+
+def _text_column(d):
+    path = d / "cells" / "c000.csv"
+    frame = pd.read_csv(path).assign(min_clearance="far")
+    frame.to_csv(path, index=False)
 
 
 def _garbage_npz(d):
@@ -307,6 +334,8 @@ def _garbage_npz(d):
         (_corrupt_csv, "missing column(s) success"),
         (lambda d: (d / "cells" / "c000.json").write_text("{"), "c000.json: not valid JSON"),
         (_garbage_npz, "unreadable npz"),
+        (_foreign_value, "cells[0].values.robots is 3, not in axes.robots"),
+        (_text_column, "column 'min_clearance' is not numeric"),
     ],
 )
 def test_bad_directory_is_one_line_and_exit_2(tmp_path, capsys, spoil, message):
