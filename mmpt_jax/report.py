@@ -61,10 +61,12 @@ def worst_cases(sweep: Sweep, worst: pd.DataFrame, gallery_dir: Path) -> list[Wo
     ``gallery_dir/worst_<rank>.png`` (stale higher ranks are removed)."""
     labels = {c["id"]: cell_label(c) for c in sweep.cells}
     dt = number(sweep.meta, "dt")
-    cases = []
+    cases, stored = [], {}
     for rank, row in enumerate(worst.to_dict("records"), start=1):
         cell, env = row["cell"], int(row["env"])
-        arrays = read_worst(sweep.cell_path(cell, ".worst.npz"))
+        if cell not in stored:
+            stored[cell] = read_worst(sweep.cell_path(cell, ".worst.npz"))
+        arrays = stored[cell]
         hits = np.flatnonzero(arrays["env"].astype(int) == env)
         path = None
         if hits.size:

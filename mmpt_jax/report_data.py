@@ -21,6 +21,7 @@ mean tracking error with percentile-bootstrap 95 % intervals
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,7 +169,8 @@ def load(out_dir: Path) -> Sweep:
     for a missing, foreign or corrupt one."""
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
-        raise ReportError(f"{out_dir}: no such directory")
+        what = "not a directory" if out_dir.exists() else "no such directory"
+        raise ReportError(f"{out_dir}: {what}")
     meta_path = out_dir / "sweep.json"
     if not meta_path.is_file():
         raise ReportError(f"{out_dir}: not a sweep directory (no sweep.json)")
@@ -179,10 +181,13 @@ def load(out_dir: Path) -> Sweep:
         paths = [out_dir / "cells" / f"{c['id']}{s}" for s in (".csv", ".json", ".worst.npz")]
         if not all(p.is_file() for p in paths):
             continue
-        frames[c["id"]] = _read_csv(paths[0])
-        timing[c["id"]] = _read_json(paths[1])
-        if not isinstance(timing[c["id"]], dict):
+        cell_meta = _read_json(paths[1])
+        if not isinstance(cell_meta, dict):
             raise ReportError(f"{paths[1]}: expected a JSON object")
+        if "hash" in cell_meta and "hash" in meta and cell_meta["hash"] != meta["hash"]:
+            continue  # left over from another sweep: not a finished cell of this one
+        frames[c["id"]] = _read_csv(paths[0])
+        timing[c["id"]] = cell_meta
     return Sweep(out_dir, meta, axes, cells, frames, timing)
 
 
@@ -262,6 +267,7 @@ def _solver(frame: pd.DataFrame, out: dict):
 
 
 def number(d: dict, *keys) -> float:
+    """``d[keys[0]][keys[1]]…`` as a float; NaN where absent or not a number."""
     for k in keys:
         d = d.get(k) if isinstance(d, dict) else None
     return float(d) if isinstance(d, int | float) and not isinstance(d, bool) else np.nan
@@ -300,6 +306,7 @@ def cell_table(sweep: Sweep) -> pd.DataFrame:
 
 
 def cell_label(cell: dict) -> str:
+    """The cell's label from sweep.json, else ``axis=value, …``."""
     if isinstance(cell.get("label"), str) and cell["label"]:
         return cell["label"]
     return ", ".join(f"{a}={value_text(v)}" for a, v in cell["values"].items())
@@ -310,17 +317,15 @@ def cell_label(cell: dict) -> str:
 
 def rank_worst(frame: pd.DataFrame, count: int = WORST_COUNT) -> pd.DataFrame:
     """The ``count`` worst rows of per-environment results: collided first,
-    then the smallest ``min_clearance`` (NaN counts as the smallest: a
-    diverged run), then the lowest ``env``; a ``cell_order`` column, where
-    present, breaks the remaining ties. The ranking sweep.py uses to choose
-    each cell's worst.npz."""
-    key = frame.assign(
-        _collided=-frame["collided"].astype(float),
-        _clear=frame["min_clearance"].astype(float).fillna(-np.inf),
-    )
-    by = ["_collided", "_clear", "env"] + (["cell_order"] if "cell_order" in frame else [])
-    ranked = key.sort_values(by, kind="mergesort").head(count)
-    return ranked.drop(columns=["_collided", "_clear"])
+    then the smallest ``min_clearance`` (NaN after every number, as NumPy
+    sorts it), then the lowest ``env``; a ``cell_order`` column, where
+    present, breaks the remaining ties. The same order as
+    ``np.lexsort((env, min_clearance, -collided))``, the one
+    :func:`mmpt_jax.sweep.worst_envs` picks each cell's worst.npz by."""
+    by = ["_collided", "min_clearance", "env"] + (["cell_order"] if "cell_order" in frame else [])
+    key = frame.assign(_collided=-frame["collided"].astype(float))
+    ranked = key.sort_values(by, kind="mergesort", na_position="last").head(count)
+    return ranked.drop(columns=["_collided"])
 
 
 def overall_worst(sweep: Sweep, count: int = WORST_COUNT) -> pd.DataFrame:
@@ -337,23 +342,26 @@ def overall_worst(sweep: Sweep, count: int = WORST_COUNT) -> pd.DataFrame:
 
 # --- the worst cases' trajectories ------------------------------------------------------------
 
-NPZ_KEYS = (
-    "env",
-    "x_B",
-    "footprint",
-    "vertex_mask",
-    "x_k",
-    "robot_mask",
-    "base_radius",
-    "target",
-    "static_center",
-    "static_radius",
-    "static_mask",
-    "dynamic_position",
-    "dynamic_radius",
-    "dynamic_mask",
-    "clearance",
-)
+# Each array of a worst.npz and its shape (W environments, T steps, V hull
+# vertices, K robot slots, S / D static / dynamic obstacle slots); psi_B and
+# seed are stored too but not drawn.
+NPZ_SHAPES = {
+    "env": "W",
+    "x_B": "WT2",
+    "footprint": "WTV2",
+    "vertex_mask": "WV",
+    "x_k": "WTK2",
+    "robot_mask": "WK",
+    "base_radius": "W",
+    "target": "WT2",
+    "static_center": "WS2",
+    "static_radius": "WS",
+    "static_mask": "WS",
+    "dynamic_position": "WTD2",
+    "dynamic_radius": "WD",
+    "dynamic_mask": "WD",
+    "clearance": "WT",
+}
 
 
 @dataclass(frozen=True)
@@ -370,21 +378,30 @@ class WorstCase:
     path: Path | None
 
 
+def _check_shapes(arrays: dict, path: Path):
+    """Every array has the shape NPZ_SHAPES names, with one size per letter."""
+    sizes: dict = {"2": 2}
+    for key, dims in NPZ_SHAPES.items():
+        shape = arrays[key].shape
+        ok = len(shape) == len(dims) and all(
+            sizes.setdefault(d, n) == n for d, n in zip(dims, shape, strict=True)
+        )
+        if not ok:
+            want = "(" + ", ".join(dims) + ")"
+            raise ReportError(f"{path}: {key} has shape {shape}, expected {want}")
+
+
 def read_worst(path: Path) -> dict:
+    """A cell's worst.npz as a dict of arrays, its keys and shapes checked."""
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except Exception as e:  # zipfile, pickle and format errors all mean "corrupt"
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ReportError(f"{path}: unreadable npz ({type(e).__name__}: {e})") from None
-    lacking = [k for k in NPZ_KEYS if k not in arrays]
+    lacking = [k for k in NPZ_SHAPES if k not in arrays]
     if lacking:
         raise ReportError(f"{path}: missing array(s) {', '.join(lacking)}")
-    W = arrays["env"].shape[0] if arrays["env"].ndim == 1 else -1
-    T = arrays["clearance"].shape[-1] if arrays["clearance"].ndim == 2 else -1
-    shapes = {"x_B": (W, T, 2), "target": (W, T, 2), "base_radius": (W,), "clearance": (W, T)}
-    for k, shape in shapes.items():
-        if arrays[k].shape != shape:
-            raise ReportError(f"{path}: {k} has shape {arrays[k].shape}, expected {shape}")
+    _check_shapes(arrays, path)
     return arrays
 
 

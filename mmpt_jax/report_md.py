@@ -128,7 +128,8 @@ def _header(sweep: Sweep, dir_text: str) -> list[str]:
         f"Rates are shares of environments with {100 * CONFIDENCE:g} % Wilson score intervals; "
         f"clearance and tracking statistics carry {100 * CONFIDENCE:g} % percentile-bootstrap "
         f"intervals ({RESAMPLES} resamples, seed {BOOT_SEED}) over the environments where the "
-        f"value is finite. Rebuild with `mmpt report {dir_text}`.",
+        f"value is finite; both are written `estimate [low, high]`. "
+        f"Rebuild with `mmpt report {dir_text}`.",
     ]
 
 
@@ -138,20 +139,25 @@ def _pct_sentence(r, key: str) -> str:
     return f"{100 * p:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
-def _axis_finding(axis: str, sub: pd.DataFrame, prefix: str) -> str:
-    values = sub[f"axis.{axis}"].tolist()
+def _first_below(axis: str, sub: pd.DataFrame):
+    """The first row along ``axis`` whose success is below the floor, or None."""
     below = sub[sub["success"] < SUCCESS_FLOOR]
+    return below.iloc[0] if len(below) else None
+
+
+def _axis_finding(axis: str, sub: pd.DataFrame, prefix: str) -> str:
     floor = f"{100 * SUCCESS_FLOOR:g} %"
-    if len(below):
-        r = below.iloc[0]
+    r = _first_below(axis, sub)
+    if r is not None:
         at = value_text(r[f"axis.{axis}"])
-        return (
-            f"{prefix}success first falls below {floor} at {axis} = {at} "
-            f"({_pct_sentence(r, 'success')})."
-        )
+        already = r.name == sub.index[0] and len(sub) > 1
+        verb = "is below" if already else "first falls below"
+        where = f"already at {axis} = {at}" if already else f"at {axis} = {at}"
+        return f"{prefix}success {verb} {floor} {where} ({_pct_sentence(r, 'success')})."
     if sub["success"].isna().all():
         return f"{prefix}no success rate (no environments)."
     r = sub.loc[sub["success"].idxmin()]
+    values = sub[f"axis.{axis}"].tolist()
     span = value_text(values[0]) + ("" if len(values) == 1 else f" to {value_text(values[-1])}")
     return (
         f"{prefix}success stays at or above {floor} over {axis} = {span} (lowest "
@@ -159,15 +165,32 @@ def _axis_finding(axis: str, sub: pd.DataFrame, prefix: str) -> str:
     )
 
 
-def _axis_findings(sweep: Sweep, table: pd.DataFrame, most: int = 6) -> list[str]:
+def _axis_summary(axis: str, values: list, slices) -> str:
+    """Where success first falls below the floor, counted over many slices."""
+    firsts = [_first_below(axis, sub) for _, sub in slices]
+    hits = [r[f"axis.{axis}"] for r in firsts if r is not None]
+    parts = [f"at {axis} = {value_text(v)} in {hits.count(v)}" for v in values if v in hits]
+    never = sum(r is None for r in firsts)
+    if never:
+        parts.append(f"never in {never}")
+    return (
+        f"**{axis}** ({len(slices)} combinations of the other axes): success first falls "
+        f"below {100 * SUCCESS_FLOOR:g} % " + ", ".join(parts) + "."
+    )
+
+
+def _axis_findings(sweep: Sweep, table: pd.DataFrame, most: int = 3) -> list[str]:
+    """Per axis, one sentence per combination of the other axes' values (a
+    summary count beyond ``most`` combinations)."""
     out = []
     for axis in sweep.axes:
         slices = report_plots.slices_along(table, sweep.axes, axis)
-        for label, sub in slices[:most]:
+        if len(slices) > most:
+            out.append(_axis_summary(axis, sweep.axes[axis], slices))
+            continue
+        for label, sub in slices:
             prefix = f"**{axis}**" + (f" (with {label})" if label else "") + ": "
             out.append(_axis_finding(axis, sub, prefix))
-        if len(slices) > most:
-            out.append(f"**{axis}**: … and {len(slices) - most} more combinations (see the plots).")
     return out
 
 
@@ -183,6 +206,23 @@ def _collision_finding(sweep: Sweep) -> str:
         return f"No collision of any type in the {total} environments of the finished cells."
     parts = [f"{t} in {k} ({100 * k / total:.1f} %)" for k, t in hit]
     return f"Environments with collisions, of {total}: " + ", ".join(parts) + "."
+
+
+def _failure_finding(sweep: Sweep) -> str | None:
+    """What the failed environments (success = 0) failed on, pooled over cells."""
+    frames = [sweep.frames[c["id"]] for c in sweep.finished]
+    failed = [f[column(f, "success") <= 0] for f in frames]
+    n = sum(len(f) for f in failed)
+    if not n:
+        return None
+    causes = [
+        ("collided", lambda f: column(f, "collided") > 0),
+        ("lost the target", lambda f: column(f, "target_lost_fraction") > 0),
+        ("had non-finite steps", lambda f: column(f, "nonfinite_steps") > 0),
+    ]
+    parts = [f"{sum(int(test(f).sum()) for f in failed)} {what}" for what, test in causes]
+    total = sum(len(f) for f in frames)
+    return f"Of the {n} failed environments (of {total}): " + ", ".join(parts) + "."
 
 
 def _extremes(table: pd.DataFrame) -> list[str]:
@@ -229,7 +269,8 @@ def findings(sweep: Sweep, table: pd.DataFrame) -> list[str]:
     """The report's automatic findings, one sentence per bullet."""
     if not len(table):
         return ["No cell has finished yet."]
-    out = _axis_findings(sweep, table) + [_collision_finding(sweep)] + _extremes(table)
+    out = _axis_findings(sweep, table) + [_collision_finding(sweep)]
+    out += [x for x in [_failure_finding(sweep)] if x] + _extremes(table)
     if sweep.missing:
         out.append(
             f"Partial sweep: {len(sweep.missing)} of {len(sweep.cells)} cells are missing; "
@@ -400,7 +441,7 @@ def markdown(sweep: Sweep, table: pd.DataFrame, cases: list[WorstCase], figures:
         "## Worst environments",
         "",
         f"The {len(cases)} worst environments of the finished cells: collided first, then the "
-        "least minimum clearance, then the lowest env index.",
+        "least minimum clearance (undefined ones last), then the lowest env index.",
         "",
     ]
     for c in cases:

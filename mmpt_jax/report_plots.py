@@ -165,7 +165,12 @@ def _legend(fig: Figure, slices, extra: Sequence = ()):
             for (label, _), style in zip(slices, _styles(len(slices)), strict=True)
         ]
     if handles:
-        ncols = min(len(handles), 4)
+        # as many columns as the figure's width holds (about 12 legend characters an inch)
+        longest = max(len(h.get_label()) for h in handles) + 5
+        fits = int(12 * fig.get_figwidth()) // longest
+        ncols = max(1, min(len(handles), 4, fits))
+        rows = -(-len(handles) // ncols)
+        fig.set_figheight(fig.get_figheight() + 0.17 * rows)  # room for the legend
         fig.legend(handles=handles, loc="outside lower center", ncols=ncols, frameon=False)
 
 
@@ -185,6 +190,10 @@ def _rates(table, axis, slices, path: Path) -> Path:
             top = np.nanmax(np.r_[100.0 * table[f"{key}_hi"].to_numpy(float), 1.0])
             ax.set_ylim(-0.04 * top, 1.08 * top)
         axis.decorate(ax)
+    for ax in axs[:-1].flat:
+        ax.set_xlabel("")
+    for ax in axs[:, 1:].flat:
+        ax.set_ylabel("")
     fig.suptitle(f"Success and collision rates vs {axis.name} (Wilson 95 % intervals)")
     _legend(fig, slices)
     return _save(fig, path)
@@ -299,7 +308,8 @@ def _draw_top(ax, case: dict, i_min: int | None, every: int):
     for j in range(case["dynamic_position"].shape[1]):
         ax.plot(*case["dynamic_position"][:, j].T, color=C_TRACK, lw=1.0, alpha=0.8, zorder=2)
         at = case["dynamic_position"][i_min if i_min is not None else T - 1, j]
-        ax.add_patch(Circle(at, case["dynamic_radius"][j], fc=C_DYN, ec="none", zorder=3))
+        edge = dict(ec="none") if i_min is None else dict(ec=C_DVB, lw=1.0)
+        ax.add_patch(Circle(at, case["dynamic_radius"][j], fc=C_DYN, zorder=3, **edge))
     ax.plot(*case["target"].T, ls="--", color=C_TARGET, lw=0.9, zorder=2)
     ax.plot(*case["target"][-1], "*", color="gold", mec="black", ms=10, zorder=8)
     ax.plot(*case["x_B"].T, color=C_DVB, lw=1.0, ls=":", zorder=3)

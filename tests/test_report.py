@@ -80,18 +80,19 @@ def _cell_frame(rng, robots: int, density: float, seeds: np.ndarray) -> pd.DataF
 
 def _worst_rows(frame: pd.DataFrame, count: int = 5) -> list[dict]:
     """The ranking of the sweep format, by a plain Python sort: collided
-    first, then least clearance (NaN first), then env."""
+    first, then least clearance (NaN after every number), then env."""
     key = lambda r: (
         -r["collided"],
-        -np.inf if np.isnan(r["min_clearance"]) else r["min_clearance"],
+        np.isnan(r["min_clearance"]),
+        np.nan_to_num(r["min_clearance"], nan=0.0),
         r["env"],
         r.get("cell_order", 0),
     )
     return sorted(frame.to_dict("records"), key=key)[:count]
 
 
-def _worst_npz(rng, frame: pd.DataFrame, robots: int) -> dict:
-    rows = _worst_rows(frame)
+def _worst_npz(rng, frame: pd.DataFrame, robots: int, stored: int = 5) -> dict:
+    rows = _worst_rows(frame, stored)
     W = len(rows)
     t = np.linspace(0, 1, T)
     x_B = np.stack([np.stack([10 * t, np.sin(3 * t + w)], -1) for w in range(W)])
@@ -121,8 +122,9 @@ def _worst_npz(rng, frame: pd.DataFrame, robots: int) -> dict:
     )
 
 
-def write_sweep(root, axes=AXES, missing=(MISSING,), seed=0):
-    """A sweep directory in the format sweep.py writes; returns its cells' frames."""
+def write_sweep(root, axes=AXES, missing=(MISSING,), seed=0, stored=5):
+    """A sweep directory in the format sweep.py writes (each worst.npz with the
+    cell's ``stored`` worst environments); returns its cells' frames and cells."""
     rng = np.random.default_rng(seed)
     (root / "cells").mkdir(parents=True)
     names = list(axes)
@@ -136,7 +138,7 @@ def write_sweep(root, axes=AXES, missing=(MISSING,), seed=0):
         robots = values.get("robots", 2)
         frame = _cell_frame(rng, robots, values.get("static_density", 1.0), seeds)
         frame.to_csv(root / "cells" / f"{cid}.csv", index=False)
-        np.savez(root / "cells" / f"{cid}.worst.npz", **_worst_npz(rng, frame, robots))
+        np.savez(root / "cells" / f"{cid}.worst.npz", **_worst_npz(rng, frame, robots, stored))
         if cid in missing:
             continue
         frames[cid] = frame
@@ -163,15 +165,13 @@ def write_sweep(root, axes=AXES, missing=(MISSING,), seed=0):
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """The synthetic sweep, reported twice from inside its parent folder."""
+    """The synthetic two-axis sweep, reported from inside its parent folder."""
     root = tmp_path_factory.mktemp("report")
     frames, cells = write_sweep(root / "sweep")
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)
         assert report.main(["sweep"]) == 0
-        first = (root / "sweep" / "report.md").read_bytes()
-        assert report.main(["sweep"]) == 0
-    return root / "sweep", frames, cells, first
+    return root / "sweep", frames, cells
 
 
 def _row(md: str, section: str, cid: str) -> str:
@@ -186,7 +186,7 @@ def _pct(k: int, n: int) -> str:
 
 
 def test_header_counts_finished_and_missing(built):
-    out, frames, cells, _ = built
+    out, frames, cells = built
     md = (out / "report.md").read_text()
     assert "# Sweep report: `synthetic`" in md
     assert f"{len(frames)} of {len(cells)} finished; missing: `{MISSING}`" in md
@@ -195,7 +195,7 @@ def test_header_counts_finished_and_missing(built):
 
 
 def test_per_cell_numbers_recomputed(built):
-    out, frames, _, _ = built
+    out, frames, _ = built
     md = (out / "report.md").read_text()
     for cid, f in frames.items():
         n = len(f)
@@ -227,7 +227,7 @@ def test_per_cell_numbers_recomputed(built):
 
 
 def test_findings_locate_the_success_drop(built):
-    out, frames, cells, _ = built
+    out, frames, cells = built
     md = (out / "report.md").read_text()
     findings = md[md.index("## Findings") : md.index("## Overview")]
     values = {c["id"]: c["values"] for c in cells}
@@ -237,14 +237,25 @@ def test_findings_locate_the_success_drop(built):
             for cid in frames
             if values[cid]["robots"] == robots
         ]
-        first = next(v for v, s in seq if s < 0.95)
+        i = next(i for i, (_, s) in enumerate(seq) if s < 0.95)
         line = next(x for x in findings.splitlines() if f"(with robots={robots})" in x)
-        assert f"below 95 % at static_density = {first:g}" in line
+        if i == 0:
+            assert f"is below 95 % already at static_density = {seq[0][0]:g}" in line
+        else:
+            assert f"first falls below 95 % at static_density = {seq[i][0]:g}" in line
     assert "Partial sweep: 1 of 6 cells are missing" in findings
+    pooled = pd.concat(frames.values())
+    failed = pooled[pooled["success"] == 0]
+    assert (
+        f"Of the {len(failed)} failed environments (of {len(pooled)}): "
+        f"{int(failed['collided'].sum())} collided, "
+        f"{int((failed['target_lost_fraction'] > 0).sum())} lost the target, "
+        f"{int((failed['nonfinite_steps'] > 0).sum())} had non-finite steps."
+    ) in findings
 
 
 def test_worst_cases_gallery(built):
-    out, frames, cells, _ = built
+    out, frames, cells = built
     md = (out / "report.md").read_text()
     order = {c["id"]: i for i, c in enumerate(cells)}
     pooled = pd.concat([f.assign(cell=cid, cell_order=order[cid]) for cid, f in frames.items()])
@@ -276,24 +287,45 @@ def test_plots_exist_and_are_linked(built):
     assert not list(out.rglob("*.tmp*")), "temporary files left behind"
 
 
-def test_rebuild_is_byte_identical(built):
-    out, *_, first = built
-    assert (out / "report.md").read_bytes() == first
-
-
-def test_single_axis_sweep(tmp_path):
-    """One axis over a factor 8 (a log-scale x axis), every cell finished."""
-    frames, _ = write_sweep(tmp_path, axes={"robots": [2, 4, 8, 16]}, missing=(), seed=3)
+def test_single_axis_sweep_and_byte_identical_rebuild(tmp_path):
+    """One axis over a factor 8 (a log-scale x axis), every cell finished,
+    one stored trajectory per cell; a second build rewrites report.md (and
+    here the pictures) byte for byte."""
+    frames, cells = write_sweep(tmp_path, axes={"robots": [2, 4, 8, 16]}, missing=(), stored=1)
     written = report.build(tmp_path)
-    assert written[0] == tmp_path / "report.md"
-    assert {p.name for p in written[1:5]} == {
-        f"{kind}_robots.png" for kind in ("rates", "clearance", "tracking", "timing")
-    }
-    assert all(p.is_file() and p.stat().st_size > 10_000 for p in written)
+    first = {p: p.read_bytes() for p in written}
+    assert report.build(tmp_path) == written
+    assert {p: p.read_bytes() for p in written} == first
+    kinds = ("rates", "clearance", "tracking", "timing")
+    assert [p.name for p in written[1:5]] == [f"{kind}_robots.png" for kind in kinds]
+    for p in written[1:]:
+        _check_png(p)
     md = (tmp_path / "report.md").read_text()
     assert "cells: 4 of 4 finished" in md and "missing" not in md
     for cid, f in frames.items():
         assert _pct(int(f["success"].sum()), len(f)) in _row(md, "## Overview", cid)
+    # only each cell's worst environment is stored: the others are named, not drawn
+    order = {c["id"]: i for i, c in enumerate(cells)}
+    pooled = pd.concat([f.assign(cell=cid, cell_order=order[cid]) for cid, f in frames.items()])
+    firsts = {cid: _worst_rows(f, 1)[0]["env"] for cid, f in frames.items()}
+    for rank, r in enumerate(_worst_rows(pooled), start=1):
+        drawn = firsts[r["cell"]] == r["env"]
+        assert (f"![worst {rank}](gallery/worst_{rank}.png)" in md) == drawn
+        assert (tmp_path / "gallery" / f"worst_{rank}.png").is_file() == drawn
+        if not drawn:
+            assert f"no stored trajectory in `cells/{r['cell']}.worst.npz`" in md
+
+
+def test_cell_of_another_sweep_counts_as_missing(tmp_path):
+    write_sweep(tmp_path, axes={"robots": [2, 4]}, missing=("c001",))
+    meta = json.loads((tmp_path / "sweep.json").read_text())
+    cell = json.loads((tmp_path / "cells" / "c000.json").read_text())
+    for d, h in ((meta, "ab" * 8), (cell, "cd" * 8)):
+        d["hash"] = h
+    (tmp_path / "sweep.json").write_text(json.dumps(meta))
+    (tmp_path / "cells" / "c000.json").write_text(json.dumps(cell))
+    sweep = report.load(tmp_path)
+    assert [c["id"] for c in sweep.missing] == ["c000", "c001"] and not sweep.frames
 
 
 def test_no_finished_cell_still_reports(tmp_path, capsys):
@@ -319,6 +351,14 @@ def _text_column(d):
     frame.to_csv(path, index=False)
 
 
+def _misshapen_npz(d):
+    path = d / "cells" / "c000.worst.npz"
+    with np.load(path) as z:
+        arrays = dict(z)
+    arrays["x_k"] = arrays["x_k"][:, :, 0]
+    np.savez(path, **arrays)
+
+
 def _garbage_npz(d):
     (d / "cells" / "c000.worst.npz").write_bytes(b"not a zip file")
 
@@ -334,6 +374,7 @@ def _garbage_npz(d):
         (_corrupt_csv, "missing column(s) success"),
         (lambda d: (d / "cells" / "c000.json").write_text("{"), "c000.json: not valid JSON"),
         (_garbage_npz, "unreadable npz"),
+        (_misshapen_npz, "x_k has shape (5, 30, 2), expected (W, T, K, 2)"),
         (_foreign_value, "cells[0].values.robots is 3, not in axes.robots"),
         (_text_column, "column 'min_clearance' is not numeric"),
     ],
