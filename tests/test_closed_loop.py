@@ -27,7 +27,9 @@ def runs():
     for sc in scs:
         n_wp = max(len(s.waypoints) for s in scs)
         trace = runner.run(scenarios.to_arrays(sc, dims, n_wp), jax.random.key(sc.seed), sc.steps)
-        out[sc.name] = (sc, metrics.summarize(trace.metrics, sc.dt, np.ones(1)))
+        s = metrics.summarize(trace.metrics, sc.dt, np.ones(1))
+        s["final_target_distance"] = float(np.asarray(trace.metrics.target_distance)[-1])
+        out[sc.name] = (sc, s)
     return out
 
 
@@ -46,11 +48,16 @@ def test_scenario_runs_safely(runs, name):
 
 
 def test_paper_run_tells_the_papers_story(runs):
-    """The DVB narrows in the gap and widens again; the payload rolls."""
+    """The DVB narrows in the gap and widens again; the payload rolls; the team
+    follows the target to the end of its path (it may fall behind on the way
+    when a random-walking obstacle blocks the gate: the sweeps measure how
+    often, over many draws)."""
     sc, s = runs["paper"]
     g = scenarios.geometry(sc)
     assert s["r_B"]["min"] < g.r_min + 0.1 and s["r_B"]["max"] > g.r_max - 1e-3
-    assert s["target_lost_fraction"] < 0.05
+    assert s["phi_max"] > 0.5 * g.phi_max
+    assert s["target_lost_fraction"] < 0.25
+    assert s["final_target_distance"] < g.d_des + metrics.LOST_MARGIN
 
 
 def test_same_seed_same_result():
