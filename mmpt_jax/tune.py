@@ -99,8 +99,6 @@ def _base(name: Any, planner: dict) -> scenarios.Scenario:
         _fail("scenarios.base", f"must be a string, got {name!r}")
     try:
         sc = scenarios.get_scenario(name)
-    except FileNotFoundError:
-        _fail("scenarios.base", f"scenario file not found: {name}")
     except ScenarioError as e:
         _fail("scenarios.base", str(e))
     return scenarios.validate(sc.replace(planner=dict(sc.planner) | planner))
@@ -119,7 +117,9 @@ def _parameters(v: Any, base: scenarios.Scenario) -> tuple[str, ...]:
         if n not in TUNABLE:
             _fail(f"{key}: {n!r}", f"not tunable ({scenarios._suggest(n, TUNABLE)})")  # noqa: SLF001
         if getattr(p, n) <= 0:
-            _fail(f"{key}: {n!r}", f"starts at {getattr(p, n)!r}; a tuned value must start positive")
+            _fail(
+                f"{key}: {n!r}", f"starts at {getattr(p, n)!r}; a tuned value must start positive"
+            )
     return tuple(v)
 
 
@@ -137,30 +137,54 @@ def _loss(v: Any) -> dict[str, float]:
 
 def parse_config(data: dict, name: str) -> Config:
     """A :class:`Config` from a parsed TOML document (ScenarioError if bad)."""
-    _table(data, "", ("name", "seed", "scenarios", "tune", "loss", "planner"), ("scenarios", "tune"))
-    s_keys = ("base", "robots", "static_density", "dynamic_count", "dynamic_speed",
-              "dynamic_motion", "train", "validation", "test", "steps", "test_steps")  # fmt: skip
+    _table(
+        data, "", ("name", "seed", "scenarios", "tune", "loss", "planner"), ("scenarios", "tune")
+    )
+    s_keys = (
+        "base",
+        "robots",
+        "static_density",
+        "dynamic_count",
+        "dynamic_speed",
+        "dynamic_motion",
+        "train",
+        "validation",
+        "test",
+        "steps",
+        "test_steps",
+    )
     sc = _table(data["scenarios"], "scenarios", s_keys, ("base",))
-    tu = _table(data["tune"], "tune", ("parameters", "iterations", "learning_rate", "clip_norm",
-                                       "validate_every", "patience"), ("parameters",))  # fmt: skip
+    tu = _table(
+        data["tune"],
+        "tune",
+        ("parameters", "iterations", "learning_rate", "clip_norm", "validate_every", "patience"),
+        ("parameters",),
+    )
     if not isinstance(data.get("name", name), str):
         _fail("name", f"must be a string, got {data['name']!r}")
     base = _base(sc["base"], scenarios._planner(data.get("planner", {})))  # noqa: SLF001
     motion = sc.get("dynamic_motion", "random_walk")
     if motion not in ("constant", "random_walk", "adversarial"):
-        _fail("scenarios.dynamic_motion", f"must be constant, random_walk or adversarial, got {motion!r}")
+        _fail(
+            "scenarios.dynamic_motion",
+            f"must be constant, random_walk or adversarial, got {motion!r}",
+        )
     robots = sc.get("robots")
     return Config(
         name=data.get("name", name),
         seed=_integer(data.get("seed", 0), "seed", minimum=0),
         base=base,
         robots=None if robots is None else _integer(robots, "scenarios.robots", minimum=2),
-        static_density=_number(sc.get("static_density", 1.0), "scenarios.static_density", nonneg=True),
+        static_density=_number(
+            sc.get("static_density", 1.0), "scenarios.static_density", nonneg=True
+        ),
         dynamic_count=_integer(sc.get("dynamic_count", 3), "scenarios.dynamic_count", minimum=0),
         dynamic_speed=_number(sc.get("dynamic_speed", 0.4), "scenarios.dynamic_speed", nonneg=True),
         dynamic_motion=motion,
-        counts={k: _integer(sc.get(k, d), f"scenarios.{k}", minimum=1)
-                for k, d in zip(SPLITS, (16, 16, 64), strict=True)},  # fmt: skip
+        counts={
+            k: _integer(sc.get(k, d), f"scenarios.{k}", minimum=1)
+            for k, d in zip(SPLITS, (16, 16, 64), strict=True)
+        },
         steps=_integer(sc.get("steps", 200), "scenarios.steps", minimum=1),
         test_steps=_integer(sc.get("test_steps", 300), "scenarios.test_steps", minimum=1),
         parameters=_parameters(tu["parameters"], base),
@@ -197,9 +221,14 @@ def make_scenarios(cfg: Config) -> dict[str, list[scenarios.Scenario]]:
         seeds = [cfg.seed * SEED_STRIDE + j * SPLIT_STRIDE + i for i in range(cfg.counts[split])]
         out[split] = [
             scenarios.random_scenario(
-                s, cfg.base, cfg.static_density, cfg.dynamic_count, cfg.dynamic_speed,
-                robots=cfg.robots, dynamic_motion=cfg.dynamic_motion,
-            )  # fmt: skip
+                s,
+                cfg.base,
+                cfg.static_density,
+                cfg.dynamic_count,
+                cfg.dynamic_speed,
+                robots=cfg.robots,
+                dynamic_motion=cfg.dynamic_motion,
+            )
             for s in seeds
         ]
     return out
@@ -219,6 +248,7 @@ class Problem:
     weights: Any  # tune_grad.LossWeights
     batch: Any  # training Initial, params stripped, sharded over the host devices
     keys: Any
+    runner: Any  # rollout.Runner of the validation and test runs (compiled once)
 
 
 def _shard(tree, n: int):
@@ -234,7 +264,7 @@ def build(cfg: Config) -> Problem:
     import jax
     import jax.numpy as jnp
 
-    from mmpt_jax import tune_grad
+    from mmpt_jax import rollout, tune_grad
 
     scs = make_scenarios(cfg)
     dims = scenarios.dims_for([s for split in SPLITS for s in scs[split]])
@@ -245,8 +275,17 @@ def build(cfg: Config) -> Problem:
         lambda x: jnp.asarray(x, jnp.float32), tune_grad.LossWeights(**cfg.loss)
     )
     n = cfg.counts["train"]
-    return Problem(cfg, scs, params, tune_grad.Space(cfg.parameters), weights,
-                   _shard(batch, n), _shard(keys, n))  # fmt: skip
+    runner = rollout.Runner(chunk=50)
+    return Problem(
+        cfg,
+        scs,
+        params,
+        tune_grad.Space(cfg.parameters),
+        weights,
+        _shard(batch, n),
+        _shard(keys, n),
+        runner,
+    )
 
 
 def values(prob: Problem, theta) -> dict[str, float]:
@@ -260,7 +299,7 @@ def evaluate(prob: Problem, split: str, overrides: dict[str, float], steps: int)
 
     p = prob.params.with_overrides(**overrides).as_arrays()
     chunk = prob.cfg.counts["validation"]
-    return tune_report.run_batch(prob.scs[split], p, steps, prob.weights, chunk)
+    return tune_report.run_batch(prob.runner, prob.scs[split], p, steps, prob.weights, chunk)
 
 
 def optimiser(cfg: Config):
@@ -273,38 +312,59 @@ def optimiser(cfg: Config):
 def train(prob: Problem, progress: bool = True) -> dict:
     """Adam on theta with early stopping on the validation loss; returns the
     best theta (by validation loss; the defaults if nothing beat them) and the
-    history."""
-    import jax
+    history (row i: the training loss at the start of iteration i, the
+    parameters and, where evaluated, the validation loss after its step)."""
     from tqdm import tqdm
 
     from mmpt_jax import tune_grad
 
     cfg = prob.cfg
-    theta = prob.space.initial(prob.params)
+    theta = np.asarray(prob.space.initial(prob.params))  # on the host between steps
     opt = optimiser(cfg)
     state = opt.init(theta)
-    val = lambda th: float(np.mean(evaluate(prob, "validation", values(prob, th), cfg.steps)["loss"]))
+    val = lambda th: float(
+        np.mean(evaluate(prob, "validation", values(prob, th), cfg.steps)["loss"])
+    )
     best = {"theta": theta, "val_loss": val(theta), "iteration": 0}
-    history = [{"iteration": 0, "train_loss": None, "val_loss": best["val_loss"],
-                "grad_norm": None, **values(prob, theta)}]  # fmt: skip
+    history = [
+        {
+            "iteration": 0,
+            "train_loss": None,
+            "val_loss": best["val_loss"],
+            "grad_norm": None,
+            **values(prob, theta),
+        }
+    ]
     timing = {"compile_s": 0.0, "grad_s": []}
     stale, nonfinite = 0, 0
-    bar = tqdm(range(1, cfg.iterations + 1), desc=f"tune {cfg.name}", unit="it",
-               file=sys.stderr, disable=not progress)  # fmt: skip
+    bar = tqdm(
+        range(1, cfg.iterations + 1),
+        desc=f"tune {cfg.name}",
+        unit="it",
+        file=sys.stderr,
+        disable=not progress,
+    )
     for it in bar:
         args = (theta, prob.params, prob.batch, prob.keys, prob.weights)
         t0 = time.perf_counter()
         loss, grad = tune_grad.loss_and_grad(*args, prob.space, cfg.steps)
         loss = float(loss)
-        (timing["compile_s"] if it == 1 else timing["grad_s"].append(time.perf_counter() - t0))
-        if it == 1:
-            timing["compile_s"] = time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0
+        if it == 1:  # the first call compiles, then runs
+            timing["compile_s"] = elapsed
+        else:
+            timing["grad_s"].append(elapsed)
         finite = bool(np.all(np.isfinite(np.asarray(grad)))) and math.isfinite(loss)
         nonfinite += not finite
         updates, state = opt.update(grad, state, theta)
-        theta = jax.numpy.asarray(theta + updates)
-        row = {"iteration": it, "train_loss": loss, "val_loss": None,
-               "grad_norm": float(np.linalg.norm(np.asarray(grad))), **values(prob, theta)}  # fmt: skip
+        theta = np.asarray(theta + updates)
+        row = {
+            "iteration": it,
+            "train_loss": loss,
+            "val_loss": None,
+            "grad_norm": float(np.linalg.norm(np.asarray(grad))),
+            **values(prob, theta),
+        }
         if it % cfg.validate_every == 0 or it == cfg.iterations:
             row["val_loss"] = val(theta)
             if row["val_loss"] < best["val_loss"]:
@@ -316,5 +376,199 @@ def train(prob: Problem, progress: bool = True) -> dict:
         if stale >= cfg.patience:
             break
     bar.close()
-    return {"best": best, "history": history, "nonfinite_steps": nonfinite, "timing": timing,
-            "stopped_early": stale >= cfg.patience}  # fmt: skip
+    return {
+        "best": best,
+        "history": history,
+        "nonfinite_steps": nonfinite,
+        "timing": timing,
+        "stopped_early": stale >= cfg.patience,
+    }
+
+
+# --- outputs ----------------------------------------------------------------------
+
+
+def _csv(history: list[dict]) -> str:
+    cols = list(history[0])
+    fmt = lambda v: "" if v is None else repr(v)
+    return "\n".join([",".join(cols)] + [",".join(fmt(h[c]) for c in cols) for h in history]) + "\n"
+
+
+def _markdown(cfg: Config, result: dict, defaults: dict, tuned: dict, cmp: dict) -> str:
+    from mmpt_jax import tune_report
+
+    best, t = result["best"], result["timing"]
+    rows = "\n".join(f"| {k} | {defaults[k]:.4g} | {tuned[k]:.4g} |" for k in cfg.parameters)
+    n, T = cfg.counts["test"], cfg.test_steps
+    return f"""# mmpt tune {cfg.name}
+
+Base scenario `{cfg.base.name}`, random variants (static density
+{cfg.static_density:g} / 100 m², {cfg.dynamic_count} {cfg.dynamic_motion} obstacles at
+{cfg.dynamic_speed:g} m/s); {cfg.counts["train"]} training, {cfg.counts["validation"]}
+validation and {n} held-out test environments; loss rollouts of {cfg.steps} steps.
+Best validation loss at iteration {best["iteration"]} of {len(result["history"]) - 1}
+(early stop: {result["stopped_early"]}); non-finite gradients skipped:
+{result["nonfinite_steps"]}; compile {t["compile_s"]:.0f} s, one gradient
+{np.median(t["grad_s"]) if t["grad_s"] else float("nan"):.1f} s (median).
+
+| parameter | SPEC default | tuned |
+|---|---|---|
+{rows}
+
+Held out: {n} environments × {T} steps, the same scenarios and world keys for
+both; paired differences tuned − defaults, 95 % bootstrap intervals.
+
+{tune_report.table(cmp)}
+
+![loss curve](loss_curve.png)
+"""
+
+
+def write_outputs(
+    out: Path,
+    cfg: Config,
+    result: dict,
+    defaults: dict,
+    tuned: dict,
+    before: dict,
+    after: dict,
+    extra: dict,
+) -> list[Path]:
+    from mmpt_jax import tune_report
+
+    cmp = tune_report.compare(before, after)
+    meta = {
+        "written_by": f"mmpt tune {cfg.name}",
+        "best_iteration": result["best"]["iteration"],
+        "validation_loss": result["best"]["val_loss"],
+    }
+    write_atomic(out / "params.toml", paramfile.dumps(tuned, meta))
+    write_atomic(out / "loss_curve.csv", _csv(result["history"]))
+    tune_report.plot_curve(result["history"], out / "loss_curve.png")
+    per_env = {
+        "before": {k: v.tolist() for k, v in before.items()},
+        "after": {k: v.tolist() for k, v in after.items()},
+    }
+    report = {
+        "name": cfg.name,
+        "parameters": list(cfg.parameters),
+        "defaults": defaults,
+        "tuned": tuned,
+        "comparison": cmp,
+        "best": {k: v for k, v in result["best"].items() if k != "theta"},
+        "stopped_early": result["stopped_early"],
+        "nonfinite_steps": result["nonfinite_steps"],
+        "history": result["history"],
+        "test_per_environment": per_env,
+        **extra,
+    }
+    write_atomic(out / "report.json", json.dumps(report, indent=2))
+    write_atomic(out / "report.md", _markdown(cfg, result, defaults, tuned, cmp))
+    return [
+        out / f
+        for f in ("params.toml", "loss_curve.csv", "loss_curve.png", "report.json", "report.md")
+    ]
+
+
+def peak_rss_gib() -> float:
+    """Peak resident memory of this process so far (GiB; Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+# --- command line -----------------------------------------------------------------
+
+
+class TuneError(Exception):
+    """Bad input: one line on stderr, exit status 2."""
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mmpt tune", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config", help="tuning config (TOML), e.g. sweeps/tune_default.toml")
+    ap.add_argument("--out", type=Path, help="output folder (default results/tune/<name>)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument(
+        "--gradient-only",
+        action="store_true",
+        help="compute one gradient of the training batch and report its time and peak memory",
+    )
+    return ap
+
+
+def gradient_only(prob: Problem) -> dict:
+    """One gradient of the training batch: compile and run time, peak RSS."""
+    from mmpt_jax import tune_grad
+
+    args = (prob.space.initial(prob.params), prob.params, prob.batch, prob.keys, prob.weights)
+    t0 = time.perf_counter()
+    compiled = tune_grad.loss_and_grad.lower(*args, prob.space, prob.cfg.steps).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    loss, grad = compiled(*args)
+    grad = np.asarray(grad)
+    out = {
+        "environments": prob.cfg.counts["train"],
+        "steps": prob.cfg.steps,
+        "compile_s": compile_s,
+        "gradient_s": time.perf_counter() - t0,
+        "loss": float(loss),
+        "finite": bool(np.all(np.isfinite(grad))),
+        "grad": dict(zip(prob.cfg.parameters, grad.tolist(), strict=True)),
+        "peak_rss_gib": peak_rss_gib(),
+    }
+    print(json.dumps(out, indent=2))
+    return out
+
+
+def run(args: argparse.Namespace) -> dict:
+    try:
+        cfg = load_config(args.config)
+        prob = build(cfg)
+    except ScenarioError as e:
+        raise TuneError(str(e)) from None
+    if args.gradient_only:
+        return gradient_only(prob)
+    t0 = time.perf_counter()
+    result = train(prob, progress=not args.no_progress)
+    out = args.out or Path("results") / "tune" / cfg.name
+    defaults = {k: float(getattr(scenarios.scenario_params(cfg.base), k)) for k in cfg.parameters}
+    # float32 carries 7 significant digits; write no more (the defaults stay exact)
+    tuned = {k: float(f"{v:.7g}") for k, v in values(prob, result["best"]["theta"]).items()}
+    write_atomic(out / "params.toml", paramfile.dumps(tuned))
+    tuned = paramfile.load(out / "params.toml")  # the file's values, as --params reads them
+    for sc in prob.scs["test"]:
+        paramfile.apply(sc, tuned, str(out / "params.toml"))  # every test scenario accepts it
+    before = evaluate(prob, "test", {}, cfg.test_steps)
+    after = evaluate(prob, "test", tuned, cfg.test_steps)
+    extra = {
+        "wall_s": time.perf_counter() - t0,
+        "timing": result["timing"],
+        "peak_rss_gib": peak_rss_gib(),
+    }
+    written = write_outputs(out, cfg, result, defaults, tuned, before, after, extra)
+    cmp = json.loads((out / "report.json").read_text())["comparison"]
+    print(
+        f"{cfg.name}: held-out loss {cmp['loss']['before']:.4f} -> {cmp['loss']['after']:.4f} "
+        f"(paired diff {cmp['loss']['diff']:+.4f}, 95 % CI [{cmp['loss']['ci_low']:+.4f}, "
+        f"{cmp['loss']['ci_high']:+.4f}]); collision steps {cmp['collisions']['before']:.2f} -> "
+        f"{cmp['collisions']['after']:.2f}; success {cmp['success']['before']:.2f} -> "
+        f"{cmp['success']['after']:.2f}"
+    )
+    for p in written:
+        print(f"  wrote {p}")
+    return {"config": cfg, "result": result, "comparison": cmp, "out": out}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    use_host_devices(2)
+    try:
+        run(args)
+    except TuneError as e:
+        print(f"mmpt tune: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -40,9 +40,7 @@ from mmpt_jax.params import Params
 
 Array = Any
 
-POSITIVE = (
-    "dvb_w_u dvb_w_x form_w_u form_w_x roll_w1 roll_w2 delta F_max k_ang delta_ang".split()
-)
+POSITIVE = "dvb_w_u dvb_w_x form_w_u form_w_x roll_w1 roll_w2 delta F_max k_ang delta_ang".split()
 UNIT = ("kappa",)
 GAINS = ("k_s", "k_e")
 TUNABLE = (*POSITIVE, *UNIT, *GAINS)

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax import metrics, rollout, scenarios
+from mmpt_jax import metrics, scenarios
 from mmpt_jax.benchtools import markdown_table
 from mmpt_jax.tune_grad import TERMS, LossWeights, step_terms
 
@@ -38,20 +38,21 @@ QUANTITIES = (
 )
 
 
-def run_batch(scs, params, steps: int, w: LossWeights, chunk_envs: int) -> dict[str, np.ndarray]:
-    """Closed-loop runs of ``scs`` with the shared planner ``params`` (arrays;
+def run_batch(runner, scs, params, steps: int, w: LossWeights, chunk_envs: int) -> dict:
+    """Closed-loop runs of ``scs`` by ``runner`` (a :class:`rollout.Runner`,
+    reused so that its programs compile once) with the shared planner ``params`` (arrays;
     their dims size every environment), in groups of ``chunk_envs`` (the last
     one padded by repetition, so one compiled program serves every group);
     returns the per-environment quantities and loss terms."""
     groups = [scs[i : i + chunk_envs] for i in range(0, len(scs), chunk_envs)]
-    runner = rollout.Runner(chunk=min(50, steps))
     parts = []
     for g in groups:
         padded = list(g) + [g[-1]] * (chunk_envs - len(g))
         init = scenarios.batch_arrays(padded, params.dims)._replace(params=params)
         keys = jnp.stack([jax.random.key(sc.seed) for sc in padded])
         trace = runner.run(init, keys, steps)
-        parts.append(jax.tree_util.tree_map(lambda x: x[: len(g)], trace.metrics))
+        n = len(g)
+        parts.append(jax.tree_util.tree_map(lambda x, n=n: x[:n], trace.metrics))
     m = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
     return per_environment(m, w)
 
@@ -98,15 +99,22 @@ def table(cmp: dict) -> str:
     rows = []
     for key, label, better in QUANTITIES:
         c = cmp[key]
-        rows.append({
-            "q": f"{label} ({better} is better)",
-            "b": f"{c['before']:.4g}",
-            "a": f"{c['after']:.4g}",
-            "d": f"{c['diff']:+.4g}",
-            "ci": f"[{c['ci_low']:+.4g}, {c['ci_high']:+.4g}]",
-        })  # fmt: skip
-    cols = [("q", "quantity"), ("b", "defaults"), ("a", "tuned"), ("d", "paired diff"),
-            ("ci", "95 % CI")]  # fmt: skip
+        rows.append(
+            {
+                "q": f"{label} ({better} is better)",
+                "b": f"{c['before']:.4g}",
+                "a": f"{c['after']:.4g}",
+                "d": f"{c['diff']:+.4g}",
+                "ci": f"[{c['ci_low']:+.4g}, {c['ci_high']:+.4g}]",
+            }
+        )
+    cols = [
+        ("q", "quantity"),
+        ("b", "defaults"),
+        ("a", "tuned"),
+        ("d", "paired diff"),
+        ("ci", "95 % CI"),
+    ]
     return markdown_table(rows, cols)
 
 
@@ -128,11 +136,13 @@ def plot_curve(history: list[dict], path: Path) -> None:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     it = [h["iteration"] for h in history if h["train_loss"] is not None]
-    ax.plot(it, [h["train_loss"] for h in history if h["train_loss"] is not None],
-            label="training batch")  # fmt: skip
+    ax.plot(
+        it,
+        [h["train_loss"] for h in history if h["train_loss"] is not None],
+        label="training batch",
+    )
     val = [h for h in history if h["val_loss"] is not None]
-    ax.plot([h["iteration"] for h in val], [h["val_loss"] for h in val], "o-",
-            label="validation")  # fmt: skip
+    ax.plot([h["iteration"] for h in val], [h["val_loss"] for h in val], "o-", label="validation")
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)

@@ -1,0 +1,127 @@
+"""``mmpt tune``: config validation, the parameterisation's constraints, the
+closed-loop gradient against central finite differences, a tiny end-to-end run.
+
+The gradient test and the end-to-end run use the same small config
+(``tests/tune_small.toml``), so they share one compiled gradient program
+(about a minute of XLA compile on 2 CPU cores; the rest is seconds).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpt_jax import paramfile, scenarios, tune, tune_grad
+from mmpt_jax.params import Params
+
+SMALL = Path(__file__).parent / "tune_small.toml"
+GOOD = """
+[scenarios]
+base = "paper"
+[tune]
+parameters = ["dvb_w_u", "k_s"]
+"""
+
+BAD = {
+    "not_toml": ("[scenarios\n", "not valid TOML"),
+    "missing_tune": ('[scenarios]\nbase = "paper"\n', "tune: missing (required)"),
+    "unknown_key": (GOOD + "iteration = 3\n", "tune.iteration: unknown key"),
+    "not_tunable": (GOOD.replace('"k_s"', '"payload_width"'), "not tunable"),
+    "twice": (GOOD.replace('"k_s"', '"dvb_w_u"'), "lists a parameter twice"),
+    "empty": (GOOD.replace('"dvb_w_u", "k_s"', ""), "non-empty list"),
+    "lr": (GOOD + "learning_rate = -0.1\n", "tune.learning_rate: must be positive"),
+    "iterations": (GOOD + "iterations = 1.5\n", "tune.iterations: must be an integer"),
+    "base": (GOOD.replace('"paper"', '"nowhere.toml"'), "nowhere.toml: cannot read"),
+    "count": (GOOD.replace('base = "paper"', 'base = "paper"\ntrain = 0'), "at least 1"),
+    "loss_key": (GOOD + "[loss]\ntracking_error = 1.0\n", "loss.tracking_error: unknown key"),
+    "loss_neg": (GOOD + "[loss]\nclearance = -1\n", "loss.clearance: must not be negative"),
+    "kappa": (GOOD + "[planner]\nkappa = 1.5\n", "planner.kappa: must be in (0, 1)"),
+    "zero_start": (
+        GOOD.replace('"k_s"', '"k_ang"') + "[planner]\nk_ang = 0.0\n",
+        "a tuned value must start positive",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_configs_are_one_line_and_exit_2(case, tmp_path, capsys):
+    text, expected = BAD[case]
+    path = tmp_path / f"{case}.toml"
+    path.write_text(text)
+    assert tune.main([str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert expected in err and str(path) in err
+
+
+def test_missing_config_file(tmp_path, capsys):
+    assert tune.main([str(tmp_path / "none.toml")]) == 2
+    assert "config file not found" in capsys.readouterr().err
+
+
+def test_good_config_parses():
+    cfg = tune.parse_config(tune.tomllib.loads(GOOD), "good")
+    assert cfg.parameters == ("dvb_w_u", "k_s") and cfg.counts["test"] == 64
+
+
+@pytest.mark.parametrize(
+    "names", [tune_grad.TUNABLE, ("k_s",), ("k_e",), ("kappa", "delta", "form_w_u")]
+)
+def test_parameterisation_keeps_constraints(names):
+    space = tune_grad.Space(tuple(names))
+    p = Params()
+    theta0 = space.initial(p)
+    back = space.values(theta0, p)
+    for n in names:  # theta of the defaults maps back to the defaults
+        assert float(back[n]) == pytest.approx(getattr(p, n), rel=1e-5)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        theta = theta0 + jnp.asarray(rng.normal(0.0, 3.0, theta0.shape), jnp.float32)
+        q = space.apply(theta, p)
+        assert float(q.k_s) > float(q.k_e) > 0.0
+        assert 0.0 < float(q.kappa) < 1.0
+        for n in set(names) & set(tune_grad.POSITIVE):
+            assert float(getattr(q, n)) > 0.0
+
+
+@pytest.fixture(scope="module")
+def small():
+    return tune.build(tune.load_config(SMALL))
+
+
+def test_gradient_matches_central_differences(small):
+    prob = small
+    theta = np.asarray(prob.space.initial(prob.params))
+    rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
+    f = lambda th: tune_grad.loss_and_grad(th, *rest)
+    loss, grad = f(theta)
+    grad = np.asarray(grad)
+    assert np.isfinite(float(loss)) and np.all(np.isfinite(grad)) and np.any(grad != 0)
+    # Directional derivatives along random directions (the loop is piecewise
+    # smooth: clips and active sets, so the step must stay small; float32).
+    rng, eps = np.random.default_rng(0), 3e-3
+    for _ in range(2):
+        v = rng.normal(size=theta.shape).astype(np.float32)
+        v /= np.linalg.norm(v)
+        fd = (float(f(theta + eps * v)[0]) - float(f(theta - eps * v)[0])) / (2 * eps)
+        ad = float(grad @ v)
+        assert ad == pytest.approx(fd, rel=0.1, abs=2e-4)
+
+
+def test_tiny_end_to_end_run_writes_a_parameter_file(small, tmp_path, capsys):
+    out = tmp_path / "tuned"
+    assert tune.main([str(SMALL), "--out", str(out), "--no-progress"]) == 0
+    assert "held-out loss" in capsys.readouterr().out
+    values = paramfile.load(out / "params.toml")
+    assert sorted(values) == sorted(small.cfg.parameters)
+    paramfile.apply(scenarios.paper_scenario(), values)  # --params accepts it
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["comparison"]) >= {"loss", "success", "collisions", "clearance"}
+    assert len(report["test_per_environment"]["after"]["loss"]) == small.cfg.counts["test"]
+    for name in ("loss_curve.csv", "loss_curve.png", "report.md"):
+        assert (out / name).stat().st_size > 0
+    assert "paired diff" in (out / "report.md").read_text()
