@@ -191,17 +191,18 @@ def test_chain_kkt_matches_a_dense_kkt_solve():
     rng = np.random.default_rng(4)
     h, cum = HP, np.tril(np.ones((HP, HP)))
     p_mat = 2.0 * W2 * np.eye(h) + 2.0 * W1 * DT**2 * cum.T @ cum
+    independent, kkt = jax.jit(payload._independent), jax.jit(payload._kkt)
     for _ in range(300):
         phi0 = rng.uniform(0.0, 1.2)
         act_phi, act_om = rng.random(h) < 0.4, rng.random(h) < 0.4
         tgt_phi, tgt_om = rng.uniform(0.0, 1.2, h), rng.choice([-1.0, 1.0], h)
         # independence: the solver's contract (no fixed-rate chain between pinned rolls)
-        ap, ao = payload._independent(
+        ap, ao = independent(
             phi0, jnp.asarray(act_phi), jnp.asarray(tgt_phi), jnp.ones(h, bool),
             jnp.zeros(h), jnp.asarray(act_om), jnp.asarray(tgt_om), jnp.zeros(h), DT,
         )  # fmt: skip
         ap, ao = np.asarray(ap), np.asarray(ao)
-        om, mu, nu = payload._kkt(
+        om, mu, nu = kkt(
             jnp.float32(phi0), jnp.asarray(ap), jnp.asarray(tgt_phi, jnp.float32), jnp.asarray(ao),
             jnp.asarray(tgt_om, jnp.float32), W1, W2, DT,
         )  # fmt: skip
