@@ -284,3 +284,15 @@ def test_replay_reproduces_the_stored_environment(tiny, tmp_path, capsys):
     assert cli.main(["simulate", "--replay", str(full), "c009", "1"]) == 2
     assert cli.main(["simulate", "--replay", str(full), "c000", "99"]) == 2
     assert cli.main(["simulate", "--replay", str(tmp_path), "c000", "0"]) == 2
+
+
+def test_params_file_reaches_every_cell_and_the_hash(tmp_path):
+    path = write(tmp_path, TINY)
+    params = write(tmp_path, "[planner]\nk_s = 0.07\n", "p.toml")
+    plain, tuned = sweep.load(path), sweep.load(path, str(params))
+    assert tuned.digest() != plain.digest()
+    for cell in tuned.cells():
+        assert sweep.environment(tuned, cell["values"], 0).planner["k_s"] == 0.07
+    bad = write(tmp_path, "[planner]\nk_s = -1.0\n", "bad.toml")
+    with pytest.raises(sweep.ScenarioError, match="planner.k_s: must be positive"):
+        sweep.load(path, str(bad))
