@@ -32,6 +32,8 @@ to tune, the optimiser and the loss weights::
     tracking = 1.0
     clearance = 10.0
     margin = 0.3
+    target_lost = 5.0               # hinge on falling behind the target
+    lost_slack = 0.5                # m, in [0, LOST_MARGIN = 1]
 
     [planner]                       # optional fixed overrides of the base's planner
 
@@ -132,6 +134,10 @@ def _loss(v: Any) -> dict[str, float]:
     for k in ("margin", "softness"):
         if k in out:
             _number(out[k], f"loss.{k}", positive=True)
+    from mmpt_jax.metrics import LOST_MARGIN
+
+    if out.get("lost_slack", 0.0) > LOST_MARGIN:
+        _fail("loss.lost_slack", f"must be at most {LOST_MARGIN:g} (metrics.LOST_MARGIN)")
     return out
 
 
@@ -322,19 +328,17 @@ def train(prob: Problem, progress: bool = True) -> dict:
     theta = np.asarray(prob.space.initial(prob.params))  # on the host between steps
     opt = optimiser(cfg)
     state = opt.init(theta)
-    val = lambda th: float(
-        np.mean(evaluate(prob, "validation", values(prob, th), cfg.steps)["loss"])
-    )
-    best = {"theta": theta, "val_loss": val(theta), "iteration": 0}
-    history = [
-        {
-            "iteration": 0,
-            "train_loss": None,
-            "val_loss": best["val_loss"],
-            "grad_norm": None,
-            **values(prob, theta),
-        }
-    ]
+
+    def val(th) -> dict:  # validation loss and its weighted terms
+        r = evaluate(prob, "validation", values(prob, th), cfg.steps)
+        w = {k: float(getattr(prob.weights, k)) for k in tune_grad.TERMS}
+        terms = {f"val.{k}": w[k] * float(np.mean(r[f"term.{k}"])) for k in tune_grad.TERMS}
+        return {"val_loss": float(np.mean(r["loss"])), **terms}
+
+    no_val = {"val_loss": None, **{f"val.{k}": None for k in tune_grad.TERMS}}
+    v0 = val(theta)
+    best = {"theta": theta, "val_loss": v0["val_loss"], "iteration": 0}
+    history = [{"iteration": 0, "train_loss": None, **v0, "grad_norm": None, **values(prob, theta)}]
     timing = {"compile_s": 0.0, "grad_s": []}
     stale, nonfinite = 0, 0
     bar = tqdm(
@@ -361,12 +365,12 @@ def train(prob: Problem, progress: bool = True) -> dict:
         row = {
             "iteration": it,
             "train_loss": loss,
-            "val_loss": None,
+            **no_val,
             "grad_norm": float(np.linalg.norm(np.asarray(grad))),
             **values(prob, theta),
         }
         if it % cfg.validate_every == 0 or it == cfg.iterations:
-            row["val_loss"] = val(theta)
+            row.update(val(theta))
             if row["val_loss"] < best["val_loss"]:
                 best, stale = {"theta": theta, "val_loss": row["val_loss"], "iteration": it}, 0
             else:
@@ -551,7 +555,8 @@ def run(args: argparse.Namespace) -> dict:
         f"{cfg.name}: held-out loss {cmp['loss']['before']:.4f} -> {cmp['loss']['after']:.4f} "
         f"(paired diff {cmp['loss']['diff']:+.4f}, 95 % CI [{cmp['loss']['ci_low']:+.4f}, "
         f"{cmp['loss']['ci_high']:+.4f}]); collision steps {cmp['collisions']['before']:.2f} -> "
-        f"{cmp['collisions']['after']:.2f}; success {cmp['success']['before']:.2f} -> "
+        f"{cmp['collisions']['after']:.2f}; target-lost steps {cmp['lost']['before']:.2f} -> "
+        f"{cmp['lost']['after']:.2f}; success {cmp['success']['before']:.2f} -> "
         f"{cmp['success']['after']:.2f}"
     )
     for p in written:

@@ -13,10 +13,20 @@ a weighted sum of ground-truth metrics (:mod:`mmpt_jax.metrics`):
     ℓ = w_track ‖x_B − x_Bd‖ + w_effort (‖u_B(0)‖² + max_k ‖u_k(0) + f_k‖²)
       + w_clear Σ_c s · softplus((margin − c) / s) + w_roll phi²
       + w_joint mean_k max_j |θ̇_kj|
+      + w_lost s · softplus((‖x_B − x_T‖ − (d_des + LOST_MARGIN − slack)) / s)
 
 with ``c`` every minimum clearance (the seven of SPEC §3 and the target's;
 ``+inf`` where nothing real is near is replaced by a large finite value
-before the softplus, so its gradient is exactly 0). Gradients go through the
+before the softplus, so its gradient is exactly 0). The last term penalises
+falling behind the target: ``metrics.target_lost`` counts a step as lost
+beyond ``d_des + LOST_MARGIN`` (1 m), a step function with no gradient; the
+softplus hinge starts ``slack`` (``lost_slack``) before that line, so the loss
+sees a stall coming, and grows linearly beyond it (gradient ``w_lost`` per
+metre, through ``‖x_B − x_T‖``, a :func:`mmpt_jax.safe.norm`, and through
+``d_des``, which moves with ``delta``). Each step ``i`` of an environment
+draws its world noise from ``fold_in(key, i)``, as :class:`rollout.Runner`
+does, so a training or validation loss is that of the run ``Runner`` makes.
+Gradients go through the
 whole loop: the ADMM iterations unrolled (the planner's QPs use
 ``qp.Settings(implicit_diff=False)``), the roll's projected gradient and
 polish, the fields, the deformation and the world. Each step of the scan is
@@ -37,6 +47,7 @@ import jax.numpy as jnp
 
 from mmpt_jax import metrics, rollout
 from mmpt_jax.params import Params
+from mmpt_jax.system import make_system
 
 Array = Any
 
@@ -101,14 +112,25 @@ class LossWeights:
     joint_speed: Array = 0.01
     margin: Array = 0.3  # m: clearances below this are penalised
     softness: Array = 0.05  # m: width of the softplus knee
+    target_lost: Array = 5.0  # weight of the falling-behind-the-target hinge
+    lost_slack: Array = 0.5  # m: the hinge starts this far before "target lost"
 
 
-TERMS = ("tracking", "effort", "clearance", "roll", "joint_speed")
+TERMS = ("tracking", "effort", "clearance", "roll", "joint_speed", "target_lost")
 
 
-def step_terms(m: metrics.Metrics, w: LossWeights) -> dict[str, Array]:
+def lost_term(target_distance: Array, d_des: Array, w: LossWeights) -> Array:
+    """``s · softplus((dist − (d_des + LOST_MARGIN − slack)) / s)``: ≈ 0 while the
+    DVB keeps within ``d_des + LOST_MARGIN − slack`` of the target, then ≈ the
+    excess (m)."""
+    edge = d_des + metrics.LOST_MARGIN - w.lost_slack
+    return w.softness * jax.nn.softplus((target_distance - edge) / w.softness)
+
+
+def step_terms(m: metrics.Metrics, w: LossWeights, d_des: Array) -> dict[str, Array]:
     """The unweighted loss terms of one step's metrics (also batched: any
-    leading axes; joint speeds on the last)."""
+    leading axes; joint speeds on the last); ``d_des`` (m, SPEC §2.1, from
+    :func:`mmpt_jax.system.make_system`) broadcasts against the leading axes."""
     clear = jnp.stack([getattr(m, k) for k in metrics.CLEARANCE_KEYS] + [m.target_clearance])
     clear = jnp.where(jnp.isfinite(clear), clear, FAR)
     below = w.softness * jax.nn.softplus((w.margin - clear) / w.softness)
@@ -119,11 +141,12 @@ def step_terms(m: metrics.Metrics, w: LossWeights) -> dict[str, Array]:
         "clearance": jnp.sum(below, 0),
         "roll": m.phi**2,
         "joint_speed": jnp.sum(m.joint_speed * live, -1) / jnp.sum(live, -1),
+        "target_lost": lost_term(m.target_distance, d_des, w),
     }
 
 
-def step_loss(m: metrics.Metrics, w: LossWeights) -> Array:
-    terms = step_terms(m, w)
+def step_loss(m: metrics.Metrics, w: LossWeights, d_des: Array) -> Array:
+    terms = step_terms(m, w, d_des)
     return sum(getattr(w, k) * terms[k] for k in TERMS)
 
 
@@ -131,15 +154,18 @@ def env_loss(params: Params, init, key, w: LossWeights, steps: int) -> Array:
     """Mean step loss of one environment's ``steps``-step closed loop."""
     p, env0, world0, x_B0, psi_B0 = init
     state0 = rollout.start(params, env0, world0, x_B0, psi_B0)
+    d_des = make_system(params, env0.robot_mask).d_des
     step = jax.checkpoint(
         lambda c, k: rollout.closed_loop_step(params, env0, c, k, False), prevent_cse=False
     )
 
     def body(carry, k):
         carry, out = step(carry, k)
-        return carry, step_loss(out.metrics, w)
+        return carry, step_loss(out.metrics, w, d_des)
 
-    _, losses = jax.lax.scan(body, (state0, world0), jax.random.split(key, steps))
+    # the world keys of rollout.rollout (and so of Runner): step i gets fold_in(key, i)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(steps))
+    _, losses = jax.lax.scan(body, (state0, world0), keys)
     return jnp.mean(losses)
 
 

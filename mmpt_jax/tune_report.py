@@ -9,7 +9,8 @@ bootstrap interval over environments (``BOOTSTRAP`` resamples, fixed seed).
 *success*: no collision of any type (SPEC §3) and the target never lost;
 *collisions*: collision steps summed over the types; *clearance*: the
 smallest clearance of the run (m); *tracking*: mean ``‖x_B − x_Bd‖`` (m);
-*effort*: mean ``‖u_B(0)‖ + max_k ‖u_k(0) + f_k‖`` (m/s); *loss*: the tuning
+*effort*: mean ``‖u_B(0)‖ + max_k ‖u_k(0) + f_k‖`` (m/s); *lost steps*:
+steps with the target lost (``metrics.target_lost``); *loss*: the tuning
 loss of :mod:`mmpt_jax.tune_grad` on the same run.
 """
 
@@ -25,6 +26,7 @@ import numpy as np
 
 from mmpt_jax import metrics, scenarios
 from mmpt_jax.benchtools import markdown_table
+from mmpt_jax.system import make_system
 from mmpt_jax.tune_grad import TERMS, LossWeights, step_terms
 
 BOOTSTRAP = 10_000
@@ -32,6 +34,7 @@ QUANTITIES = (
     ("loss", "loss", "lower"),
     ("success", "success (fraction)", "higher"),
     ("collisions", "collision steps", "lower"),
+    ("lost", "target-lost steps", "lower"),
     ("clearance", "min clearance (m)", "higher"),
     ("tracking", "tracking error (m)", "lower"),
     ("effort", "effort (m/s)", "lower"),
@@ -45,7 +48,7 @@ def run_batch(runner, scs, params, steps: int, w: LossWeights, chunk_envs: int) 
     one padded by repetition, so one compiled program serves every group);
     returns the per-environment quantities and loss terms."""
     groups = [scs[i : i + chunk_envs] for i in range(0, len(scs), chunk_envs)]
-    parts = []
+    parts, d_des = [], []
     for g in groups:
         padded = list(g) + [g[-1]] * (chunk_envs - len(g))
         init = scenarios.batch_arrays(padded, params.dims)._replace(params=params)
@@ -53,22 +56,26 @@ def run_batch(runner, scs, params, steps: int, w: LossWeights, chunk_envs: int) 
         trace = runner.run(init, keys, steps)
         n = len(g)
         parts.append(jax.tree_util.tree_map(lambda x, n=n: x[:n], trace.metrics))
+        dd = jax.vmap(lambda rm: make_system(params, rm).d_des)(init.env.robot_mask)
+        d_des.append(np.asarray(dd)[:n])
     m = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
-    return per_environment(m, w)
+    return per_environment(m, w, np.concatenate(d_des))
 
 
-def per_environment(m: metrics.Metrics, w: LossWeights) -> dict[str, np.ndarray]:
-    """Per-environment quantities from metrics with leading axes (B, T)."""
+def per_environment(m: metrics.Metrics, w: LossWeights, d_des) -> dict[str, np.ndarray]:
+    """Per-environment quantities from metrics with leading axes (B, T);
+    ``d_des`` (B,) of each environment's system."""
     pe = metrics.per_environment(m)
     coll = sum(pe[f"collisions.{k}"] for k in metrics.CLEARANCE_KEYS)
     clear = np.min([pe[f"min_clearance.{k}"] for k in metrics.CLEARANCE_KEYS], 0)
-    terms = jax.tree_util.tree_map(
-        lambda x: np.asarray(x).mean(1), step_terms(jax.tree_util.tree_map(jnp.asarray, m), w)
-    )
+    mj = jax.tree_util.tree_map(jnp.asarray, m)
+    dd = jnp.asarray(d_des, jnp.float32)[:, None]
+    terms = jax.tree_util.tree_map(lambda x: np.asarray(x).mean(1), step_terms(mj, w, dd))
     out = {f"term.{k}": terms[k] for k in TERMS}
     out["loss"] = sum(float(getattr(w, k)) * terms[k] for k in TERMS)
     out["success"] = ((coll == 0) & (pe["target_lost_fraction"] == 0)).astype(float)
     out["collisions"] = coll.astype(float)
+    out["lost"] = np.sum(np.asarray(m.target_lost), 1).astype(float)
     out["clearance"] = clear
     out["tracking"] = pe["tracking_error_mean"]
     out["effort"] = np.mean(np.asarray(m.dvb_effort) + np.asarray(m.base_effort), 1)
@@ -128,13 +135,14 @@ def write_png_atomic(fig, path: Path) -> None:
 
 
 def plot_curve(history: list[dict], path: Path) -> None:
-    """Training loss per iteration and validation loss where evaluated."""
+    """Training loss per iteration and validation loss where evaluated (left);
+    the validation loss's weighted terms (right)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.4, 3.6))
+    fig = Figure(figsize=(10.0, 3.6))
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
+    ax, ax2 = fig.subplots(1, 2)
     it = [h["iteration"] for h in history if h["train_loss"] is not None]
     ax.plot(
         it,
@@ -147,5 +155,12 @@ def plot_curve(history: list[dict], path: Path) -> None:
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)
     ax.legend()
+    for k in TERMS:
+        if val and val[0].get(f"val.{k}") is not None:
+            ax2.plot([h["iteration"] for h in val], [h[f"val.{k}"] for h in val], "o-", label=k)
+    ax2.set_xlabel("iteration")
+    ax2.set_ylabel("weighted term (validation)")
+    ax2.grid(alpha=0.3)
+    ax2.legend(fontsize="small")
     fig.tight_layout()
     write_png_atomic(fig, path)

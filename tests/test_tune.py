@@ -8,14 +8,16 @@ The gradient test and the end-to-end run use the same small config
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import paramfile, scenarios, tune, tune_grad
+from mmpt_jax import metrics, paramfile, scenarios, tune, tune_grad
 from mmpt_jax.params import Params
 
 SMALL = Path(__file__).parent / "tune_small.toml"
@@ -39,6 +41,8 @@ BAD = {
     "count": (GOOD.replace('base = "paper"', 'base = "paper"\ntrain = 0'), "at least 1"),
     "loss_key": (GOOD + "[loss]\ntracking_error = 1.0\n", "loss.tracking_error: unknown key"),
     "loss_neg": (GOOD + "[loss]\nclearance = -1\n", "loss.clearance: must not be negative"),
+    "lost_neg": (GOOD + "[loss]\ntarget_lost = -1\n", "loss.target_lost: must not be negative"),
+    "lost_slack": (GOOD + "[loss]\nlost_slack = 1.5\n", "loss.lost_slack: must be at most 1"),
     "kappa": (GOOD + "[planner]\nkappa = 1.5\n", "planner.kappa: must be in (0, 1)"),
     "zero_start": (
         GOOD.replace('"k_s"', '"k_ang"') + "[planner]\nk_ang = 0.0\n",
@@ -88,6 +92,35 @@ def test_parameterisation_keeps_constraints(names):
             assert float(getattr(q, n)) > 0.0
 
 
+def _metrics(**kw) -> metrics.Metrics:
+    """One step's metrics: every field 0 (2 live robots, clearances far), but ``kw``."""
+    base = {f.name: jnp.float32(0.0) for f in dataclasses.fields(metrics.Metrics)}
+    base |= {k: jnp.float32(5.0) for k in (*metrics.CLEARANCE_KEYS, "target_clearance")}
+    base |= {"joint_speed": jnp.zeros(2), "robot_mask": jnp.ones(2, bool)}
+    return metrics.Metrics(**(base | kw))
+
+
+def test_target_lost_term_hand_values_and_gradient():
+    w = tune_grad.LossWeights(softness=0.05, lost_slack=0.5, target_lost=5.0)
+    d_des = 3.0  # the hinge's edge: 3 + LOST_MARGIN (1) - 0.5 = 3.5 m
+    f = lambda d: tune_grad.lost_term(jnp.float32(d), d_des, w)
+    assert float(f(3.5)) == pytest.approx(0.05 * np.log(2.0), rel=1e-5)
+    assert float(f(4.0)) == pytest.approx(0.05 * (10.0 + np.log1p(np.exp(-10.0))), rel=1e-5)
+    assert float(f(3.0)) == pytest.approx(0.05 * np.log1p(np.exp(-10.0)), rel=1e-3)
+    assert float(jax.grad(f)(3.5)) == pytest.approx(0.5, rel=1e-5)  # sigmoid(0)
+    assert float(jax.grad(f)(5.0)) == pytest.approx(1.0, rel=1e-5)
+    # ... and it is in the loss, with its weight: 4 m from the target, tracking 1 m
+    near, far = _metrics(target_distance=jnp.float32(3.0)), _metrics(target_distance=4.0)
+    terms = tune_grad.step_terms(far, w, d_des)
+    assert "target_lost" in tune_grad.TERMS and float(terms["target_lost"]) == float(f(4.0))
+    diff = tune_grad.step_loss(far, w, d_des) - tune_grad.step_loss(near, w, d_des)
+    assert float(diff) == pytest.approx(5.0 * (float(f(4.0)) - float(f(3.0))), rel=1e-5)
+    off = tune_grad.LossWeights(target_lost=0.0)
+    assert float(tune_grad.step_loss(far, off, d_des)) == pytest.approx(0.0, abs=1e-9)
+    g = jax.grad(lambda d: tune_grad.step_loss(_metrics(target_distance=d), w, d_des))(4.0)
+    assert float(g) == pytest.approx(5.0 * float(jax.grad(f)(4.0)), rel=1e-5)
+
+
 @pytest.fixture(scope="module")
 def small():
     return tune.build(tune.load_config(SMALL))
@@ -110,6 +143,17 @@ def test_gradient_matches_central_differences(small):
         fd = (float(f(theta + eps * v)[0]) - float(f(theta - eps * v)[0])) / (2 * eps)
         ad = float(grad @ v)
         assert ad == pytest.approx(fd, rel=0.1, abs=2e-4)
+
+
+def test_training_loss_is_the_runner_loss(small):
+    """The loss rollouts use Runner's world keys (step i: fold_in(key, i)), so the
+    training loss of the defaults is the loss of Runner's runs of the same scenarios."""
+    prob = small
+    theta = prob.space.initial(prob.params)
+    rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
+    loss, _ = tune_grad.loss_and_grad(theta, *rest)
+    ref = tune.evaluate(prob, "train", {}, prob.cfg.steps)["loss"]
+    assert float(loss) == pytest.approx(float(np.mean(ref)), rel=1e-4, abs=1e-6)
 
 
 def test_tiny_end_to_end_run_writes_a_parameter_file(small, tmp_path, capsys):
