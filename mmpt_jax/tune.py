@@ -27,6 +27,8 @@ to tune, the optimiser and the loss weights::
     clip_norm = 1.0                 # global gradient-norm clipping
     validate_every = 5
     patience = 3                    # validations without improvement before stopping
+    safe_selection = true           # keep only candidates no worse than the defaults
+                                    # on validation collision steps
 
     [loss]                          # tune_grad.LossWeights; any subset
     tracking = 1.0
@@ -94,6 +96,7 @@ class Config:
     validate_every: int
     patience: int
     loss: dict[str, float] = field(default_factory=dict)
+    safe_selection: bool = True
 
 
 def _base(name: Any, planner: dict) -> scenarios.Scenario:
@@ -163,7 +166,15 @@ def parse_config(data: dict, name: str) -> Config:
     tu = _table(
         data["tune"],
         "tune",
-        ("parameters", "iterations", "learning_rate", "clip_norm", "validate_every", "patience"),
+        (
+            "parameters",
+            "iterations",
+            "learning_rate",
+            "clip_norm",
+            "validate_every",
+            "patience",
+            "safe_selection",
+        ),
         ("parameters",),
     )
     if not isinstance(data.get("name", name), str):
@@ -200,7 +211,14 @@ def parse_config(data: dict, name: str) -> Config:
         validate_every=_integer(tu.get("validate_every", 5), "tune.validate_every", minimum=1),
         patience=_integer(tu.get("patience", 3), "tune.patience", minimum=1),
         loss=_loss(data.get("loss", {})),
+        safe_selection=_boolean(tu.get("safe_selection", True), "tune.safe_selection"),
     )
+
+
+def _boolean(v: Any, key: str) -> bool:
+    if not isinstance(v, bool):
+        _fail(key, f"must be true or false, got {v!r}")
+    return v
 
 
 def load_config(path: str | Path) -> Config:
@@ -317,7 +335,9 @@ def optimiser(cfg: Config):
 
 def train(prob: Problem, progress: bool = True) -> dict:
     """Adam on theta with early stopping on the validation loss; returns the
-    best theta (by validation loss; the defaults if nothing beat them) and the
+    best theta (by validation loss among the candidates with no more validation
+    collision steps than the defaults when ``safe_selection``; the defaults if
+    nothing beat them) and the
     history (row i: the training loss at the start of iteration i, the
     parameters and, where evaluated, the validation loss after its step)."""
     from tqdm import tqdm
@@ -333,10 +353,22 @@ def train(prob: Problem, progress: bool = True) -> dict:
         r = evaluate(prob, "validation", values(prob, th), cfg.steps)
         w = {k: float(getattr(prob.weights, k)) for k in tune_grad.TERMS}
         terms = {f"val.{k}": w[k] * float(np.mean(r[f"term.{k}"])) for k in tune_grad.TERMS}
-        return {"val_loss": float(np.mean(r["loss"])), **terms}
+        return {
+            "val_loss": float(np.mean(r["loss"])),
+            "val_collisions": float(np.mean(r["collisions"])),
+            **terms,
+        }
 
-    no_val = {"val_loss": None, **{f"val.{k}": None for k in tune_grad.TERMS}}
+    no_val = {
+        "val_loss": None,
+        "val_collisions": None,
+        **{f"val.{k}": None for k in tune_grad.TERMS},
+    }
     v0 = val(theta)
+
+    def acceptable(row) -> bool:  # safe selection: no more collisions than the defaults
+        return not cfg.safe_selection or row["val_collisions"] <= v0["val_collisions"]
+
     best = {"theta": theta, "val_loss": v0["val_loss"], "iteration": 0}
     history = [{"iteration": 0, "train_loss": None, **v0, "grad_norm": None, **values(prob, theta)}]
     timing = {"compile_s": 0.0, "grad_s": []}
@@ -371,7 +403,7 @@ def train(prob: Problem, progress: bool = True) -> dict:
         }
         if it % cfg.validate_every == 0 or it == cfg.iterations:
             row.update(val(theta))
-            if row["val_loss"] < best["val_loss"]:
+            if row["val_loss"] < best["val_loss"] and acceptable(row):
                 best, stale = {"theta": theta, "val_loss": row["val_loss"], "iteration": it}, 0
             else:
                 stale += 1
@@ -540,8 +572,14 @@ def run(args: argparse.Namespace) -> dict:
     tuned = {k: float(f"{v:.7g}") for k, v in values(prob, result["best"]["theta"]).items()}
     write_atomic(out / "params.toml", paramfile.dumps(tuned))
     tuned = paramfile.load(out / "params.toml")  # the file's values, as --params reads them
-    for sc in prob.scs["test"]:
-        paramfile.apply(sc, tuned, str(out / "params.toml"))  # every test scenario accepts it
+    try:  # --params FILE must accept the file on the base scenario
+        paramfile.apply(cfg.base, tuned, str(out / "params.toml"))
+    except ScenarioError as e:
+        # e.g. a tuned delta moves d_des and so the base's start pose onto an obstacle;
+        # the held-out runs below keep the defaults' start poses and stay comparable
+        print(
+            f"mmpt tune: warning: the base scenario refuses the tuned values: {e}", file=sys.stderr
+        )
     before = evaluate(prob, "test", {}, cfg.test_steps)
     after = evaluate(prob, "test", tuned, cfg.test_steps)
     extra = {

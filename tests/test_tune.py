@@ -44,6 +44,7 @@ BAD = {
     "lost_neg": (GOOD + "[loss]\ntarget_lost = -1\n", "loss.target_lost: must not be negative"),
     "lost_slack": (GOOD + "[loss]\nlost_slack = 1.5\n", "loss.lost_slack: must be at most 1"),
     "kappa": (GOOD + "[planner]\nkappa = 1.5\n", "planner.kappa: must be in (0, 1)"),
+    "safe": (GOOD + "safe_selection = 1\n", "tune.safe_selection: must be true or false"),
     "zero_start": (
         GOOD.replace('"k_s"', '"k_ang"') + "[planner]\nk_ang = 0.0\n",
         "a tuned value must start positive",
