@@ -93,9 +93,7 @@ def arm_reach(params: Params, x_B, elbows, robot_mask):
     return jnp.max(jnp.where(robot_mask, d, 0.0))
 
 
-def horizon_fields(
-    params: Params, sys: System, env: Env, x_plan, f_prev, w0, H: int, r_arm=0.0
-):
+def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H: int, r_arm=0.0):
     """Fields and deformation over the horizon (§2.2–2.3), one scan over n.
 
     ``x_plan`` (H+1, 2) are the positions x_B(0..H) from the shifted previous

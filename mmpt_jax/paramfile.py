@@ -20,7 +20,6 @@ values and validates the result again.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -46,16 +45,7 @@ def parse(data: dict, source: str | None = None) -> dict[str, float]:
 
 def load(path: str | Path) -> dict[str, float]:
     """Read a parameter file; ScenarioError (one line, naming file and key) if bad."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError("", "parameter file not found", str(path)) from None
-    except OSError as e:
-        raise ScenarioError("", f"cannot read: {e.strerror or e}", str(path)) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
-    return parse(data, str(path))
+    return parse(scenarios.read_toml(path, "parameter file"), str(path))
 
 
 def apply(sc: scenarios.Scenario, overrides: dict[str, float], source: str | None = None):

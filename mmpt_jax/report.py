@@ -1,14 +1,8 @@
 """``mmpt report DIR``: a sweep's statistical report, rebuilt from its stored cells.
 
-Legend. A sweep directory (written by :mod:`mmpt_jax.sweep`) holds
-``sweep.json`` (the grid: ``axes`` in order, ``cells`` with their axis
-``values``) and, per finished cell, ``cells/<id>.csv`` (one row per
-environment: collisions and minimum clearance per type of
-:data:`mmpt_jax.metrics.CLEARANCE_KEYS`, ``success``, tracking, DVB scale
-``r_B`` and roll ``phi`` usage, IK, solver health), ``cells/<id>.json``
-(timing) and ``cells/<id>.worst.npz`` (trajectories of the cell's worst
-environments). A cell counts as finished only when all three exist; the
-report covers those and names the missing ones.
+Input: a sweep directory written by :mod:`mmpt_jax.sweep` (its format is in
+that module's and :mod:`mmpt_jax.report_data`'s docstrings); the report covers
+the finished cells and names the missing ones.
 
 Per cell: rates (success, each collision type, IK unreachable, …) with
 Wilson 95 % intervals, clearance median and 5th percentile and mean

@@ -398,6 +398,20 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     )
 
 
+def read_toml(path: str | Path, what: str) -> dict:
+    """A TOML file's contents; ScenarioError naming the file if it is missing,
+    unreadable or not TOML (``what``: "sweep file", "config file", ...)."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError("", f"{what} not found", str(path)) from None
+    except OSError as e:
+        raise ScenarioError("", f"cannot read: {e.strerror or e}", str(path)) from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read, check and validate a scenario file; ScenarioError names file and key."""
     path = Path(path)

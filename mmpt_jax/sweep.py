@@ -59,7 +59,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -292,14 +291,7 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
 def load(path: str | Path, params_file: str | None = None) -> Sweep:
     """Read and validate a sweep file; ScenarioError names the file and key."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError("", "sweep file not found", str(path)) from None
-    except OSError as e:
-        raise ScenarioError("", f"cannot read: {e.strerror or e}", str(path)) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
+    data = scenarios.read_toml(path, "sweep file")
     try:
         return parse(data, str(path), params_file)
     except ScenarioError as e:

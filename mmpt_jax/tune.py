@@ -56,7 +56,6 @@ import math
 import resource
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -224,14 +223,7 @@ def _boolean(v: Any, key: str) -> bool:
 def load_config(path: str | Path) -> Config:
     """Read and validate a tuning config; ScenarioError (one line) if bad."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError("", "config file not found", str(path)) from None
-    except OSError as e:
-        raise ScenarioError("", f"cannot read: {e.strerror or e}", str(path)) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
+    data = scenarios.read_toml(path, "config file")
     try:
         return parse_config(data, path.stem)
     except ScenarioError as e:

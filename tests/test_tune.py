@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tomllib
 from pathlib import Path
 
 import jax
@@ -69,7 +70,7 @@ def test_missing_config_file(tmp_path, capsys):
 
 
 def test_good_config_parses():
-    cfg = tune.parse_config(tune.tomllib.loads(GOOD), "good")
+    cfg = tune.parse_config(tomllib.loads(GOOD), "good")
     assert cfg.parameters == ("dvb_w_u", "k_s") and cfg.counts["test"] == 64
 
 
