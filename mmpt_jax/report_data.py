@@ -31,6 +31,7 @@ import pandas as pd
 from mmpt_jax import stats
 from mmpt_jax.metrics import CLEARANCE_KEYS
 from mmpt_jax.report_plots import value_text
+from mmpt_jax.sweep import cell_files
 
 CONFIDENCE = 0.95
 RESAMPLES = 2000  # bootstrap resamples per statistic
@@ -178,15 +179,15 @@ def load(out_dir: Path) -> Sweep:
     axes, cells = _check_meta(meta, meta_path)
     frames, timing = {}, {}
     for c in cells:
-        paths = [out_dir / "cells" / f"{c['id']}{s}" for s in (".csv", ".json", ".worst.npz")]
-        if not all(p.is_file() for p in paths):
+        csv, npz, meta_path_c = cell_files(out_dir, c["id"])
+        if not (csv.is_file() and npz.is_file() and meta_path_c.is_file()):
             continue
-        cell_meta = _read_json(paths[1])
+        cell_meta = _read_json(meta_path_c)
         if not isinstance(cell_meta, dict):
-            raise ReportError(f"{paths[1]}: expected a JSON object")
-        if "hash" in cell_meta and "hash" in meta and cell_meta["hash"] != meta["hash"]:
-            continue  # left over from another sweep: not a finished cell of this one
-        frames[c["id"]] = _read_csv(paths[0])
+            raise ReportError(f"{meta_path_c}: expected a JSON object")
+        if cell_meta.get("hash") != meta.get("hash"):
+            continue  # left over from another sweep (sweep.is_finished's rule)
+        frames[c["id"]] = _read_csv(csv)
         timing[c["id"]] = cell_meta
     return Sweep(out_dir, meta, axes, cells, frames, timing)
 

@@ -436,9 +436,14 @@ def cell_table(out: dict, scs: list[Scenario], init) -> dict[str, np.ndarray]:
 
 
 def worst_envs(cols: dict[str, np.ndarray], n: int = WORST) -> np.ndarray:
-    """Indices of the ``n`` worst environments: collided first, then least clearance."""
-    order = np.lexsort((cols["env"], cols["min_clearance"], -cols["collided"]))
-    return order[:n]
+    """Indices of the ``n`` worst environments: collided first, then least
+    clearance (the ranking the report uses, :func:`report_data.rank_worst`)."""
+    import pandas as pd
+
+    from mmpt_jax.report_data import rank_worst
+
+    keys = ("env", "collided", "min_clearance")
+    return rank_worst(pd.DataFrame({k: cols[k] for k in keys}), n).index.to_numpy()
 
 
 def worst_arrays(out: dict, init, idx: np.ndarray, cols) -> dict[str, np.ndarray]:

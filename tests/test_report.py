@@ -150,7 +150,7 @@ def write_sweep(root, axes=AXES, missing=(MISSING,), seed=0, stored=5):
             "latency_ms": {"p50": lat, "p99": 1.5 * lat, "samples": 300},
             "throughput_env_steps_per_s": 30000.0 / robots,
             "time_per_robot_step_us": 1e6 / (30000.0 / robots) / robots,
-            "realtime_margin": 0.1 / (lat * 1e-3), "dt": 0.1,
+            "realtime_margin": 0.1 / (lat * 1e-3), "dt": 0.1, "hash": "ab" * 16,
         }  # fmt: skip
         (root / "cells" / f"{cid}.json").write_text(json.dumps(meta))
     sweep = {
