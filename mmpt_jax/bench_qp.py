@@ -244,12 +244,32 @@ def _compile_and_time(fam: Family, settings, batch: int):
 
 
 def flops_per_solve(fam: Family, settings) -> float:
-    """Dense flops of one solve: per iteration one (n+m)² product (qp._admm_step),
-    per check A·, P·, Aᵀ·; per sub-problem when the family has blocks."""
+    """Dense flops of one solve: per iteration one (n+m)² product (qp._admm_step)
+    or, reduced, one m² product (qp._reduced_step); per check A·, P·, Aᵀ· (and,
+    reduced, the x recovery K⁻¹Aᵀ·); per sub-problem when the family has blocks."""
     b = fam.blocks
     n, m = fam.P.shape[0] // b, fam.l.shape[1] // b
-    checks = settings.iters // settings.check_every + 1
-    return b * (settings.iters * 2 * (n + m) ** 2 + checks * (2 * n * n + 4 * m * n))
+    checks = max(settings.iters // settings.check_every, 1) + 1
+    per_iter = 2 * m * m if settings.reduced else 2 * (n + m) ** 2
+    per_check = 2 * n * n + 4 * m * n + (2 * n * m if settings.reduced else 0)
+    return b * (settings.iters * per_iter + checks * per_check)
+
+
+def family_settings(name: str):
+    """The benchmark's settings for each family, chosen from its sweep
+    (docs/solver.md, "Defaults and why"): the reduced iteration, ρ per row
+    type (``mpc.row_rho``), 40 iterations, tolerances tested once at the end,
+    tiles of 512 sub-problems."""
+    from mmpt_jax import mpc as M
+    from mmpt_jax.qp import Settings
+
+    N = DVB["n_steps"] if name == "dvb" else FORMATION["n_steps"]
+    if name == "dvb":
+        rho = M.row_rho(N, control=2.0, state=10.0)
+    else:  # state rows inactive (the ±30 m box), the cell's rows tight
+        rho = M.row_rho(N, control=1.0, state=1.0, halfplane=10.0, halfplanes_per_step=2)
+    it = 40
+    return Settings(rho=rho, iters=it, row_rho=False, check_every=it, reduced=True, batch_tile=512)
 
 
 def matmul_peak() -> float:
@@ -412,13 +432,25 @@ def _peers() -> list[str]:
     return found
 
 
+def _sweep_rho(fam: Family, rho_a: float, rho_b: float):
+    """ρ of a sweep point: (control, state) rows for the DVB family, (control
+    and state, half-plane) rows for the formation family."""
+    from mmpt_jax import mpc as M
+
+    if fam.name == "dvb":
+        return M.row_rho(DVB["n_steps"], control=rho_a, state=rho_b)
+    N = FORMATION["n_steps"]
+    return M.row_rho(N, control=rho_a, state=rho_a, halfplane=rho_b, halfplanes_per_step=2)
+
+
 def _sweep(fam: Family, ref, settings, grid) -> list[dict]:
+    """Accuracy over (ρ_a, ρ_b, iterations) at the family's other settings."""
     rows = []
-    for rho, iters in grid:
-        s = replace(settings, rho=rho, iters=iters)
+    for rho_a, rho_b, iters in grid:
+        s = replace(settings, rho=_sweep_rho(fam, rho_a, rho_b), iters=iters, check_every=iters)
         sol = batched_solver(fam, s)(as_qp(fam))
         acc = accuracy(fam, np.asarray(sol.x), *ref)
-        rows.append(dict(family=fam.name, rho=rho, iters=iters, **acc))
+        rows.append(dict(family=fam.name, rho_a=rho_a, rho_b=rho_b, iters=iters, **acc))
     return rows
 
 
@@ -561,16 +593,19 @@ def _markdown(report: dict) -> str:
     ]
     lines = _format_rows(report["speed"], cols)
     out = [f"# QP benchmark ({report['machine']})", "", *lines, ""]
-    out.append(f"Dense matmul peak in this run: {report['matmul_gflops']:.0f} GFLOP/s. ")
-    out.append(f"Settings: {report['settings']}.")
+    out.append(f"Dense matmul peak in this run: {report['matmul_gflops']:.0f} GFLOP/s.")
+    out.append("Ratios are to the OSQP loop at eps 1e-3 of the same family, in this process.")
+    for name, text in report["settings"].items():
+        out += ["", f"Settings ({name}): `{text}`"]
     out += ["", "## ρ / iteration sweep (batch = family size)", ""]
-    keys = ["family", "rho", "iters", "max_err", "p999_err", "frac_err_le_1e4", "max_violation"]
+    out += ["ρ_a: control rows (DVB), control and state rows (formation); ρ_b: state"]
+    out += ["rows (DVB), the cell's half-plane rows (formation). The family's other settings.", ""]
+    keys = ["family", "rho_a", "rho_b", "iters", "max_err", "p999_err", "frac_err_le_1e4"]
+    keys.append("max_violation")
     out += ["| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
     for row in report["sweep"]:
-        cells = [
-            f"{row[k]:.2e}" if isinstance(row[k], float) and k != "rho" else str(row[k])
-            for k in keys
-        ]
+        sci = lambda k: isinstance(row[k], float) and not k.startswith("rho")
+        cells = [f"{row[k]:.2e}" if sci(k) else str(row[k]) for k in keys]
         out.append("| " + " | ".join(cells) + " |")
     out += ["", "## Ill-conditioned DVB weights (Ω_u = 0.05, Ω_x = 10)", ""]
     keys = ["scaling", "iters", "max_err", "p999_err", "frac_err_le_1e4"]
@@ -611,16 +646,24 @@ def run(quick: bool = False) -> dict:
 
     count = 256 if quick else 4096
     batches = [1, 64, count] if quick else [1, 64, 1024, 4096]
-    settings = Settings()
     report = dict(machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus")
-    report.update(settings=repr(settings), devices=jax.device_count(), peers=_peers())
+    report.update(devices=jax.device_count(), peers=_peers(), settings={})
     report["matmul_gflops"] = matmul_peak()
     speed, sweep = [], []
     for fam in (dvb_family(count), formation_family(count)):
+        settings = family_settings(fam.name)
+        report["settings"][fam.name] = _settings_text(settings)
         ref = osqp_reference(fam)
         osqp_rows, rate = _osqp_rows(fam, ref)
         speed += osqp_rows + _bench_family(fam, ref, settings, batches, rate)
-        if jax.device_count() > 1:
+        # The general-purpose defaults, for comparison (full batch only).
+        default = _bench_family(fam, ref, Settings(), [count], rate)[0]
+        speed.append(dict(default, solver="ours, Settings() defaults"))
+        # Sharded over the host devices only where P and A are shared: the
+        # per-instance factorisations (batched LAPACK calls, the formation
+        # family) hung intermittently under pmap and shard_map on two host
+        # devices (jax 0.10.2, CPU), so that family is not measured sharded.
+        if jax.device_count() > 1 and fam.shared_A:
             fn, put = _sharded_solver(fam, settings)
             qps = put(as_qp(fam))
             jax.block_until_ready(fn(qps))
@@ -636,14 +679,16 @@ def run(quick: bool = False) -> dict:
                     gflops=flops_per_solve(fam, settings) * count / seconds / 1e9,
                 )
             )
+        pairs = [(1.0, 1.0), (2.0, 2.0), (4.0, 4.0), (1.0, 10.0), (2.0, 10.0), (2.0, 20.0)]
         grid = (
-            [(2.0, 25), (2.0, 40)]
+            [(2.0, 10.0, 25), (2.0, 10.0, 40)]
             if quick
-            else [(r, i) for r in (1.0, 2.0, 4.0, 8.0) for i in (25, 40, 60, 100)]
+            else [(a, b, i) for a, b in pairs for i in (25, 40, 60, 100)]
         )
         sweep += _sweep(fam, ref, settings, grid)
+    dvb_settings = family_settings("dvb")
     report.update(
-        speed=speed, sweep=sweep, ill_conditioned=_ill_conditioned(count, settings, quick)
+        speed=speed, sweep=sweep, ill_conditioned=_ill_conditioned(count, dvb_settings, quick)
     )
     report["planner"] = _planner_rows(quick)
     report["planner_settings"] = {k: _settings_text(v) for k, v in _planner_settings().items()}

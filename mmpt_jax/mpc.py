@@ -116,3 +116,14 @@ def mpc_qp(
     # Without half-planes the two axes are independent, identical 1-D problems
     # (variables and rows interleaved x, y): the solver halves its work.
     return QP(P=mpc.P, q=q, A=A, l=l, u=u, blocks=2)
+
+
+def row_rho(n_steps: int, control, state, halfplane=None, halfplanes_per_step: int = 0) -> Array:
+    """ρ per constraint row of ``mpc_qp``'s QP, in its row order: the 2N
+    control rows, the 2N state rows, then N·R half-plane rows (R =
+    ``halfplanes_per_step``). For ``qp.Settings(rho=..., row_rho=False)``."""
+    N = n_steps
+    parts = [jnp.full(2 * N, control, jnp.float32), jnp.full(2 * N, state, jnp.float32)]
+    if halfplanes_per_step:
+        parts.append(jnp.full(N * halfplanes_per_step, halfplane, jnp.float32))
+    return jnp.concatenate(parts)

@@ -74,9 +74,10 @@ class Record:
 
 
 def dvb_settings(params: Params) -> qp.Settings:
-    """ρ = 1 on every row, warm started (docs/solver.md, "The planner's QPs")."""
+    """ρ = 1 on every row, warm started, the reduced iteration (docs/solver.md,
+    "The planner's QPs")."""
     it = params.dims.dvb_iters
-    return qp.Settings(iters=it, rho=1.0, row_rho=False, check_every=it)
+    return qp.Settings(iters=it, rho=1.0, row_rho=False, check_every=it, reduced=True)
 
 
 def formation_settings(params: Params) -> qp.Settings:
@@ -84,7 +85,9 @@ def formation_settings(params: Params) -> qp.Settings:
     the previous step's duals (diverged when it was infeasible) hurt."""
     it, n = params.dims.formation_iters, 2 * (params.dims.formation_horizon + 1)
     rho = jnp.concatenate([jnp.full(n, 1.0), jnp.full(n, 5.0)])
-    return qp.Settings(iters=it, rho=rho, row_rho=False, check_every=it, warm_starting=False)
+    return qp.Settings(
+        iters=it, rho=rho, row_rho=False, check_every=it, warm_starting=False, reduced=True
+    )
 
 
 def _pad_to(x, n: int):

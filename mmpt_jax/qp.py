@@ -44,6 +44,7 @@ RHO_TOL = 1e-4  # u − l below this (scaled) makes an equality row (OSQP)
 MIN_SCALING, MAX_SCALING = 1e-4, 1e4  # Ruiz limits (OSQP)
 INACCURATE_FACTOR = 10.0  # tolerances × this give SOLVED_INACCURATE
 _DIV_TOL = 1e-30  # OSQP_DIVISION_TOL for the certificates
+SMALL_BATCH = 64  # up to this many instances the loop is unrolled 4× (latency)
 
 Array = jax.Array
 
@@ -94,6 +95,12 @@ class Settings:
     every row, so the factorisation depends on P and A only: for problems
     known to have inequality rows only (the MPC families) it needs no run-time
     classification and stays shared under any nesting of ``vmap``.
+    ``reduced``: iterate on ``ζ`` alone (``docs/solver.md``, "The reduced
+    iteration"): the ``σx`` term of the right-hand side is dropped, σ still
+    regularises the factorisation, so the fixed point is that of the QP with
+    ``P + σI``; one ``m×m`` product per iteration instead of ``(n+m)²``.
+    Exact OSQP iterates for σ → 0; with σ = 10⁻⁶ and ``P ≻ 0`` (both MPC
+    families) the difference is below float32 resolution.
     The rest are traced (changing them never recompiles): ``rho`` (fixed
     step), ``sigma``, ``alpha`` (over-relaxation),
     ``eps_abs``/``eps_rel`` (termination), ``eps_prim_inf``/``eps_dual_inf``
@@ -114,6 +121,7 @@ class Settings:
     row_rho: bool = True
     batch_tile: int = 1024
     warm_starting: bool = True
+    reduced: bool = False
 
 
 @dataclass(frozen=True)
@@ -160,6 +168,7 @@ jax.tree_util.register_dataclass(
         "row_rho",
         "batch_tile",
         "warm_starting",
+        "reduced",
     ],
 )
 jax.tree_util.register_dataclass(
@@ -279,7 +288,12 @@ def _residuals(it: _Iterate, q_s: Array, sc: _Scaling):
 
 
 def _tolerances_hold(it: _Iterate, q_s, sc, s: Settings, factor=1.0) -> Array:
-    prim, prim_scale, dual, dual_scale = _residuals(it, q_s, sc)
+    return _holds(_residuals(it, q_s, sc), s, factor)
+
+
+def _holds(residuals, s: Settings, factor=1.0) -> Array:
+    """OSQP's termination test on ``_residuals``' output, tolerances × factor."""
+    prim, prim_scale, dual, dual_scale = residuals
     ok_p = prim <= factor * (s.eps_abs + s.eps_rel * prim_scale)
     ok_d = dual <= factor * (s.eps_abs + s.eps_rel * dual_scale)
     return ok_p & ok_d
@@ -317,6 +331,30 @@ def _admm_step(carry, k, *, G, c, rho, l_s, u_s, alpha, unpack, check):
     )
     hit = jnp.where((hit == iters) & conv, k, hit)
     return x, zeta, hit, conv
+
+
+def _reduced_step(carry, k, *, W, cz, rho, l_s, u_s, alpha, unpack, check):
+    """One pass of the reduced iteration (``Settings.reduced``): the carry is
+    ``ζ`` only; ``z̃ = W R(2Π(ζ) − ζ) − c_z`` with ``W = AK⁻¹Aᵀ``, then
+    ``ζ ← ζ + α(z̃ − Π(ζ))``. ``x`` never feeds back (no ``σx`` term), so it
+    is not carried: ``unpack`` recovers ``x = K⁻¹(Aᵀ R(2Π(ζ) − ζ) − q)``."""
+    zeta, hit, conv = carry
+    proj = jnp.clip(zeta, l_s, u_s)
+    zt = W @ (rho * (2.0 * proj - zeta)) - cz
+    zeta = zeta + alpha * (zt - proj)
+    if check is None:
+        return zeta, hit, conv
+    iters, every, test = check
+    conv = lax.cond(
+        (k % every == 0) | (k == iters), lambda: test(unpack(zeta)), lambda: conv & False
+    )
+    hit = jnp.where((hit == iters) & conv, k, hit)
+    return zeta, hit, conv
+
+
+def _unroll(batch: int) -> int:
+    """Small batches are bound by the loop's per-iteration overhead: unroll."""
+    return 4 if batch <= SMALL_BATCH else 1
 
 
 def _with_ax(it: _Iterate, sc: _Scaling) -> _Iterate:
@@ -383,6 +421,8 @@ def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int, x_
     q_s = sc.c * sc.D * qp.q
     l_s, u_s = sc.E * qp.l, sc.E * qp.u
     it0 = _initial(sc, *warm, batch, s.iters)
+    if s.reduced:
+        return _core_reduced(qp, sc, Kinv, rho_vec, s, it0, q_s, l_s, u_s, x_box)
     G = _step_matrix(sc, Kinv, s.sigma)
     Kq = _mv(Kinv, q_s)
     c = jnp.concatenate([Kq, _mv(sc.A, Kq)], axis=0)
@@ -396,23 +436,52 @@ def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int, x_
     kw = dict(G=G, c=c, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha, unpack=unpack, check=check)
     step = lambda carry, k: (_admm_step(carry, k, **kw), None)
     carry = (it0.x, it0.z + it0.y / rho_vec, it0.hit, it0.conv)
-    prev, _ = lax.scan(step, carry, jnp.arange(1, s.iters, dtype=jnp.int32))
+    ks = jnp.arange(1, s.iters, dtype=jnp.int32)
+    prev, _ = lax.scan(step, carry, ks, unroll=_unroll(batch))
     last, _ = step(prev, jnp.int32(s.iters))
     hit, conv = last[2:]
-    prev, last = unpack(*prev[:2]), unpack(*last[:2])
-    if check is None:
-        conv = test(last)
-        hit = jnp.where(conv, s.iters, hit)
-    last = replace(last, hit=hit, conv=conv)
-    return _finish(qp, sc, s, q_s, last, prev, x_box)
+    prev, last = unpack(*prev[:2]), replace(unpack(*last[:2]), hit=hit, conv=conv)
+    return _finish(qp, sc, s, q_s, last, prev, x_box, final_test=check is None)
 
 
-def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate, x_box):
-    """Status from the final iterate, unscaled and clipped solution."""
+def _core_reduced(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, it0, q_s, l_s, u_s, x_box):
+    """``_core`` with the reduced iteration (``Settings.reduced``)."""
+    KAt = Kinv @ sc.A.T
+    W = sc.A @ KAt
+    Kq = _mv(Kinv, q_s)
+    cz = _mv(sc.A, Kq)
+
+    def unpack(zeta):
+        z = jnp.clip(zeta, l_s, u_s)
+        x = KAt @ (rho_vec * (2.0 * z - zeta)) - Kq
+        return replace(it0, x=x, z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, x))
+
+    test = lambda it: _tolerances_hold(it, q_s, sc, s)
+    check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
+    kw = dict(W=W, cz=cz, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha, unpack=unpack, check=check)
+    step = lambda carry, k: (_reduced_step(carry, k, **kw), None)
+    carry = (it0.z + it0.y / rho_vec, it0.hit, it0.conv)
+    ks = jnp.arange(1, s.iters, dtype=jnp.int32)
+    prev, _ = lax.scan(step, carry, ks, unroll=_unroll(it0.z.shape[-1]))
+    last, _ = step(prev, jnp.int32(s.iters))
+    hit, conv = last[1:]
+    prev, last = unpack(prev[0]), replace(unpack(last[0]), hit=hit, conv=conv)
+    return _finish(qp, sc, s, q_s, last, prev, x_box, final_test=check is None)
+
+
+def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate, x_box,
+            final_test: bool):
+    """Status from the final iterate, unscaled and clipped solution. With
+    ``final_test`` (no test ran inside the loop) the tolerances are tested
+    here, on the same residuals the status and the info use."""
     l, u = qp.l, qp.u
+    res = _residuals(last, q_s, sc)
+    if final_test:
+        conv = _holds(res, s)
+        last = replace(last, conv=conv, hit=jnp.where(conv, s.iters, last.hit))
     prim_inf = _primal_infeasible(last.y - prev.y, sc, l, u, s.eps_prim_inf)
     dual_inf = _dual_infeasible(last, prev, q_s, sc, l, u, s.eps_dual_inf)
-    loose = _tolerances_hold(last, q_s, sc, s, INACCURATE_FACTOR)
+    loose = _holds(res, s, INACCURATE_FACTOR)
     status = jnp.where(
         last.conv,
         SOLVED,
@@ -424,7 +493,7 @@ def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Itera
             ),
         ),
     ).astype(jnp.int32)
-    prim, _, dual, _ = _residuals(last, q_s, sc)
+    prim, _, dual, _ = res
     x_lo, x_hi = x_box
     x = jnp.clip(sc.D * last.x, x_lo, x_hi)
     z = jnp.clip(last.z / sc.E, l, u)
@@ -480,14 +549,20 @@ def _shared_bl(P: Array, A: Array, q: Array, l: Array, u: Array, warm, s: Settin
         return run(*args)
     # Cache blocking: the iterations of one tile of the batch run to the end
     # before the next tile starts, so the iterates stay in cache.
+    # Only the batched arguments are cut into tiles; the broadcast ones,
+    # (·, 1) (a cold start, bounds shared by the batch), stay shared.
     count = -(-batch // tile)
+    tiled = [a.shape[-1] > 1 for a in args]
 
     def split(a):
-        a = jnp.broadcast_to(a, a.shape[:-1] + (batch,))
         a = jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, count * tile - batch)], mode="edge")
         return jnp.moveaxis(a.reshape(a.shape[:-1] + (count, tile)), -2, 0)
 
-    out = lax.map(lambda t: run(*t), tuple(map(split, args)))
+    def one_tile(parts):
+        parts = iter(parts)
+        return run(*(next(parts) if t else a for a, t in zip(args, tiled, strict=True)))
+
+    out = lax.map(one_tile, tuple(split(a) for a, t in zip(args, tiled, strict=True) if t))
     merge = lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (count * tile,))[..., :batch]
     return jax.tree_util.tree_map(merge, out)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -54,9 +56,14 @@ def random_qp(rng, n, m, n_eq, n_free):
 @pytest.mark.parametrize(
     "n,m,n_eq,n_free", [(5, 8, 1, 1), (12, 20, 3, 2), (25, 50, 4, 5), (40, 80, 2, 6)]
 )
-def test_random_dense_matches_osqp(x64, n, m, n_eq, n_free):
+@pytest.mark.parametrize("reduced", [False, True])
+def test_random_dense_matches_osqp(x64, n, m, n_eq, n_free, reduced):
     rng = np.random.default_rng(n)
     settings = Q.Settings(iters=3000, rho=0.5, scaling=10, eps_abs=1e-9, eps_rel=1e-9)
+    if reduced:  # no σx term: the fixed point is the QP with P + σI, so σ small
+        settings = Q.Settings(
+            iters=3000, rho=0.5, scaling=10, eps_abs=1e-9, eps_rel=1e-9, sigma=1e-10, reduced=True
+        )
     solve = jax.jit(lambda qp: Q.solve(qp, settings))
     for _ in range(3):
         data = random_qp(rng, n, m, n_eq, n_free)
@@ -90,9 +97,9 @@ def active_rows(fam, x, rows):
     return hit[:, rows].any(axis=1)
 
 
-def check_family(fam, ref):
+def check_family(fam, ref, settings):
     x_ref, status_ref = ref
-    sol = bq.batched_solver(fam, Q.Settings())(bq.as_qp(fam))
+    sol = bq.batched_solver(fam, settings)(bq.as_qp(fam))
     x, status = np.asarray(sol.x), np.asarray(sol.info.status)
     ok = status_ref == Q.SOLVED
     err = np.max(np.abs(x - x_ref), axis=1)
@@ -102,27 +109,36 @@ def check_family(fam, ref):
     good = (err <= 1e-3) & (viol <= 1e-4)
     assert good[ok].mean() >= 0.999, (err[ok].max(), np.sort(err[ok])[-10:])
     assert not np.any(status[ok] == Q.PRIMAL_INFEASIBLE)  # feasible never infeasible
-    assert np.asarray(sol.info.iter).max() <= Q.Settings().iters
+    assert np.asarray(sol.info.iter).max() <= settings.iters
     return x_ref, ok
 
 
-def test_dvb_family(dvb):
+def family_settings(kind, name):
+    """The general-purpose defaults, or the benchmark's settings for the family."""
+    return Q.Settings() if kind == "defaults" else bq.family_settings(name)
+
+
+@pytest.mark.parametrize("kind", ["defaults", "bench"])
+def test_dvb_family(dvb, kind):
     fam, ref = dvb
-    x_ref, ok = check_family(fam, ref)
+    x_ref, ok = check_family(fam, ref, family_settings(kind, "dvb"))
     n = fam.P.shape[0]
     assert active_rows(fam, x_ref[ok], slice(0, n)).mean() > 0.5  # control bounds
     assert active_rows(fam, x_ref[ok], slice(n, 2 * n)).sum() >= 20  # state bounds
 
 
-def test_formation_family(formation):
+@pytest.mark.parametrize("kind", ["defaults", "bench"])
+def test_formation_family(formation, kind):
     fam, ref = formation
-    x_ref, ok = check_family(fam, ref)
+    x_ref, ok = check_family(fam, ref, family_settings(kind, "formation"))
     n = fam.P.shape[0]
     assert active_rows(fam, x_ref[ok], slice(2 * n, None)).sum() >= 2  # regional rows
 
 
-def test_infeasible_reported(dvb):
+@pytest.mark.parametrize("kind", ["defaults", "bench"])
+def test_infeasible_reported(dvb, kind):
     """A field pushing out of the workspace faster than u can pull back."""
+    settings = family_settings(kind, "dvb")
     fam, _ = dvb
     from mmpt_jax import mpc as M
 
@@ -136,13 +152,36 @@ def test_infeasible_reported(dvb):
     x_ref = np.repeat(x0[:, None], N, axis=1)
 
     def one(a, r, g):
-        return Q.solve(M.mpc_qp(mpc, a, r, g, -2.0, 2.0, -30.0, 30.0))
+        return Q.solve(M.mpc_qp(mpc, a, r, g, -2.0, 2.0, -30.0, 30.0), settings)
 
     sol = jax.jit(jax.vmap(one))(*(jnp.asarray(v, jnp.float32) for v in (x0, x_ref, f)))
-    assert np.all(np.asarray(sol.info.status) == Q.PRIMAL_INFEASIBLE)
+    status = np.asarray(sol.info.status)
+    if kind == "defaults":
+        assert np.all(status == Q.PRIMAL_INFEASIBLE)
+    else:  # 40 iterations: the certificate has not formed everywhere yet (~100)
+        assert np.all((status == Q.PRIMAL_INFEASIBLE) | (status == Q.MAX_ITER_REACHED))
+        assert np.mean(status == Q.PRIMAL_INFEASIBLE) >= 0.5
     qp0 = M.mpc_qp(mpc, x0[0], x_ref[0], f[0], -2.0, 2.0, -30.0, 30.0)
     ref = osqp_reference(*(np.asarray(v, float) for v in (qp0.P, qp0.q, qp0.A, qp0.l, qp0.u)))
     assert ref.info.status_val == Q.PRIMAL_INFEASIBLE
+
+
+def test_reduced_iteration_equals_the_full_one(dvb, formation):
+    """Dropping the σx term changes the iterates by O(σ): below float32 here."""
+    for fam, _ in (dvb, formation):
+        small = fam.take(256)
+        s = Q.Settings(iters=60, rho=2.0, row_rho=False, check_every=5)
+        full = bq.batched_solver(small, s)(bq.as_qp(small))
+        red = bq.batched_solver(small, replace(s, reduced=True))(bq.as_qp(small))
+        # Same (z, y) iterates; x is the relaxed x_K (full) or the x that the
+        # current (z, y) give (reduced): equal where the solve has converged.
+        np.testing.assert_allclose(red.z, full.z, atol=2e-5)
+        np.testing.assert_allclose(red.y, full.y, atol=2e-4, rtol=1e-4)
+        solved = np.asarray(full.info.status) == Q.SOLVED
+        assert solved.mean() > 0.9
+        np.testing.assert_allclose(red.x[solved], full.x[solved], atol=1e-4)
+        agree = np.asarray(red.info.status) == np.asarray(full.info.status)
+        assert agree.mean() >= 0.99
 
 
 # ----------------------------------------------------------------------------- transformations
@@ -303,7 +342,6 @@ def test_gradients_finite_in_float32(dvb):
 def test_blocks_nested_vmap_tiles_equal_the_plain_solve(dvb):
     """QP.blocks=2 (per-axis split), vmap inside vmap (folded into one batch)
     and cache tiles all give the plain 2-D batched answer."""
-    from dataclasses import replace
 
     fam, _ = dvb
     small = fam.take(64)
