@@ -577,6 +577,11 @@ def _format_rows(rows, cols) -> list[str]:
     return lines
 
 
+def _sweep_cell(row: dict, key: str) -> str:
+    value = row[key]
+    return f"{value:.2e}" if isinstance(value, float) and not key.startswith("rho") else str(value)
+
+
 def _markdown(report: dict) -> str:
     cols = [
         ("family", "{}"),
@@ -604,8 +609,7 @@ def _markdown(report: dict) -> str:
     keys.append("max_violation")
     out += ["| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
     for row in report["sweep"]:
-        sci = lambda k: isinstance(row[k], float) and not k.startswith("rho")
-        cells = [f"{row[k]:.2e}" if sci(k) else str(row[k]) for k in keys]
+        cells = [_sweep_cell(row, k) for k in keys]
         out.append("| " + " | ".join(cells) + " |")
     out += ["", "## Ill-conditioned DVB weights (Ω_u = 0.05, Ω_x = 10)", ""]
     keys = ["scaling", "iters", "max_err", "p999_err", "frac_err_le_1e4"]

@@ -469,8 +469,9 @@ def _core_reduced(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, it0, q_s, l_
     return _finish(qp, sc, s, q_s, last, prev, x_box, final_test=check is None)
 
 
-def _finish(qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate, x_box,
-            final_test: bool):
+def _finish(
+    qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate, x_box, final_test: bool
+):
     """Status from the final iterate, unscaled and clipped solution. With
     ``final_test`` (no test ran inside the loop) the tolerances are tested
     here, on the same residuals the status and the info use."""
