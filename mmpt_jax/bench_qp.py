@@ -239,7 +239,7 @@ def _compile_and_time(fam: Family, settings, batch: int):
     start = time.perf_counter()
     jax.block_until_ready(fn(sub))
     compile_s = time.perf_counter() - start
-    run_s = _time(fn, sub, repeats=5 if batch > 64 else 20)
+    run_s = _time(fn, sub, repeats=10 if batch > 64 else 100)
     return compile_s, run_s, fn(sub)
 
 
@@ -478,7 +478,9 @@ def _bench_family(fam: Family, ref, settings, batches, osqp_rate) -> list[dict]:
 def _osqp_rows(fam: Family, ref) -> tuple[list[dict], float]:
     rows, rate = [], 0.0
     for eps in (1e-3, 1e-5):
-        x, status, seconds = osqp_solve(fam, eps)
+        # Best of three passes, like every timing here (this VM's noise only slows).
+        runs = [osqp_solve(fam, eps) for _ in range(3)]
+        x, seconds = runs[0][0], min(r[2] for r in runs)
         row = dict(family=fam.name, solver=f"osqp eps={eps:g}", batch=1)
         row.update(solves_per_s=fam.size / seconds, latency_ms=seconds / fam.size * 1e3)
         row.update(accuracy(fam, x, *ref))
@@ -671,7 +673,7 @@ def run(quick: bool = False) -> dict:
             fn, put = _sharded_solver(fam, settings)
             qps = put(as_qp(fam))
             jax.block_until_ready(fn(qps))
-            seconds = _time(fn, qps)
+            seconds = _time(fn, qps, repeats=10)
             speed.append(
                 dict(
                     family=fam.name,

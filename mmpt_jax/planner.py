@@ -171,16 +171,24 @@ def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta_prev, mas
 
 def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
     """One step of the hierarchical planner; returns the new state and its record."""
-    sys = make_system(params, env.robot_mask)
-    plan, dvb_warm = dvb.plan_dvb(params, params.dims, sys, env, state, dvb_settings(params))
-    phi, omega, roll_info = plan_roll(params, sys, state.phi, plan.w[1:])
-    f_k, (reg, u_k, x_plan, sol, u_max) = plan_formation(params, sys, env, state, plan, phi)
+    # Named scopes label each layer's operations in a profile (jax.profiler).
+    with jax.named_scope("system"):
+        sys = make_system(params, env.robot_mask)
+    with jax.named_scope("dvb"):
+        plan, dvb_warm = dvb.plan_dvb(params, params.dims, sys, env, state, dvb_settings(params))
+    with jax.named_scope("roll"):
+        phi, omega, roll_info = plan_roll(params, sys, state.phi, plan.w[1:])
+    with jax.named_scope("formation"):
+        f_k, (reg, u_k, x_plan, sol, u_max) = plan_formation(params, sys, env, state, plan, phi)
     # Execute: DVB by its P-controller, payload roll phi*(1), bases u_k*(0).
     x_B, psi_B, w_B = dvb.execute_dvb(params, state, plan)
     mask = env.robot_mask
     x_k = jnp.where(mask[:, None], state.x_k + params.dt * (u_k[:, 0] + f_k), state.x_k)
     psi_k = jnp.where(mask, psi_B, state.psi_k)
-    g, theta, reachable, elbows = arm_poses(params, sys, x_B, psi_B, phi[1], x_k, state.theta, mask)
+    with jax.named_scope("kinematics"):
+        g, theta, reachable, elbows = arm_poses(
+            params, sys, x_B, psi_B, phi[1], x_k, state.theta, mask
+        )
     new = State(
         x_B=x_B,
         psi_B=psi_B,
