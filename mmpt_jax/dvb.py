@@ -100,19 +100,30 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
     plan; ``f_prev`` (H+1, 2) the previous step's clamped field, shifted;
     ``r_arm`` the arms' reach (:func:`arm_reach`), a floor on the radius the
     repulsive fields use. Returns the per-step fields and w_B(0..H+1).
+
+    Written for XLA on CPU, where every kernel in the loop body costs a fixed
+    overhead 13 times: the body evaluates each field's geometry at x_B(n)
+    and its magnitudes for r_B(n) in one kernel per field (``fields``), keeps
+    2-vectors as pairs of scalars (no length-2 reductions) and returns its
+    results in two arrays. Computing the geometry for all steps before the
+    loop instead moves those kernels out of the loop into the step's
+    (dearer, concurrently scheduled) top level, and the packed per-step
+    arrays cost more than they save in batched runs: measured slower.
     """
     sc, sr, sm = _static_with_target(env, params)
     times = jnp.arange(H + 1, dtype=w0.dtype) * params.dt
+    F_max = params.F_max
 
-    def body(w, inputs):
+    def body(carry, inputs):
         x_n, fp_n, t_n = inputs
+        w = carry[3]
         r_n = half_diagonal(sys.l_B, w)
         r_sys = jnp.maximum(r_n, r_arm)  # the system's radius for the fields
         dyn_c = env.dyn_p + t_n * env.dyn_v  # constant-velocity forecast
         f_dyn = fields.obstacle_field(
-            x_n, dyn_c, env.dyn_r, env.dyn_mask, r_sys, params.delta, params.F_max
+            x_n, dyn_c, env.dyn_r, env.dyn_mask, r_sys, params.delta, F_max
         )
-        f_sta = fields.obstacle_field(x_n, sc, sr, sm, r_sys, params.delta, params.F_max)
+        f_sta = fields.obstacle_field(x_n, sc, sr, sm, r_sys, params.delta, F_max)
         f_ang = fields.approach_angle_field(
             x_n,
             env.target,
@@ -122,17 +133,31 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
             r_sys,
             params.delta_ang,
             params.k_ang,
-            params.F_max,
+            F_max,
         )
-        f_rep = fields.total_field(f_dyn, f_sta, f_ang, params.F_max)
-        f = fields.smooth(f_rep, fp_n, params.kappa, params.F_max)
-        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, params.F_max)
-        w_next = w - params.k_s * safe.norm(f) + params.k_e * f_e
+        # fields.total_field and fields.smooth on the components: the loop
+        # body avoids reductions over length-2 axes (one XLA kernel each)
+        rep = f_dyn + f_sta + f_ang
+        rep_x, rep_y = safe.clamp_norm_xy(rep[0], rep[1], F_max)
+        f_x, f_y = safe.clamp_norm_xy(
+            rep_x + params.kappa * fp_n[0], rep_y + params.kappa * fp_n[1], F_max
+        )
+        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, F_max)
+        w_next = w - params.k_s * safe.norm_xy(f_x, f_y) + params.k_e * f_e
         w_next = jnp.clip(w_next, sys.w_min, sys.w_max)
-        return w_next, (f, f_dyn, f_sta, f_ang, f_e, w_next)
+        # one vector [f_x, f_y, f_e, w_B(n+1)], carried and returned: the
+        # scalar chain then compiles to one kernel (separate outputs would
+        # split it at every square root and division), and the three field
+        # parts leave in one array
+        out = jnp.stack([f_x, f_y, f_e, w_next])
+        return out, (out, jnp.stack([f_dyn, f_sta, f_ang]))
 
-    _, (f, f_dyn, f_sta, f_ang, f_e, w_next) = jax.lax.scan(body, w0, (x_plan, f_prev, times))
-    w = jnp.concatenate([w0[None], w_next])
+    zero = jnp.zeros_like(w0)
+    carry0 = jnp.stack([zero, zero, zero, w0])
+    _, (out, parts) = jax.lax.scan(body, carry0, (x_plan, f_prev, times))
+    f_dyn, f_sta, f_ang = parts[:, 0], parts[:, 1], parts[:, 2]
+    f, f_e = out[:, :2], out[:, 2]
+    w = jnp.concatenate([w0[None], out[:, 3]])
     return f, f_dyn, f_sta, f_ang, f_e, w
 
 

@@ -35,13 +35,68 @@ def magnitude(d: ArrayLike, d_min: ArrayLike, d_max: ArrayLike, F_max: ArrayLike
     and non-increasing (``dF/dz ∝ 1 − 1/sin²z ≤ 0``). The result is clamped to
     ``F_max``, so it is also continuous at ``d_min``.
     """
-    span = jnp.maximum(d_max - d_min, 1e-9)
+    return magnitude_of_gap(d - d_min, d_max - d_min, F_max)
+
+
+def magnitude_of_gap(s: ArrayLike, span: ArrayLike, F_max: ArrayLike) -> Array:
+    """``F`` as a function of the gap ``s = d − d_min`` and ``span = d_max − d_min``.
+
+    :func:`magnitude` is this with ``s = d − d_min``: F depends on ``d`` and
+    its lower limit only through their difference.
+    """
+    span_safe = jnp.maximum(span, 1e-9)
     # z is clipped into (0, π/2] so the unused branches of the `where`s below
     # never see cot(0) or cot beyond π/2 (finite gradients, SPEC §2.2).
-    z = jnp.clip(_HALF_PI * (d - d_min) / span, 1e-6, _HALF_PI)
-    hyperbolic = _HALF_PI * (safe.cot(z) + z - _HALF_PI) / span
-    f = jnp.where(d < d_min, F_max, jnp.where(d > d_max, 0.0, hyperbolic))
+    z = jnp.clip(_HALF_PI * s / span_safe, 1e-6, _HALF_PI)
+    hyperbolic = _HALF_PI * (safe.cot(z) + z - _HALF_PI) / span_safe
+    f = jnp.where(s < 0.0, F_max, jnp.where(s > span, 0.0, hyperbolic))
     return jnp.minimum(f, F_max)
+
+
+# --- the split: geometry (positions only) and magnitudes (given the radius) -----
+#
+# Every repulsive term i below has a distance-like argument d_i and a push
+# direction u_i that depend on positions only, and a lower limit d_min,i that
+# depends on the system's radius r_B (which, in the DVB's horizon scan, is
+# the one quantity that depends on the width recursion). The geometry
+# functions broadcast over leading axes (many points at once); directions
+# come as their x and y components (elementwise arithmetic, no reductions
+# over a length-2 axis, which XLA would compile to kernels of their own).
+# The single-point fields further down are exactly geometry, then
+# magnitudes, then the weighted sum of the directions.
+
+
+def term_magnitudes(
+    d: Array, d_min: Array, span: ArrayLike, gain: ArrayLike, active: Array, F_max: ArrayLike
+) -> Array:
+    """``gain · F(d)`` with limits ``d_min``, ``d_min + span``; 0 where not ``active``."""
+    return jnp.where(active, gain * magnitude_of_gap(d - d_min, span, F_max), 0.0)
+
+
+def combine(f: Array, u_x: Array, u_y: Array) -> Array:
+    """``Σ_i f_i u_i`` over the last axis, shape (..., 2); ``u`` given by components."""
+    return jnp.stack([jnp.sum(f * u_x, axis=-1), jnp.sum(f * u_y, axis=-1)], axis=-1)
+
+
+def obstacle_geometry(x: Array, centres: Array, mask: Array) -> tuple[Array, Array, Array]:
+    """Positions-only part of the obstacle field: ``d_i = ‖x − S_i‖`` and ``β_i``.
+
+    ``x`` (..., 2); ``centres`` (..., M, 2), broadcast against ``x``'s leading
+    axes; ``mask`` (M,). Returns ``d`` (..., M) and the components of
+    ``β_i = (x − S_i)/d_i`` (..., M), zero when ``x`` sits exactly on a centre
+    (the direction is undefined there) and for masked obstacles.
+    """
+    dx = x[..., None, 0] - centres[..., 0]
+    dy = x[..., None, 1] - centres[..., 1]
+    u_x, u_y = safe.normalize_xy(dx, dy)
+    return safe.norm_xy(dx, dy), jnp.where(mask, u_x, 0.0), jnp.where(mask, u_y, 0.0)
+
+
+def obstacle_magnitudes(
+    d: Array, radii: Array, mask: Array, r_B: ArrayLike, delta: ArrayLike, F_max: ArrayLike
+) -> Array:
+    """``F(d_i)`` with ``d_min = r_B + radius_i`` and ``d_max = d_min + δ`` (D2)."""
+    return term_magnitudes(d, r_B + radii, delta, 1.0, mask, F_max)
 
 
 def obstacle_field(
@@ -60,16 +115,70 @@ def obstacle_field(
     on a centre: the direction is undefined there). A dynamic obstacle at
     horizon step n is the same call with its predicted position.
     """
-    diff = x[None, :] - centres  # (M, 2)
-    d = safe.norm(diff)
-    d_min = r_B + radii
-    f = magnitude(d, d_min, d_min + delta, F_max)
-    push = f[:, None] * safe.normalize(diff)
-    return jnp.sum(jnp.where(mask[:, None], push, 0.0), axis=0)
+    d, u_x, u_y = obstacle_geometry(x, centres, mask)
+    return combine(obstacle_magnitudes(d, radii, mask, r_B, delta, F_max), u_x, u_y)
 
 
-def _cross2(a: Array, b: Array) -> Array:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+def approach_angle_geometry(
+    x_B: Array, x_T: Array, centres: Array, mask: Array
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """Positions-only part of the approach-angle force.
+
+    ``x_B`` (..., 2), ``x_T`` (2,), ``centres`` (M, 2), ``mask`` (M,). Returns
+    ``d_ang`` (..., M), ``dist_TS = ‖S_i − x_T‖`` (M,), ``between`` (..., M)
+    (real obstacles nearer to the target than the DVB), ``side`` (..., M)
+    (±1, see :func:`approach_angle_field`) and the components of ``left``
+    (...,), the unit vector perpendicular to target→DVB that increases
+    ``psi_TB``; obstacle i pushes along ``side_i · left``.
+
+    ``d_ang = |wrap(psi_TB − psi_TS)|`` is evaluated as the angle between the
+    two directions, ``atan2(|v_TS × v_TB|, v_TS · v_TB)``, with the same
+    convention as ``safe.atan2`` for a zero vector (its bearing is 0, i.e.
+    it is taken along +x).
+    """
+    tb_x, tb_y = x_B[..., 0] - x_T[0], x_B[..., 1] - x_T[1]  # (...,)
+    ts_x, ts_y = centres[:, 0] - x_T[0], centres[:, 1] - x_T[1]  # (M,)
+    dist_TB = safe.norm_xy(tb_x, tb_y)
+    dist_TS = safe.norm_xy(ts_x, ts_y)
+    between = mask & (dist_TS < dist_TB[..., None])
+    cross = ts_x * tb_y[..., None] - ts_y * tb_x[..., None]  # (S_i − x_T) × (x_B − x_T)
+    side = jnp.where(cross >= 0.0, 1.0, -1.0)  # exactly aligned: counter-clockwise
+    # bearings of zero vectors are 0 (safe.atan2): take such a vector along +x
+    ax, ay = _along_x_if_zero(tb_x, tb_y)
+    bx, by = _along_x_if_zero(ts_x, ts_y)
+    cross_ab = bx * ay[..., None] - by * ax[..., None]
+    dot_ab = bx * ax[..., None] + by * ay[..., None]
+    d_ang = safe.atan2(jnp.abs(cross_ab), dot_ab)
+    u_x, u_y = safe.normalize_xy(tb_x, tb_y)
+    return d_ang, dist_TS, between, side, -u_y, u_x
+
+
+def _along_x_if_zero(x: Array, y: Array) -> tuple[Array, Array]:
+    zero = x * x + y * y <= safe._TINY  # safe.atan2's origin test
+    return jnp.where(zero, 1.0, x), jnp.where(zero, 0.0, y)
+
+
+def approach_angle_limit(radii: Array, dist_TS: Array, r_B: ArrayLike) -> Array:
+    """``ang_min = asin(min(1, (radius_i + r_B)/‖S_i − x_T‖))``; π/2 (almost) for
+    an obstacle on the target itself."""
+    ratio = jnp.where(dist_TS > 1e-9, safe.divide(radii + r_B, dist_TS), 1.0)
+    return safe.asin(jnp.minimum(1.0, ratio))
+
+
+def approach_angle_magnitudes(
+    d_ang: Array,
+    dist_TS: Array,
+    radii: Array,
+    between: Array,
+    r_B: ArrayLike,
+    delta_ang: ArrayLike,
+    k_ang: ArrayLike,
+    F_max: ArrayLike,
+) -> Array:
+    """``k_ang F(d_ang)`` with ``ang_min`` (:func:`approach_angle_limit`) and
+    ``ang_max = ang_min + δ_ang``; 0 where not ``between``."""
+    ang_min = approach_angle_limit(radii, dist_TS, r_B)
+    return term_magnitudes(d_ang, ang_min, delta_ang, k_ang, between, F_max)
 
 
 def approach_angle_field(
@@ -93,23 +202,15 @@ def approach_angle_field(
     the sign of ``(S_i − x_T) × (x_B − x_T)``; exactly aligned, the DVB is
     turned counter-clockwise (a fixed, deterministic choice).
     """
-    v_TB = x_B - x_T
-    v_TS = centres - x_T[None, :]  # (M, 2)
-    dist_TB = safe.norm(v_TB)
-    dist_TS = safe.norm(v_TS)
-    between = mask & (dist_TS < dist_TB)
-    psi_TB = safe.atan2(v_TB[1], v_TB[0])
-    psi_TS = safe.atan2(v_TS[:, 1], v_TS[:, 0])
-    d_ang = jnp.abs(safe.wrap(psi_TB - psi_TS))
-    # An obstacle on the target itself subtends a half-angle of π/2.
-    ratio = jnp.where(dist_TS > 1e-9, safe.divide(radii + r_B, dist_TS), 1.0)
-    ang_min = safe.asin(jnp.minimum(1.0, ratio))
-    f = k_ang * magnitude(d_ang, ang_min, ang_min + delta_ang, F_max)
-    u_TB = safe.normalize(v_TB)
-    left = jnp.array([-u_TB[1], u_TB[0]])  # +90°: increases psi_TB
-    side = jnp.where(_cross2(v_TS, v_TB[None, :]) >= 0.0, 1.0, -1.0)  # (M,)
-    push = (f * side)[:, None] * left[None, :]
-    return jnp.sum(jnp.where(between[:, None], push, 0.0), axis=0)
+    d_ang, dist_TS, between, side, left_x, left_y = approach_angle_geometry(x_B, x_T, centres, mask)
+    f = approach_angle_magnitudes(d_ang, dist_TS, radii, between, r_B, delta_ang, k_ang, F_max)
+    return approach_angle_combine(f, side, left_x, left_y)
+
+
+def approach_angle_combine(f: Array, side: Array, left_x: Array, left_y: Array) -> Array:
+    """``Σ_i f_i side_i · left``, shape (..., 2): every obstacle pushes along ±left."""
+    s = jnp.sum(f * side, axis=-1)
+    return jnp.stack([s * left_x, s * left_y], axis=-1)
 
 
 def expansion_field(r_B: ArrayLike, r_min: ArrayLike, r_max: ArrayLike, F_max: ArrayLike) -> Array:

@@ -314,3 +314,252 @@ def test_fields_jit_and_vmap():
         [np.asarray(obstacle_field(x, centres, radii, mask, 1.0, 1.8, 2.5)) for x in xs]
     )
     np.testing.assert_allclose(batched, loop, rtol=1e-5, atol=1e-6)
+
+
+# --- the split: geometry (positions only), then magnitudes (given the radius) ------
+
+
+def _random_obstacles(rng, m, x):
+    """Obstacles around ``x``: one exactly on ``x``, the masked ones anywhere (even on it)."""
+    centres = x + rng.normal(0.0, 2.0, size=(m, 2))
+    centres[0] = x  # a point exactly on an obstacle centre
+    radii = rng.uniform(0.2, 1.0, size=m)
+    mask = rng.uniform(size=m) < 0.7
+    mask[0] = True
+    centres[-1] = x  # a masked (padded) obstacle on the point: must change nothing
+    mask[-1] = False
+    return centres, radii, mask
+
+
+def _obstacle_field_numpy(x, centres, radii, mask, r_B, delta, f_max):
+    """SPEC §2.2 obstacle field, written independently."""
+    out = np.zeros(2)
+    for c, rad, real in zip(centres, radii, mask, strict=True):
+        if not real:
+            continue
+        diff = np.asarray(x, float) - c
+        d = float(np.linalg.norm(diff))
+        beta = diff / d if d > 0 else np.zeros(2)
+        out += _f_numpy(d, r_B + rad, r_B + rad + delta, f_max) * beta
+    return out
+
+
+_ONE_BELOW = float(np.float32(1.0 - 1e-7))  # safe.clip_unit's bound in float32
+
+
+def _approach_angle_numpy(x_B, x_T, centres, radii, mask, r_B, delta_ang, k_ang, f_max):
+    """SPEC §2.2 approach-angle force with bearings and wrap, written independently."""
+    v_TB = np.asarray(x_B, float) - x_T
+    dist_TB = float(np.linalg.norm(v_TB))
+    psi_TB = math.atan2(v_TB[1], v_TB[0]) if dist_TB > 0 else 0.0
+    left = np.array([-v_TB[1], v_TB[0]]) / dist_TB if dist_TB > 0 else np.zeros(2)
+    out = np.zeros(2)
+    for c, rad, real in zip(centres, radii, mask, strict=True):
+        v_TS = np.asarray(c, float) - x_T
+        dist_TS = float(np.linalg.norm(v_TS))
+        if not real or not dist_TS < dist_TB:
+            continue
+        psi_TS = math.atan2(v_TS[1], v_TS[0]) if dist_TS > 0 else 0.0
+        d_ang = abs((psi_TB - psi_TS + math.pi) % (2 * math.pi) - math.pi)
+        ratio = (rad + r_B) / dist_TS if dist_TS > 1e-9 else 1.0
+        ang_min = math.asin(min(_ONE_BELOW, ratio))  # safe.asin clamps into (-1, 1)
+        side = 1.0 if v_TS[0] * v_TB[1] - v_TS[1] * v_TB[0] >= 0 else -1.0
+        out += k_ang * _f_numpy(d_ang, ang_min, ang_min + delta_ang, f_max) * side * left
+    return out
+
+
+def test_split_obstacle_field_equals_per_point_and_numpy():
+    rng = np.random.default_rng(3)
+    n, m, delta = 40, 6, 1.8
+    xs = rng.uniform(-3, 3, size=(n, 2))
+    centres, radii, mask = _random_obstacles(rng, m, xs[0])
+    r_B = rng.uniform(0.5, 2.5, size=n)  # a different radius at every point
+    to = lambda a: jnp.asarray(a, jnp.float32)
+    # the split path: geometry for all points at once, then each point's magnitudes
+    d, u_x, u_y = jax.jit(fields.obstacle_geometry)(to(xs), to(centres), jnp.asarray(mask))
+    mags = jax.vmap(
+        lambda d_n, r: fields.obstacle_magnitudes(d_n, to(radii), mask, r, delta, F_MAX)
+    )
+    split = np.asarray(fields.combine(mags(d, to(r_B)), u_x, u_y))
+    args = (to(centres), to(radii), jnp.asarray(mask))
+    for i in range(n):
+        direct = np.asarray(obstacle_field(to(xs[i]), *args, r_B[i], delta, F_MAX))
+        np.testing.assert_allclose(split[i], direct, rtol=1e-6, atol=1e-6)
+        want = _obstacle_field_numpy(xs[i], centres, radii, mask, r_B[i], delta, F_MAX)
+        np.testing.assert_allclose(direct, want, rtol=1e-4, atol=2e-5)
+    # on the centre of a real obstacle its direction is zero; the masked one changes nothing
+    assert np.all(np.asarray(u_x)[0, [0, -1]] == 0.0) and np.all(np.asarray(u_y)[0, [0, -1]] == 0.0)
+
+
+def test_split_approach_angle_equals_per_point_and_numpy():
+    rng = np.random.default_rng(4)
+    n, m = 60, 5
+    x_T = np.array([0.4, -0.3])
+    xs = x_T + rng.normal(0.0, 5.0, size=(n, 2))
+    xs[1] = x_T  # the DVB on the target
+    centres = x_T + rng.normal(0.0, 3.0, size=(m, 2))
+    centres[1] = x_T  # an obstacle on the target
+    centres[2] = x_T + 0.5 * (xs[0] - x_T)  # exactly aligned with x_B(0)
+    radii = rng.uniform(0.2, 1.0, size=m)
+    mask = np.array([True, True, True, True, False])
+    r_B = rng.uniform(0.5, 2.5, size=n)
+    to = lambda a: jnp.asarray(a, jnp.float32)
+    geo = jax.jit(fields.approach_angle_geometry)(to(xs), to(x_T), to(centres), jnp.asarray(mask))
+    d_ang, dist_TS, between, side, left_x, left_y = geo
+
+    def per_step(d_n, between_n, side_n, lx, ly, r):
+        f = fields.approach_angle_magnitudes(d_n, dist_TS, to(radii), between_n, r, 0.5, 0.3, F_MAX)
+        return fields.approach_angle_combine(f, side_n, lx, ly)
+
+    split = np.asarray(jax.vmap(per_step)(d_ang, between, side, left_x, left_y, to(r_B)))
+    args = (to(x_T), to(centres), to(radii), jnp.asarray(mask))
+    for i in range(n):
+        direct = np.asarray(approach_angle_field(to(xs[i]), *args, r_B[i], 0.5, 0.3, F_MAX))
+        np.testing.assert_allclose(split[i], direct, rtol=1e-6, atol=1e-6)
+        x_i = np.asarray(to(xs[i]), float)  # the float32 inputs, exactly
+        want = _approach_angle_numpy(
+            x_i,
+            np.asarray(to(x_T), float),
+            np.asarray(to(centres), float),
+            radii,
+            mask,
+            r_B[i],
+            0.5,
+            0.3,
+            F_MAX,
+        )
+        np.testing.assert_allclose(direct, want, rtol=1e-4, atol=5e-5)
+    assert np.all(np.asarray(split)[1] == 0.0)  # on the target nothing is between
+
+
+def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
+    """dvb.horizon_fields step by step from the single-point field functions."""
+    from mmpt_jax.dvb import _static_with_target
+    from mmpt_jax.system import half_diagonal
+
+    sc, sr, sm = _static_with_target(env, params)
+    w, outs = w0, []
+    for n in range(H + 1):
+        r_n = half_diagonal(sys.l_B, w)
+        r_sys = jnp.maximum(r_n, r_arm)
+        dyn_c = env.dyn_p + n * params.dt * env.dyn_v
+        f_dyn = fields.obstacle_field(
+            x_plan[n], dyn_c, env.dyn_r, env.dyn_mask, r_sys, params.delta, params.F_max
+        )
+        f_sta = fields.obstacle_field(x_plan[n], sc, sr, sm, r_sys, params.delta, params.F_max)
+        f_ang = fields.approach_angle_field(
+            x_plan[n],
+            env.target,
+            env.static_c,
+            env.static_r,
+            env.static_mask,
+            r_sys,
+            params.delta_ang,
+            params.k_ang,
+            params.F_max,
+        )
+        f = fields.smooth(
+            fields.total_field(f_dyn, f_sta, f_ang, params.F_max),
+            f_prev[n],
+            params.kappa,
+            params.F_max,
+        )
+        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, params.F_max)
+        w = jnp.clip(w - params.k_s * jnp.linalg.norm(f) + params.k_e * f_e, sys.w_min, sys.w_max)
+        outs.append((f, f_dyn, f_sta, f_ang, f_e, w))
+    f, f_dyn, f_sta, f_ang, f_e, w_next = (jnp.stack(v) for v in zip(*outs, strict=True))
+    return f, f_dyn, f_sta, f_ang, f_e, jnp.concatenate([w0[None], w_next])
+
+
+def test_horizon_fields_equal_step_by_step_fields():
+    import dataclasses
+
+    from mmpt_jax import dvb
+    from mmpt_jax.params import Params
+    from mmpt_jax.system import make_system
+    from mmpt_jax.types import make_env
+
+    params = Params().as_arrays()
+    dims, H = params.dims, params.dims.horizon
+    rng = np.random.default_rng(5)
+    hf = jax.jit(
+        lambda e, x, fp, w0, r_arm: dvb.horizon_fields(
+            params, make_system(params, e.robot_mask), e, x, fp, w0, H, r_arm
+        )
+    )
+    ref = jax.jit(
+        lambda e, x, fp, w0, r_arm: _horizon_reference(
+            params, make_system(params, e.robot_mask), e, x, fp, w0, H, r_arm
+        )
+    )
+
+    def total(e, x, fp, w0, r_arm):
+        return sum(jnp.sum(o) for o in hf(e, x, fp, w0, r_arm))
+
+    total_grad = jax.jit(jax.grad(total, argnums=(1, 2, 3, 4)))
+    for _ in range(6):
+        x_plan = np.cumsum(rng.normal(0.0, 0.3, size=(H + 1, 2)), axis=0)
+        target = x_plan[-1] + rng.normal(0.0, 3.0, 2)
+        near = x_plan[rng.integers(H + 1, size=2)] + rng.normal(0, 1.5, (2, 2))
+        static = [(tuple(near[0]), 0.5), (tuple(near[1]), 0.8)]
+        dynamic = [(tuple(x_plan[0]), tuple(rng.uniform(-1, 1, 2)), 0.4)]  # on x_B(0) at n = 0
+        env = make_env(dims, target, 4, static, dynamic)
+        sc = np.asarray(env.static_c).copy()
+        sc[0] = x_plan[3]  # a static obstacle exactly on x_B(3)
+        sc[-1] = x_plan[5]  # a padded (masked) obstacle on x_B(5)
+        env = dataclasses.replace(env, static_c=jnp.asarray(sc, jnp.float32))
+        args = (
+            env,
+            jnp.asarray(x_plan, jnp.float32),
+            jnp.asarray(rng.normal(0.0, 0.5, size=(H + 1, 2)), jnp.float32),
+            jnp.asarray(rng.uniform(1.4, 2.0), jnp.float32),
+            jnp.asarray(rng.uniform(0.0, 2.0), jnp.float32),
+        )
+        for got, want in zip(hf(*args), ref(*args), strict=True):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+        assert _all_finite(total_grad(*args))
+
+
+# --- the polynomial elementary functions (mmpt_jax.safe) --------------------------
+
+
+def test_safe_atan2_polynomial_accuracy_and_signs():
+    from mmpt_jax import safe
+
+    rng = np.random.default_rng(6)
+    ang = rng.uniform(-np.pi, np.pi, 200_000)
+    mag = 10.0 ** rng.uniform(-5, 4, ang.size)
+    y = np.concatenate([mag * np.sin(ang), [0.0, 0.0, -0.0, -0.0, 1.0, -1.0, 1.0, -1.0, 2.0]])
+    x = np.concatenate([mag * np.cos(ang), [1.0, -1.0, 1.0, -1.0, 0.0, 0.0, 1.0, -1.0, 2.0]])
+    y, x = y.astype(np.float32), x.astype(np.float32)
+    got = np.asarray(jax.jit(safe.atan2)(y, x), np.float64)
+    want = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    assert np.max(np.abs(got - want)) < 1e-6
+    assert float(safe.atan2(0.0, 0.0)) == 0.0
+    g = _jgrad(lambda a, b: safe.atan2(a, b), argnums=(0, 1))
+    assert _all_finite(g(0.0, 0.0)) and float(g(0.0, 0.0)[0]) == 0.0
+    for yy, xx in ((0.3, -1.2), (-2.0, 0.5), (1e-3, 1e-3)):
+        gy, gx = (float(v) for v in g(yy, xx))
+        r2 = xx * xx + yy * yy
+        assert gy == pytest.approx(xx / r2, rel=1e-5) and gx == pytest.approx(-yy / r2, rel=1e-5)
+
+
+def test_safe_asin_and_cot_polynomials():
+    from mmpt_jax import safe
+
+    s = np.linspace(-1.0, 1.0, 200_001).astype(np.float32)
+    got = np.asarray(jax.jit(safe.asin)(s), np.float64)
+    want = np.arcsin(np.clip(s.astype(np.float64), -_ONE_BELOW, _ONE_BELOW))
+    assert np.max(np.abs(got - want)) < 1e-6
+    ds = np.asarray(jax.jit(jax.vmap(jax.grad(safe.asin)))(s[1:-1]), np.float64)
+    c = np.clip(s[1:-1].astype(np.float64), -_ONE_BELOW, _ONE_BELOW)
+    np.testing.assert_allclose(ds, 1.0 / np.sqrt(1.0 - c * c), rtol=1e-5)
+    assert _all_finite(_jgrad(safe.asin)(1.0)) and _all_finite(_jgrad(safe.asin)(-1.0))
+
+    z = np.linspace(1e-3, 0.5 * np.pi, 100_001).astype(np.float32)
+    got = np.asarray(jax.jit(safe.cot)(z), np.float64)
+    want = 1.0 / np.tan(z.astype(np.float64))
+    assert np.max(np.abs(got - want) / np.maximum(1.0, np.abs(want))) < 1e-6
+    dz = np.asarray(jax.jit(jax.vmap(jax.grad(safe.cot)))(z), np.float64)
+    np.testing.assert_allclose(dz, -1.0 / np.sin(z.astype(np.float64)) ** 2, rtol=1e-5)
+    assert _all_finite(_jgrad(safe.cot)(0.0))
