@@ -60,17 +60,19 @@ def test_console_entry_point_runs():
 
 def test_short_simulation_writes_summary_and_trajectory(tmp_path, capsys):
     out = tmp_path / "run"
-    scenario = str(HERE / "scenarios" / "team4.toml")
+    # tests/cli_run.toml: the static sizes of tests/test_plots.py's run, and as
+    # many steps, so the two share one compiled closed-loop program
+    scenario = str(HERE / "cli_run.toml")
     code = cli.main(
-        ["simulate", "--scenario", scenario, "--steps", "12", "--out", str(out), "--no-pictures"]
+        ["simulate", "--scenario", scenario, "--steps", "40", "--out", str(out), "--no-pictures"]
     )
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["robots"] == 4 and summary["steps"] == 12
+    assert summary["robots"] == 6 and summary["steps"] == 40
     for key in ("collisions", "min_clearance", "qp_status", "plan_time_ms", "r_B"):
         assert key in summary
     traj = np.load(out / "trajectory.npz")
-    assert traj["state.x_B"].shape == (12, 2)
+    assert traj["state.x_B"].shape == (40, 2)
     assert np.all(np.isfinite(traj["state.x_k"]))
     assert not list(out.glob(".*tmp*"))  # nothing left at a temporary name
-    assert "K=4" in capsys.readouterr().out
+    assert "K=6" in capsys.readouterr().out

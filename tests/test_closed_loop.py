@@ -2,6 +2,8 @@
 
 All scenarios run padded to one set of static sizes, so the rollout compiles
 once; a padded team plans exactly as the unpadded one (tests/test_planner.py).
+The single-environment runs of the other tests use the same sizes and the same
+Runner (chunks of CHUNK steps), so they reuse that compiled program.
 """
 
 from __future__ import annotations
@@ -18,19 +20,48 @@ HERE = Path(__file__).parent
 NAMES = ["paper"] + sorted(str(p) for p in (HERE / "scenarios").glob("*.toml"))
 
 
-@pytest.fixture(scope="module")
-def runs():
+CHUNK = 100  # every single-environment run below: CHUNK steps per compiled call
+
+
+def _scenario_runs(tmp):
+    """(dims, waypoint slots, Runner, {name: (scenario, summary)}): every
+    scenario's full run, padded to common sizes. An AHEAD setup: tests/conftest.py
+    runs it in the background while the previous module's tests run."""
     scs = [scenarios.get_scenario(n) for n in NAMES]
-    dims = scenarios.dims_for(scs)
-    runner = rollout.Runner(chunk=100)
+    dims, n_wp = scenarios.dims_for(scs), max(len(s.waypoints) for s in scs)
+    runner = rollout.Runner(chunk=CHUNK)
     out = {}
     for sc in scs:
-        n_wp = max(len(s.waypoints) for s in scs)
         trace = runner.run(scenarios.to_arrays(sc, dims, n_wp), jax.random.key(sc.seed), sc.steps)
         s = metrics.summarize(trace.metrics, sc.dt, np.ones(1))
         s["final_target_distance"] = float(np.asarray(trace.metrics.target_distance)[-1])
         out[sc.name] = (sc, s)
-    return out
+    return dims, n_wp, runner, out
+
+
+def _crowd_batch(tmp):
+    """(variants, keys, trace): two variants of the crowd scenario run as one batch
+    (the batched program) for CHUNK steps, at the same sizes. An AHEAD setup too."""
+    sc = scenarios.get_scenario(str(HERE / "scenarios" / "crowd.toml"))
+    variants = [sc, sc.replace(seed=1)]
+    dims = scenarios.dims_for([scenarios.get_scenario(n) for n in NAMES])
+    keys = jax.random.split(jax.random.key(0), 2)
+    batch = scenarios.batch_arrays(variants, dims)
+    return variants, keys, rollout.Runner(chunk=CHUNK).run(batch, keys, CHUNK)
+
+
+AHEAD = (_scenario_runs, _crowd_batch)
+
+
+@pytest.fixture(scope="module")
+def common(ahead):
+    """(dims, waypoint slots, Runner) shared by the module's single runs."""
+    return ahead(_scenario_runs)[:3]
+
+
+@pytest.fixture(scope="module")
+def runs(ahead):
+    return ahead(_scenario_runs)[3]
 
 
 @pytest.mark.parametrize("name", [Path(n).stem for n in NAMES])
@@ -60,26 +91,22 @@ def test_paper_run_tells_the_papers_story(runs):
     assert s["final_target_distance"] < g.d_des + metrics.LOST_MARGIN
 
 
-def test_same_seed_same_result():
+def test_same_seed_same_result(common):
+    dims, n_wp, runner = common
     sc = scenarios.get_scenario(str(HERE / "scenarios" / "crowd.toml"))
-    init = scenarios.to_arrays(sc)
-    runner = rollout.Runner(chunk=30)
-    a = runner.run(init, jax.random.key(3), 30)
-    b = runner.run(init, jax.random.key(3), 30)
-    c = runner.run(init, jax.random.key(4), 30)
+    init = scenarios.to_arrays(sc, dims, n_wp)
+    a = runner.run(init, jax.random.key(3), CHUNK)
+    b = runner.run(init, jax.random.key(3), CHUNK)
+    c = runner.run(init, jax.random.key(4), CHUNK)
     np.testing.assert_array_equal(a.world.dyn_p, b.world.dyn_p)
     np.testing.assert_array_equal(a.state.x_k, b.state.x_k)
     assert not np.array_equal(a.world.dyn_p, c.world.dyn_p)  # random walks differ
 
 
-def test_batch_equals_single_runs():
-    sc = scenarios.get_scenario(str(HERE / "scenarios" / "crowd.toml"))
-    variants = [sc, sc.replace(seed=1)]
-    batch = scenarios.batch_arrays(variants)
-    keys = jax.random.split(jax.random.key(0), 2)
-    runner = rollout.Runner(chunk=20)
-    together = runner.run(batch, keys, 20)
+def test_batch_equals_single_runs(common, ahead):
+    dims, n_wp, runner = common
+    variants, keys, together = ahead(_crowd_batch)
     for i, v in enumerate(variants):
-        alone = runner.run(scenarios.to_arrays(v, scenarios.dims_for(variants)), keys[i], 20)
+        alone = runner.run(scenarios.to_arrays(v, dims, n_wp), keys[i], CHUNK)
         np.testing.assert_allclose(together.state.x_B[i], alone.state.x_B, atol=1e-4)
         np.testing.assert_allclose(together.world.dyn_p[i], alone.world.dyn_p, atol=1e-5)

@@ -83,7 +83,9 @@ def test_mpc_solution_respects_bounds_and_tracks():
     """End to end in float32: the solved controls respect the boxes exactly."""
     mpc = M.condensed_mpc(13, 0.1, 0.5, 1.0)
     x0, x_ref, f = jnp.zeros(2), jnp.full((13, 2), 5.0), jnp.zeros((13, 2))
-    sol = Q.solve(M.mpc_qp(mpc, x0, x_ref, f, -2.0, 2.0, -30.0, 30.0))
+    # jitted: one compile instead of ~180 op-by-op ones (tests/test_qp.py checks
+    # that the jitted solve equals the eager one)
+    sol = jax.jit(Q.solve)(M.mpc_qp(mpc, x0, x_ref, f, -2.0, 2.0, -30.0, 30.0))
     u = np.asarray(sol.x).reshape(13, 2)
     assert int(sol.info.status) == Q.SOLVED
     assert np.all(np.abs(u) <= 2.0)

@@ -269,15 +269,16 @@ def test_infeasible_sequences_are_flagged_with_least_violation():
 
 
 def test_narrowest_dvb_from_level_climbs_at_full_rate():
-    phi, omega, info = _single(0.0, jnp.full(HP, W_MIN), payload.cuboid_vertices(L, W, T),
-                             jnp.ones(8, bool))  # fmt: skip
+    # float32 widths (jnp.full of a Python float is weakly typed: a second program)
+    phi, omega, info = _single(0.0, jnp.full(HP, W_MIN, jnp.float32),
+                             payload.cuboid_vertices(L, W, T), jnp.ones(8, bool))  # fmt: skip
     assert not bool(info.feasible)
     np.testing.assert_allclose(omega, OMEGA_MAX, atol=1e-6)
 
 
 def test_full_width_keeps_a_level_payload_level():
-    phi, omega, info = _single(0.0, jnp.full(HP, W), payload.cuboid_vertices(L, W, T),
-                             jnp.ones(8, bool))  # fmt: skip
+    phi, omega, info = _single(0.0, jnp.full(HP, W, jnp.float32),
+                             payload.cuboid_vertices(L, W, T), jnp.ones(8, bool))  # fmt: skip
     assert bool(info.feasible) and float(info.objective) == 0.0
     np.testing.assert_array_equal(phi, 0.0)
 
@@ -351,18 +352,22 @@ def test_generic_payload_with_offset_matches_slsqp():
 
 
 def test_vmap_equals_a_loop():
-    phi0, widths = _random_problems(8, seed=5)
+    """The batched plans of the 640 SLSQP problems (one vmapped program, already
+    compiled there) against a loop of single plans on a spread of them."""
+    phi0, widths, phi, _, info, refs = _paper_results()
     v, m = payload.cuboid_vertices(L, W, T), jnp.ones(8, bool)
-    batch = _batched()(jnp.asarray(phi0, jnp.float32), jnp.asarray(widths, jnp.float32), v, m)
-    for i in range(8):
+    picked = np.linspace(0, len(phi0) - 1, 8).astype(int)
+    feasible = np.array([refs[i] is not None for i in picked])
+    assert feasible.any() and not feasible.all()  # both kinds of problem
+    for i in picked:
         one = _single(float(phi0[i]), jnp.asarray(widths[i], jnp.float32), v, m)
-        np.testing.assert_allclose(batch[0][i], one[0], atol=1e-6)
-        np.testing.assert_allclose(batch[2].objective[i], one[2].objective, rtol=1e-5)
+        np.testing.assert_allclose(phi[i], one[0], atol=1e-6)
+        np.testing.assert_allclose(info.objective[i], one[2].objective, rtol=1e-5)
 
 
 def test_objective_gradient_wrt_widths_is_finite_and_matches_differences():
     v, m = payload.cuboid_vertices(L, W, T), jnp.ones(8, bool)
-    obj = jax.jit(lambda w: _plan(0.9, w, v, m)[2].objective)
+    obj = lambda w: _single(0.9, w, v, m)[2].objective  # the module's compiled plan
     grad = jax.jit(jax.grad(obj))
     rng = np.random.default_rng(7)
     for widths in [np.array([2.2, 2.0, 1.9, 2.1, 2.4]), rng.uniform(W_MIN, W, HP), np.full(HP, W)]:

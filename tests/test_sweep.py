@@ -17,23 +17,31 @@ import pytest
 
 from mmpt_jax import cli, sweep
 
+# Every cell is padded to 6 robots, 4 static obstacles (density 0.5 on the
+# paper's area) and 5 dynamic ones, with short horizons, few solver iterations
+# and 40 steps: the static sizes and length of tests/test_plots.py's and
+# tests/test_cli.py's runs, so the replay below reuses their compiled programs
+# (tests/conftest.py's persistent compilation cache) instead of compiling its own.
 TINY = """
 name = "tiny"
 base = "paper"
 environments = 4
-steps = 24
+steps = 40
 seed = 5
 payload_length_per_column = 1.0
 [random]
-static_density = 1.5
-dynamic_count = 2
+static_density = 0.5
+dynamic_count = 5
 dynamic_speed = 0.4
 [grid]
-robots = [2, 3, 4]
+robots = [2, 4, 6]
 [planner]
 horizon = 6
 payload_horizon = 3
 formation_horizon = 3
+dvb_iters = 5
+formation_iters = 5
+roll_iters = 5
 """
 
 
@@ -100,7 +108,7 @@ def test_folder_of_another_sweep_is_refused(tmp_path, capsys):
 
 
 def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
-    text = TINY.replace("robots = [2, 3, 4]", "robots = [2, 4]\nstatic_density = [0.0, 2.0]")
+    text = TINY.replace("robots = [2, 4, 6]", "robots = [2, 4]\nstatic_density = [0.0, 2.0]")
     sw = sweep.load(write(tmp_path, text))
     cells = sw.cells()
     assert [c["label"] for c in cells] == [
@@ -204,8 +212,19 @@ def _cmd(path: Path, out: Path, cache: Path, *extra: str) -> list[str]:
     ]
 
 
+def _env() -> dict[str, str]:
+    """This process's environment without a host-device count in XLA_FLAGS: an
+    in-process ``cli.main`` (benchtools.use_host_devices) may have put one there,
+    and a child must pick its own from ``--devices``."""
+    env = dict(os.environ)
+    flags = [f for f in env.pop("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
+    if flags:
+        env["XLA_FLAGS"] = " ".join(flags)
+    return env
+
+
 def _run(cmd: list[str]) -> None:
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=_env())
     assert r.returncode == 0, r.stderr[-2000:]
 
 
@@ -213,21 +232,46 @@ def _cells(out: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted((out / "cells").glob("c*.csv"))}
 
 
+def _reference_runs(tmp: Path):
+    """Uninterrupted runs of the tiny sweep, side by side in two processes: on two
+    host devices (``full``, its compilation cache ``cache``) and on one (``one``).
+    An AHEAD setup: tests/conftest.py starts it in the background while earlier
+    modules' tests run."""
+    path = write(tmp, TINY)
+    full, cache, one = tmp / "full", tmp / "cache", tmp / "one"
+    cmds = [_cmd(path, full, cache), _cmd(path, one, tmp / "cache-one", "--devices", "1")]
+    logs = [tmp / "full.log", tmp / "one.log"]
+    procs = []
+    for cmd, log in zip(cmds, logs, strict=True):
+        with open(log, "w") as f:
+            procs.append(subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env()))
+    try:
+        for proc, log in zip(procs, logs, strict=True):
+            proc.wait(timeout=600)
+            assert proc.returncode == 0, log.read_text()[-2000:]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return path, full, cache, one
+
+
+AHEAD = (_reference_runs,)
+
+
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def tiny(ahead):
     """An uninterrupted run of the tiny sweep on two host devices."""
-    d = tmp_path_factory.mktemp("sweep")
-    path = write(d, TINY)
-    out, cache = d / "full", d / "cache"
-    _run(_cmd(path, out, cache))
-    return path, out, cache
+    path, full, cache, _ = ahead(_reference_runs)
+    return path, full, cache
 
 
 def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, tmp_path):
     path, full, cache = tiny
     out = tmp_path / "killed"
     proc = subprocess.Popen(
-        _cmd(path, out, cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        _cmd(path, out, cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env()
     )
     first = out / "cells" / "c000.json"
     deadline = time.monotonic() + 300
@@ -248,10 +292,8 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, tmp_path):
             np.testing.assert_array_equal(a[k], b[k])
 
 
-def test_sharded_and_unsharded_runs_agree(tiny, tmp_path):
-    path, full, cache = tiny
-    one = tmp_path / "one"
-    _run(_cmd(path, one, cache, "--devices", "1"))
+def test_sharded_and_unsharded_runs_agree(ahead):
+    _, full, _, one = ahead(_reference_runs)
     assert json.loads((one / "cells" / "c000.json").read_text())["devices"] == 1
     assert json.loads((full / "cells" / "c000.json").read_text())["devices"] == 2
     for name in _cells(full):
@@ -277,7 +319,7 @@ def test_replay_reproduces_the_stored_environment(tiny, tmp_path, capsys):
     assert code == 0
     row = pd.read_csv(full / "cells" / "c002.csv").iloc[1]
     s = json.loads((out / "summary.json").read_text())
-    assert s["robots"] == 4 and s["steps"] == 24
+    assert s["robots"] == 6 and s["steps"] == 40
     assert s["tracking_error_mean"] == pytest.approx(row["tracking_error_mean"], rel=1e-4)
     assert s["r_B"]["min"] == pytest.approx(row["r_B.min"], rel=1e-4)
     assert "stored in the sweep" in capsys.readouterr().out

@@ -123,9 +123,25 @@ def test_target_lost_term_hand_values_and_gradient():
     assert float(g) == pytest.approx(5.0 * float(jax.grad(f)(4.0)), rel=1e-5)
 
 
+def _small_problem(tmp):
+    """tune.build of tests/tune_small.toml, with its gradient program (over a
+    minute of XLA compile and tracing) and its Runner programs compiled by one
+    call each. An AHEAD setup: tests/conftest.py runs it in the background while
+    earlier modules' tests run."""
+    prob = tune.build(tune.load_config(SMALL))
+    theta = np.asarray(prob.space.initial(prob.params))
+    rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
+    jax.block_until_ready(tune_grad.loss_and_grad(theta, *rest))
+    tune.evaluate(prob, "train", {}, prob.cfg.steps)
+    return prob
+
+
+AHEAD = (_small_problem,)
+
+
 @pytest.fixture(scope="module")
-def small():
-    return tune.build(tune.load_config(SMALL))
+def small(ahead):
+    return ahead(_small_problem)
 
 
 def test_gradient_matches_central_differences(small):
