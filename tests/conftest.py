@@ -41,10 +41,11 @@ from mmpt_jax.benchtools import use_host_devices
 # Two host devices, as `mmpt simulate`, `sweep` and `tune` ask for (in-process
 # batched runs are sharded over them), set before the backend starts: the same
 # for every selection of tests (before, whether the first test's `cli.main`
-# started the backend decided it). The backend, its thread pools and a first
-# compile start here, in the main thread.
+# started the backend decided it). The backend and its thread pools start here,
+# in the main thread (a first compile with a loop also starts XLA's LLVM
+# code-generation threads), so that they keep the tests' CPU priority.
 use_host_devices(2)
-jax.block_until_ready(jax.jit(jnp.sin)(1.0))
+jax.block_until_ready(jax.jit(lambda x: jax.lax.fori_loop(0, 2, lambda i, y: jnp.sin(y), x))(1.0))
 
 _ROOT = Path(tempfile.mkdtemp(prefix="mmpt-jax-tests-"))
 _CACHE = _ROOT / "xla-cache"

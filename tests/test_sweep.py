@@ -223,66 +223,83 @@ def _env() -> dict[str, str]:
     return env
 
 
-def _run(cmd: list[str]) -> None:
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=_env())
-    assert r.returncode == 0, r.stderr[-2000:]
+def _start(cmd: list[str], log: Path) -> subprocess.Popen:
+    with open(log, "w") as f:
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env())
+
+
+def _finish(proc: subprocess.Popen, log: Path) -> tuple[int, str]:
+    """(exit status, the end of the log) of a started run; killed after 600 s."""
+    try:
+        proc.wait(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, log.read_text()[-2000:]
 
 
 def _cells(out: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted((out / "cells").glob("c*.csv"))}
 
 
-def _reference_runs(tmp: Path):
-    """Uninterrupted runs of the tiny sweep, side by side in two processes: on two
-    host devices (``full``, its compilation cache ``cache``) and on one (``one``).
+def _sweep_runs(tmp: Path) -> dict:
+    """The tiny sweep's runs, in subprocesses; the tests below check what they left.
+
+    * ``full``: uninterrupted on two host devices (compilation cache ``cache``),
+      side by side with ``one``: uninterrupted on one device;
+    * ``killed``: the same sweep as ``full`` killed with SIGKILL as soon as its
+      first cell is written (``first_done``, ``finished_at_kill``), then run
+      again with ``--resume``.
+
     An AHEAD setup: tests/conftest.py starts it in the background while earlier
     modules' tests run."""
     path = write(tmp, TINY)
-    full, cache, one = tmp / "full", tmp / "cache", tmp / "one"
-    cmds = [_cmd(path, full, cache), _cmd(path, one, tmp / "cache-one", "--devices", "1")]
-    logs = [tmp / "full.log", tmp / "one.log"]
-    procs = []
-    for cmd, log in zip(cmds, logs, strict=True):
-        with open(log, "w") as f:
-            procs.append(subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env()))
-    try:
-        for proc, log in zip(procs, logs, strict=True):
-            proc.wait(timeout=600)
-            assert proc.returncode == 0, log.read_text()[-2000:]
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-    return path, full, cache, one
-
-
-AHEAD = (_reference_runs,)
-
-
-@pytest.fixture(scope="module")
-def tiny(ahead):
-    """An uninterrupted run of the tiny sweep on two host devices."""
-    path, full, cache, _ = ahead(_reference_runs)
-    return path, full, cache
-
-
-def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, tmp_path):
-    path, full, cache = tiny
-    out = tmp_path / "killed"
-    proc = subprocess.Popen(
-        _cmd(path, out, cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env()
-    )
+    r = {"path": path, "full": tmp / "full", "cache": tmp / "cache", "one": tmp / "one"}
+    runs = {
+        "full": _start(_cmd(path, r["full"], r["cache"]), tmp / "full.log"),
+        "one": _start(_cmd(path, r["one"], tmp / "cache-one", "--devices", "1"), tmp / "one.log"),
+    }
+    for name, proc in runs.items():
+        r[f"{name}_rc"], r[f"{name}_log"] = _finish(proc, tmp / f"{name}.log")
+    if r["full_rc"] != 0:
+        return r
+    out = r["killed"] = tmp / "killed"
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
+    proc = subprocess.Popen(_cmd(path, out, r["cache"]), **quiet)
     first = out / "cells" / "c000.json"
     deadline = time.monotonic() + 300
     while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert first.exists(), "the sweep never finished its first cell"
-    finished = [c for c in ("c000", "c001", "c002") if (out / "cells" / f"{c}.json").exists()]
-    assert len(finished) < 3, "killed too late: every cell had finished"
-    _run(_cmd(path, out, cache, "--resume"))
+    r["first_done"] = first.exists()
+    r["finished_at_kill"] = [
+        c for c in ("c000", "c001", "c002") if (out / "cells" / f"{c}.json").exists()
+    ]
+    resume = _start(_cmd(path, out, r["cache"], "--resume"), tmp / "resume.log")
+    r["resume_rc"], r["resume_log"] = _finish(resume, tmp / "resume.log")
+    return r
+
+
+AHEAD = (_sweep_runs,)
+
+
+@pytest.fixture(scope="module")
+def tiny(ahead):
+    """An uninterrupted run of the tiny sweep on two host devices."""
+    r = ahead(_sweep_runs)
+    assert r["full_rc"] == 0, r["full_log"]
+    return r["path"], r["full"], r["cache"]
+
+
+def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, ahead):
+    _, full, _ = tiny
+    r = ahead(_sweep_runs)
+    assert r["first_done"], "the sweep never finished its first cell"
+    assert len(r["finished_at_kill"]) < 3, "killed too late: every cell had finished"
+    assert r["resume_rc"] == 0, r["resume_log"]
+    out = r["killed"]
     assert _cells(out) == _cells(full)
     for c in ("c000", "c001", "c002"):
         a = np.load(out / "cells" / f"{c}.worst.npz")
@@ -292,8 +309,11 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, tmp_path):
             np.testing.assert_array_equal(a[k], b[k])
 
 
-def test_sharded_and_unsharded_runs_agree(ahead):
-    _, full, _, one = ahead(_reference_runs)
+def test_sharded_and_unsharded_runs_agree(tiny, ahead):
+    _, full, _ = tiny
+    r = ahead(_sweep_runs)
+    assert r["one_rc"] == 0, r["one_log"]
+    one = r["one"]
     assert json.loads((one / "cells" / "c000.json").read_text())["devices"] == 1
     assert json.loads((full / "cells" / "c000.json").read_text())["devices"] == 2
     for name in _cells(full):
