@@ -11,3 +11,7 @@ The QPs are solved by our own OSQP-style ADMM (:mod:`mmpt_jax.qp`).
 """
 
 __version__ = "0.1.0"
+
+from mmpt_jax._xla import configure_cpu as _configure_cpu
+
+_configure_cpu()

@@ -2,8 +2,10 @@
 
 One process, the paper's settings (K = 6, H = 12, H_p = 5, H_r = 5):
 
-* single-environment latency of the jitted step (p50, p99 over ``--calls``),
-  and the real-time factor dt / p50;
+* single-environment latency of the jitted step (p50, p99 over ``--calls``)
+  called as ``plan_step`` (pytrees) and as ``RealtimeStep`` (packed buffers),
+  in this process and in a fresh one pinned to one CPU core, and the
+  real-time factor dt / p50;
 * batched throughput (environment-steps per second) at batch 256, 1024 and
   4096, on one device and sharded over the host devices;
 * the NumPy/OSQP/SciPy reference planner (``mmpt_jax.reference``), steps per
@@ -45,31 +47,103 @@ def _inputs(params, batch: int, seed: int = 0, k: int | None = None):
     return env, state, step
 
 
-def _latency(params, calls: int):
+def _latency_inputs(params):
     import jax
-
-    from mmpt_jax import planner
 
     env, state, _ = _inputs(params, 8, seed=1)
     take = lambda t, i: jax.tree_util.tree_map(lambda x: x[i], t)
-    e, s = take(env, 0), take(state, 0)
-    step = jax.jit(planner.plan_step)
+    return take(env, 0), take(state, 0)
+
+
+def _latency(params, calls: int, rounds: int = 5) -> dict:
+    """Single-environment latency of both calls of the step, in this process.
+
+    ``plan_step``: the jitted pytree function (65 arrays in, 64 out);
+    ``realtime``: :class:`mmpt_jax.realtime.RealtimeStep`, the same step on
+    packed buffers. Each call's inputs are on the device and the clock stops
+    when its new state is ready. The two are timed in alternating rounds (the
+    VM's speed drifts within minutes), ``calls`` samples each."""
+    import jax
+
+    from mmpt_jax import planner
+    from mmpt_jax.realtime import RealtimeStep
+
+    e, s = _latency_inputs(params)
     t0 = time.perf_counter()
+    step = jax.jit(planner.plan_step)
     jax.block_until_ready(step(params, e, s))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        s2, _ = step(params, e, s)
-        jax.block_until_ready(s2)
-        times.append(time.perf_counter() - t0)
-    ms = np.asarray(times) * 1e3
-    return {
-        "p50_ms": float(np.median(ms)),
-        "p99_ms": float(np.percentile(ms, 99)),
-        "compile_s": compile_s,
-        "calls": calls,
-    }
+    compile_plain = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rt = RealtimeStep(params, e, s)
+    compile_rt = time.perf_counter() - t0
+    packed = (
+        rt.pack_params(params),
+        rt.pack_env(e),
+        rt.pack_state(s),
+    )
+    jax.block_until_ready(rt(*packed))
+    calls_of = {"plan_step": (step, (params, e, s)), "realtime": (rt, packed)}
+    times = {k: [] for k in calls_of}
+    per_round = -(-calls // rounds)
+    for _ in range(rounds):
+        for name, (fn, args) in calls_of.items():
+            for _ in range(per_round):
+                t0 = time.perf_counter()
+                new, _ = fn(*args)
+                jax.block_until_ready(new)
+                times[name].append(time.perf_counter() - t0)
+    out = {}
+    for name, compile_s in (("plan_step", compile_plain), ("realtime", compile_rt)):
+        ms = np.asarray(times[name][:calls]) * 1e3
+        out[name] = {
+            "p50_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)),
+            "compile_s": compile_s,
+            "calls": int(ms.size),
+        }
+    return out
+
+
+def _latency_pinned(calls: int, timeout_s: float = 900.0) -> dict | None:
+    """``_latency`` in a fresh process pinned to one CPU core (the last one
+    this process may use), as a real-time controller is deployed.
+
+    The affinity is set before JAX starts, so XLA sizes its thread pool to
+    the one core and every thread shares it (on this 2-core VM that removes
+    the cross-core hand-offs of XLA's concurrent kernel scheduling). None
+    where CPU affinity is not available (not Linux) or the worker failed."""
+    import os
+    import subprocess
+    import sys
+
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpu = max(os.sched_getaffinity(0))
+    cmd = [sys.executable, "-m", "mmpt_jax.bench_step", "--latency-worker", str(cpu)]
+    cmd += ["--calls", str(calls)]
+    # One environment on one device: drop this process's host-device count.
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env = dict(os.environ, XLA_FLAGS=" ".join(flags))
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+    except subprocess.TimeoutExpired:
+        return None
+    if r.returncode != 0:
+        print(f"mmpt bench step: pinned latency run failed: {r.stderr.strip()[-500:]}")
+        return None
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out["cpu"] = cpu
+    return out
+
+
+def _latency_worker(cpu: int, calls: int) -> int:
+    import os
+
+    os.sched_setaffinity(0, {cpu})  # before JAX starts: its threads inherit it
+    from mmpt_jax.params import Params
+
+    print(json.dumps(_latency(Params().as_arrays(), calls)))
+    return 0
 
 
 def _throughput(params, batch: int, shard: bool, repeats: int):
@@ -193,9 +267,17 @@ def run(quick: bool = False, calls: int = 1000) -> dict:
         "devices": jax.local_device_count(),
         "quick": quick,
     }
-    report["latency"] = _latency(params, 50 if quick else calls)
+    n_calls = 50 if quick else calls
+    lat = _latency(params, n_calls)
+    lat_pinned = _latency_pinned(n_calls)
+    rows = [dict(call=k, where="this process", **v) for k, v in lat.items()]
+    if lat_pinned is not None:
+        where = f"pinned to CPU {lat_pinned.pop('cpu')}"
+        rows += [dict(call=k, where=where, **v) for k, v in lat_pinned.items()]
     dt = float(params.dt)
-    report["latency"]["real_time_factor"] = dt / (report["latency"]["p50_ms"] / 1e3)
+    for r in rows:
+        r["real_time_factor"] = dt / (r["p50_ms"] / 1e3)
+    report["latency"] = rows
     rows = []
     for b in batches:
         rows.append(_throughput(params, b, shard=False, repeats=repeats))
@@ -203,7 +285,8 @@ def run(quick: bool = False, calls: int = 1000) -> dict:
             rows.append(_throughput(params, b, shard=True, repeats=repeats))
     ref = _reference_rate(params, 5 if quick else 30)
     report["reference_steps_per_s"] = ref
-    report["latency"]["vs_reference"] = (1e3 / report["latency"]["p50_ms"]) / ref
+    for r in report["latency"]:
+        r["vs_reference"] = (1e3 / r["p50_ms"]) / ref
     for r in rows:
         r["vs_reference"] = r["env_steps_per_s"] / ref
     report["throughput"] = rows
@@ -213,7 +296,6 @@ def run(quick: bool = False, calls: int = 1000) -> dict:
 
 
 def markdown(rep: dict) -> str:
-    lat = rep["latency"]
     out = [
         "# `mmpt bench step`",
         "",
@@ -222,10 +304,26 @@ def markdown(rep: dict) -> str:
         "",
         "## Single environment",
         "",
-        f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms over {lat['calls']} calls "
-        f"(compile {lat['compile_s']:.1f} s); real-time factor dt/p50 = "
-        f"{lat['real_time_factor']:.0f}×; {lat['vs_reference']:.0f}× the reference planner "
-        f"({rep['reference_steps_per_s']:.0f} steps/s, NumPy + OSQP + SciPy).",
+        "The jitted step of one environment, inputs on the device, until its new "
+        "state is ready. `plan_step`: the pytree function (65 arrays in, 64 out); "
+        "`realtime`: `RealtimeStep`, the same step on packed buffers (one per dtype). "
+        "The pinned rows ran in a fresh process pinned to one CPU core, as a real-time "
+        "controller is deployed. Reference planner (NumPy + OSQP + SciPy): "
+        f"{rep['reference_steps_per_s']:.0f} steps/s.",
+        "",
+        markdown_table(
+            rep["latency"],
+            [
+                ("call", "call"),
+                ("where", "where"),
+                ("p50_ms", "p50 ms"),
+                ("p99_ms", "p99 ms"),
+                ("calls", "calls"),
+                ("real_time_factor", "dt / p50"),
+                ("vs_reference", "× reference"),
+                ("compile_s", "compile s"),
+            ],
+        ),
         "",
         "## Batched throughput",
         "",
@@ -268,9 +366,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calls", type=int, default=1000, help="latency samples (default 1000)")
     ap.add_argument("--devices", type=int, default=2, help="host devices to split batches over")
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    ap.add_argument("--latency-worker", type=int, metavar="CPU", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.calls < 1 or args.devices < 1:
         ap.error("--calls and --devices must be positive")
+    if args.latency_worker is not None:
+        return _latency_worker(args.latency_worker, args.calls)
     use_host_devices(args.devices)
     rep = run(quick=args.quick, calls=args.calls)
     md = markdown(rep)

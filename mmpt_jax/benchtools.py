@@ -25,13 +25,9 @@ def use_host_devices(n: int = 2) -> bool:
     """
     import jax
 
-    try:
-        from jax._src import xla_bridge
+    from mmpt_jax._xla import backend_started
 
-        started = bool(xla_bridge._backends)  # noqa: SLF001 - no public query exists
-    except Exception:  # pragma: no cover - JAX internals moved
-        started = True
-    if started:
+    if backend_started():
         return jax.local_device_count() >= n
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:

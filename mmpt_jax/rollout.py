@@ -177,19 +177,23 @@ class Runner:
 
 def plan_latency_ms(params: Params, env0: Env, trace: Trace, samples: int = 200) -> np.ndarray:
     """Wall-clock latency of the jitted single-environment planning step (ms),
-    measured on states and worlds taken from an unbatched trace."""
-    step = jax.jit(planner.plan_step)
+    measured on states and worlds taken from an unbatched trace. The step is
+    called as a controller calls it (:class:`mmpt_jax.realtime.RealtimeStep`,
+    packed buffers), its inputs on the device before the clock starts."""
+    from mmpt_jax.realtime import RealtimeStep
+
     T = np.asarray(trace.state.step).shape[0]
     idx = np.linspace(0, T - 1, min(samples, T)).astype(int)
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: jnp.asarray(x[i]), tree)
     s0, w0 = take(trace.state, idx[0]), take(trace.world, idx[0])
-    jax.block_until_ready(step(params, world.perceive(w0, env0), s0))
+    rt = RealtimeStep(params, world.perceive(w0, env0), s0)
+    p = rt.pack_params(params)
     out = []
     for i in idx:
         s, w = take(trace.state, i), take(trace.world, i)
-        e = world.perceive(w, env0)
-        jax.block_until_ready((s, e))
+        s_b, e_b = rt.pack_state(s), rt.pack_env(world.perceive(w, env0))
+        jax.block_until_ready((s_b, e_b))
         t0 = time.perf_counter()
-        jax.block_until_ready(step(params, e, s))
+        jax.block_until_ready(rt(p, e_b, s_b)[0])
         out.append((time.perf_counter() - t0) * 1e3)
     return np.asarray(out)

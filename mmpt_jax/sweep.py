@@ -506,23 +506,25 @@ def measure_timing(sw: Sweep, scs: list[Scenario]) -> dict[str, Any]:
 
     from mmpt_jax import planner, rollout, world
     from mmpt_jax.benchtools import time_call
+    from mmpt_jax.realtime import RealtimeStep
 
     dims = scenarios.dims_for(scs)
     t0 = time.perf_counter()
     one = scenarios.to_arrays(scs[0], dims)
-    step = jax.jit(planner.plan_step)
     perceive = jax.jit(world.perceive)
     advance = jax.jit(world.world_step)
     state = jax.jit(rollout.start)(*one)
     w, key = one.world, jax.random.key(scs[0].seed)
-    jax.block_until_ready(step(one.params, perceive(w, one.env), state))
+    # The step as a controller calls it: packed buffers (mmpt_jax.realtime).
+    rt = RealtimeStep(one.params, perceive(w, one.env), state)
+    p, s_b = rt.pack_params(one.params), rt.pack_state(state)
     lat = []
     for i in range(sw.latency_samples):
-        env = jax.block_until_ready(perceive(w, one.env))
+        e_b = jax.block_until_ready(rt.pack_env(perceive(w, one.env)))
         t = time.perf_counter()
-        state, _ = jax.block_until_ready(step(one.params, env, state))
+        s_b, _ = jax.block_until_ready(rt(p, e_b, s_b))
         lat.append((time.perf_counter() - t) * 1e3)
-        w = advance(w, jax.random.fold_in(key, i), state.x_B, one.params.dt)
+        w = advance(w, jax.random.fold_in(key, i), rt.state(s_b).x_B, one.params.dt)
     batch = _shared_params(scenarios.batch_arrays(scs, dims))
     p_axis = None if np.ndim(batch.params.dt) == 0 else 0
     states = jax.jit(jax.vmap(rollout.start, in_axes=(p_axis, 0, 0, 0, 0)))(*batch)
