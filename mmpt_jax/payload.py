@@ -560,14 +560,25 @@ def plan_roll(
         om = _polish(phi0, omega, mu, nu, bx, w1, w2, omega_max, phi_max, dt)[0]
         return om, _score(phi0, om, widths, vertices, mask, o_y, w1, w2, dt)
 
-    # a Python loop, not a vmap: batched candidates cost twice as much on CPU
-    omega, (objective, lateral) = candidate(choices[_CHOICES[0]])
-    for c in _CHOICES[1:]:
-        # least violation first (all feasible ones tie), then the cheapest
-        om_c, (obj_c, lat_c) = candidate(choices[c])
-        v, v_c = jnp.maximum(lateral, FEAS_TOL), jnp.maximum(lat_c, FEAS_TOL)
-        take = (v_c < v) | ((v_c == v) & (obj_c < objective))
-        omega, objective, lateral = _select(take, (om_c, obj_c, lat_c), (omega, objective, lateral))
+    first = candidate(choices[_CHOICES[0]])
+
+    def best_of_all(first):
+        # a Python loop, not a vmap: batched candidates cost twice as much on CPU
+        omega, (objective, lateral) = first
+        for c in _CHOICES[1:]:
+            # least violation first (all feasible ones tie), then the cheapest
+            om_c, (obj_c, lat_c) = candidate(choices[c])
+            v, v_c = jnp.maximum(lateral, FEAS_TOL), jnp.maximum(lat_c, FEAS_TOL)
+            take = (v_c < v) | ((v_c == v) & (obj_c < objective))
+            best = _select(take, (om_c, obj_c, lat_c), (omega, objective, lateral))
+            omega, objective, lateral = best
+        return omega, (objective, lateral)
+
+    # Without a hole (no step whose two intervals are apart) every choice gives
+    # the same boxes (_choose), so the others would repeat the first: one
+    # environment skips them; under vmap the cond is a select and all run.
+    hole = jnp.any(has_low & (a < b))
+    omega, (objective, lateral) = jax.lax.cond(hole, best_of_all, lambda f: f, first)
 
     phi = jnp.concatenate([phi0[None], _roll(phi0, omega, dt)])
     phi = jnp.clip(phi, 0.0, phi_max)  # float rounding of the cumulative sum only
