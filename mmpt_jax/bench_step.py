@@ -138,8 +138,13 @@ def _latency_pinned(calls: int, timeout_s: float = 900.0) -> dict | None:
 
 def _latency_worker(cpu: int, calls: int) -> int:
     import os
+    import sys
 
-    os.sched_setaffinity(0, {cpu})  # before JAX starts: its threads inherit it
+    try:
+        os.sched_setaffinity(0, {cpu})  # before JAX starts: its threads inherit it
+    except (OSError, ValueError) as e:
+        print(f"mmpt bench step: error: cannot pin to CPU {cpu}: {e}", file=sys.stderr)
+        return 2
     from mmpt_jax.params import Params
 
     print(json.dumps(_latency(Params().as_arrays(), calls)))

@@ -125,3 +125,26 @@ def test_configure_cpu_respects_the_user_and_old_jaxlibs(monkeypatch):
     monkeypatch.setattr(_xla, "backend_started", lambda: True)
     monkeypatch.delenv("XLA_FLAGS")
     assert not _xla.configure_cpu()  # too late: the backend has read its flags
+
+
+def _pinned_worker_run(tmp):
+    """`mmpt bench step`'s pinned worker, 5 calls of each kind (an AHEAD setup:
+    tests/conftest.py starts it in the background while earlier modules run)."""
+    from mmpt_jax import bench_step
+
+    return bench_step._latency_pinned(calls=5)  # noqa: SLF001
+
+
+AHEAD = (_pinned_worker_run,)
+
+
+def test_bench_step_times_both_calls_in_a_pinned_process(ahead):
+    """A fresh process on one core times plan_step and RealtimeStep (a smoke
+    run: no timing is judged); a CPU that does not exist is refused."""
+    from mmpt_jax import bench_step
+
+    out = ahead(_pinned_worker_run)
+    assert out is not None and set(out) == {"plan_step", "realtime", "cpu"}
+    for row in (out["plan_step"], out["realtime"]):
+        assert row["calls"] == 5 and 0 < row["p50_ms"] <= row["p99_ms"]
+    assert bench_step._latency_worker(10**6, 5) == 2  # noqa: SLF001 - no such CPU
