@@ -100,18 +100,24 @@ class Layout:
             leaves = self.treedef.flatten_up_to(tree)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{what}: not the structure this layout was made for ({e})") from None
-        paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
         out = []
-        for path, leaf, (name, _, _, shape) in zip(paths, leaves, self.leaves, strict=True):
+        for i, (leaf, (name, _, _, shape)) in enumerate(zip(leaves, self.leaves, strict=True)):
             a = np.asarray(leaf)
             if a.shape != shape:
-                raise ValueError(f"{what}{path}: shape {a.shape}, expected {shape}")
-            if not np.can_cast(a.dtype, name, casting="same_kind") or (
-                (a.dtype == np.bool_) != (name == "bool")
+                raise ValueError(f"{what}{self._path(tree, i)}: shape {a.shape}, expected {shape}")
+            if a.dtype != name and (
+                not np.can_cast(a.dtype, name, casting="same_kind")
+                or (a.dtype == np.bool_) != (name == "bool")
             ):
-                raise ValueError(f"{what}{path}: dtype {a.dtype}, expected {name}")
+                raise ValueError(f"{what}{self._path(tree, i)}: dtype {a.dtype}, expected {name}")
             out.append(a.astype(name, copy=False))
         return self._by_dtype(out, np.concatenate, np.ravel)
+
+    @staticmethod
+    def _path(tree, i: int) -> str:
+        """The key path of leaf i (for error messages only: it is slow)."""
+        path = jax.tree_util.tree_flatten_with_path(tree)[0][i][0]
+        return jax.tree_util.keystr(path)
 
     def unpack(self, buffers):
         """The pytree from its buffers, as slices (traceable: use inside jit)."""
