@@ -335,21 +335,29 @@ def _admm_step(carry, k, *, G, c, rho, l_s, u_s, alpha, unpack, check):
 
 def _reduced_step(carry, k, *, W, cz, rho, l_s, u_s, alpha, unpack, check):
     """One pass of the reduced iteration (``Settings.reduced``): the carry is
-    ``ζ`` only; ``z̃ = W R(2Π(ζ) − ζ) − c_z`` with ``W = AK⁻¹Aᵀ``, then
-    ``ζ ← ζ + α(z̃ − Π(ζ))``. ``x`` never feeds back (no ``σx`` term), so it
-    is not carried: ``unpack`` recovers ``x = K⁻¹(Aᵀ R(2Π(ζ) − ζ) − q)``."""
-    zeta, hit, conv = carry
-    proj = jnp.clip(zeta, l_s, u_s)
-    zt = W @ (rho * (2.0 * proj - zeta)) - cz
-    zeta = zeta + alpha * (zt - proj)
+    ``ζ`` and ``v = R(2Π(ζ) − ζ)``; ``z̃ = W v − c_z`` with ``W = AK⁻¹Aᵀ``,
+    then ``ζ ← ζ + α(z̃ − Π(ζ))`` and the next ``v``. Carrying ``v`` leaves one
+    product and one elementwise pass per iteration (the update of ``ζ`` and
+    the next ``v`` fuse into one kernel; with ``ζ`` alone the loop boundary
+    splits them into three). ``x`` never feeds back (no ``σx`` term), so it
+    is not carried: ``unpack`` recovers ``x = K⁻¹(Aᵀ v − q)``."""
+    zeta, v, hit, conv = carry
+    zt = W @ v - cz
+    zeta = zeta + alpha * (zt - jnp.clip(zeta, l_s, u_s))
+    v = _reflect(zeta, l_s, u_s, rho)
     if check is None:
-        return zeta, hit, conv
+        return zeta, v, hit, conv
     iters, every, test = check
     conv = lax.cond(
-        (k % every == 0) | (k == iters), lambda: test(unpack(zeta)), lambda: conv & False
+        (k % every == 0) | (k == iters), lambda: test(unpack(zeta, v)), lambda: conv & False
     )
     hit = jnp.where((hit == iters) & conv, k, hit)
-    return zeta, hit, conv
+    return zeta, v, hit, conv
+
+
+def _reflect(zeta, l_s, u_s, rho):
+    """``R(2Π(ζ) − ζ)``: the point the reduced iteration multiplies by ``W``."""
+    return rho * (2.0 * jnp.clip(zeta, l_s, u_s) - zeta)
 
 
 def _unroll(batch: int) -> int:
@@ -451,21 +459,22 @@ def _core_reduced(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, it0, q_s, l_
     Kq = _mv(Kinv, q_s)
     cz = _mv(sc.A, Kq)
 
-    def unpack(zeta):
+    def unpack(zeta, v):
         z = jnp.clip(zeta, l_s, u_s)
-        x = KAt @ (rho_vec * (2.0 * z - zeta)) - Kq
+        x = KAt @ v - Kq
         return replace(it0, x=x, z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, x))
 
     test = lambda it: _tolerances_hold(it, q_s, sc, s)
     check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
     kw = dict(W=W, cz=cz, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha, unpack=unpack, check=check)
     step = lambda carry, k: (_reduced_step(carry, k, **kw), None)
-    carry = (it0.z + it0.y / rho_vec, it0.hit, it0.conv)
+    zeta0 = it0.z + it0.y / rho_vec
+    carry = (zeta0, _reflect(zeta0, l_s, u_s, rho_vec), it0.hit, it0.conv)
     ks = jnp.arange(1, s.iters, dtype=jnp.int32)
     prev, _ = lax.scan(step, carry, ks, unroll=_unroll(it0.z.shape[-1]))
     last, _ = step(prev, jnp.int32(s.iters))
-    hit, conv = last[1:]
-    prev, last = unpack(prev[0]), replace(unpack(last[0]), hit=hit, conv=conv)
+    hit, conv = last[2:]
+    prev, last = unpack(*prev[:2]), replace(unpack(*last[:2]), hit=hit, conv=conv)
     return _finish(qp, sc, s, q_s, last, prev, x_box, final_test=check is None)
 
 
