@@ -152,15 +152,20 @@ def _latency_worker(cpu: int, calls: int) -> int:
 
 
 def _throughput(params, batch: int, shard: bool, repeats: int):
+    """Environment-steps per second of the vmapped step at ``batch``; with
+    ``shard`` split over the local devices, one program each on its slice
+    (:mod:`mmpt_jax.devices`)."""
     import jax
 
+    from mmpt_jax import devices, planner
     from mmpt_jax.benchtools import time_call
-    from mmpt_jax.rollout import _shard
 
     env, state, step = _inputs(params, batch, seed=2, k=6)
-    n_dev = jax.local_device_count() if shard else 1
+    n_dev = devices.splits(batch) if shard else 1
     if n_dev > 1:
-        env, state = _shard((env, state), n_dev)
+        env, state = devices.place((env, state), batch)
+        vstep = jax.vmap(planner.plan_step, in_axes=(None, 0, 0))
+        step = jax.jit(devices.per_device(vstep, (False, True, True), batch))
     t0 = time.perf_counter()
     jax.block_until_ready(step(params, env, state))
     compile_s = time.perf_counter() - t0

@@ -2,9 +2,10 @@
 by its geometry.
 
 One rollout is a ``lax.scan`` of (perceive, plan, world update, metrics) over a
-fixed number of steps; a batch of rollouts is a ``vmap`` of it, sharded over
-every local JAX device when there are several. Everything random comes from
-one explicit PRNG key per environment, so the same seed gives the same run.
+fixed number of steps; a batch of rollouts is a ``vmap`` of it, split over
+every local JAX device when there are several (:mod:`mmpt_jax.devices`).
+Everything random comes from one explicit PRNG key per environment, so the
+same seed gives the same run.
 
 The carry is ``(planner State, World)``. Per step the scan emits the executed
 state, the ground-truth metrics (:mod:`mmpt_jax.metrics`) and, when asked for,
@@ -22,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax import metrics, planner, world
+from mmpt_jax import devices, metrics, planner, world
 from mmpt_jax.params import Params
 from mmpt_jax.system import make_system
 from mmpt_jax.types import Env, State
@@ -97,22 +98,14 @@ def _batch_axes(params_batched: bool):
     return (0 if params_batched else None, 0, 0, 0, 0, None)
 
 
-def _shard(tree, n_dev: int):
-    """Place a batched pytree's leading axis across the local devices."""
-    if n_dev <= 1:
-        return tree
-    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("b",))
-    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("b"))
-    return jax.device_put(tree, spec)
-
-
 class Runner:
     """Compiled closed-loop runs, chunked so that progress can be reported.
 
     ``run(init, keys, steps, records, progress, emit)`` runs one environment (init
     unbatched, ``keys`` one key) or a batch (init with a leading axis B, ``keys``
     (B,)). Parameters may be shared (unbatched) or per environment. A batch is
-    sharded over all local devices when B divides evenly. Each program is
+    split over all local devices when B divides evenly, one program per
+    device on its slice (:mod:`mmpt_jax.devices`). Each program is
     compiled once (ahead of time, so ``compile_s`` is measured apart from the
     run) and reused for every chunk of the same length.
     """
@@ -129,7 +122,12 @@ class Runner:
             def one(p, e, w, s, k, start):
                 return rollout(p, e, w, s, k, steps, records, emit, start)
 
-            f = jax.vmap(one, in_axes=_batch_axes(params_batched)) if batched else one
+            f = one
+            if batched:
+                axes = _batch_axes(params_batched)
+                f = devices.per_device(
+                    jax.vmap(one, in_axes=axes), [a == 0 for a in axes], jnp.shape(args[4])[0]
+                )
             t0 = time.perf_counter()
             self._compiled[key] = jax.jit(f).lower(*args).compile()
             self.compile_s += time.perf_counter() - t0
@@ -151,11 +149,10 @@ class Runner:
             p_axis = 0 if params_batched else None
             start_b = jax.vmap(start, in_axes=(p_axis, 0, 0, 0, 0))
             state = jax.jit(start_b)(params, env0, w, x_B0, psi_B0)
-            n_dev = jax.local_device_count()
-            if n_dev > 1 and psi_B0.shape[0] % n_dev == 0:
-                env0, w, state, keys = _shard((env0, w, state, keys), n_dev)
-                if params_batched:
-                    params = _shard(params, n_dev)
+            n = psi_B0.shape[0]
+            env0, w, state, keys = devices.place((env0, w, state, keys), n)
+            if params_batched:
+                params = devices.place(params, n)
         else:
             state = jax.jit(start)(params, env0, w, x_B0, psi_B0)
         traces, done = [], 0

@@ -267,20 +267,11 @@ class Problem:
     runner: Any  # rollout.Runner of the validation and test runs (compiled once)
 
 
-def _shard(tree, n: int):
-    import jax
-
-    if jax.local_device_count() <= 1 or n % jax.local_device_count():
-        return tree
-    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("b",))
-    return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("b")))
-
-
 def build(cfg: Config) -> Problem:
     import jax
     import jax.numpy as jnp
 
-    from mmpt_jax import rollout, tune_grad
+    from mmpt_jax import devices, rollout, tune_grad
 
     scs = make_scenarios(cfg)
     dims = scenarios.dims_for([s for split in SPLITS for s in scs[split]])
@@ -298,8 +289,8 @@ def build(cfg: Config) -> Problem:
         params,
         tune_grad.Space(cfg.parameters),
         weights,
-        _shard(batch, n),
-        _shard(keys, n),
+        devices.place(batch, n),
+        devices.place(keys, n),
         runner,
     )
 
