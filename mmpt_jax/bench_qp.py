@@ -13,14 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax.benchtools import write_atomic
+from mmpt_jax.benchtools import machine, write_atomic
 
 DVB = dict(n_steps=13, dt=0.1, w_u=0.5, w_x=1.0, u_max=2.0, x_max=30.0, f_max=2.5)
 FORMATION = dict(n_steps=6, dt=0.1, w_u=0.1, w_x=5.0, u_max=4.0, x_max=30.0)
@@ -652,7 +651,7 @@ def run(quick: bool = False) -> dict:
 
     count = 256 if quick else 4096
     batches = [1, 64, count] if quick else [1, 64, 1024, 4096]
-    report = dict(machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus")
+    report = dict(machine=machine())
     report.update(devices=jax.device_count(), peers=_peers(), settings={})
     report["matmul_gflops"] = matmul_peak()
     speed, sweep = [], []

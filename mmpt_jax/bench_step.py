@@ -7,7 +7,8 @@ One process, the paper's settings (K = 6, H = 12, H_p = 5, H_r = 5):
   in this process and in a fresh one pinned to one CPU core, and the
   real-time factor dt / p50;
 * batched throughput (environment-steps per second) at batch 256, 1024 and
-  4096, on one device and sharded over the host devices;
+  4096, on one device and split over the host devices (``mmpt_jax.devices``,
+  one program per device);
 * the NumPy/OSQP/SciPy reference planner (``mmpt_jax.reference``), steps per
   second, and every ratio against it;
 * time per robot-step at batch 1024 for K ∈ {2, 4, 6, 8, 16, 32, 64} (the
@@ -21,13 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax.benchtools import markdown_table, use_host_devices, write_atomic
+from mmpt_jax.benchtools import machine, markdown_table, use_host_devices, write_atomic
 
 
 def _inputs(params, batch: int, seed: int = 0, k: int | None = None):
@@ -273,7 +273,7 @@ def run(quick: bool = False, calls: int = 1000) -> dict:
     ks = (2, 6, 8) if quick else (2, 4, 6, 8, 16, 32, 64)
     kb = 64 if quick else 1024
     report = {
-        "machine": platform.processor() or platform.machine(),
+        "machine": machine(),
         "devices": jax.local_device_count(),
         "quick": quick,
     }

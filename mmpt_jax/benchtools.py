@@ -35,6 +35,22 @@ def use_host_devices(n: int = 2) -> bool:
     return True
 
 
+def machine() -> str:
+    """The CPU's model name and core count, for the header of a benchmark table
+    (timings are comparable only on the same kind of CPU)."""
+    import platform
+
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cpus"
+
+
 def random_envs(count: int, dims, seed: int = 0, k_range=(2, None)):
     """``count`` random environments (list of Env) and start yaws (list)."""
     from mmpt_jax.types import make_env

@@ -50,9 +50,7 @@ def place(tree: Any, batch: int) -> Any:
 def _shard_map(f: Callable, in_specs, out_specs) -> Callable:
     mesh = _mesh()
     if hasattr(jax, "shard_map"):  # jax >= 0.7
-        return jax.shard_map(
-            f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False
-        )
+        return jax.shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
     from jax.experimental.shard_map import shard_map
 
     return shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_rep=False)

@@ -262,7 +262,7 @@ class Problem:
     params: Any  # shared Params arrays (defaults of the base, dims for every split)
     space: Any  # tune_grad.Space
     weights: Any  # tune_grad.LossWeights
-    batch: Any  # training Initial, params stripped, sharded over the host devices
+    batch: Any  # training Initial, params stripped, placed per host device
     keys: Any
     runner: Any  # rollout.Runner of the validation and test runs (compiled once)
 
