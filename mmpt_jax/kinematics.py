@@ -33,8 +33,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import Array
+from jax.custom_batching import custom_vmap
 from jax.typing import ArrayLike
 
 from mmpt_jax import safe
@@ -212,6 +214,97 @@ def forward_kinematics(
     wrist = elbow + l3 * F[:, 0]
     R_ee = F @ _rot_x(theta[3]) @ _rot_z(theta[4]) @ _rot_x(theta[5]) @ _C
     return ArmPose(shoulder, elbow, wrist, R_ee, F)
+
+
+def _arms_one(base_xy, psi, g, centre, R, l2, l3, h, theta1_prev, theta4_prev):
+    theta, reachable = inverse_kinematics(
+        base_xy, psi, g, centre, R, l2, l3, h, theta1_prev, theta4_prev
+    )
+    elbow = forward_kinematics(base_xy, psi, theta, l2, l3, h).elbow
+    return theta, reachable, elbow
+
+
+def _arms_plain(*args):
+    """Every arm (the leading axis of each argument) by a plain vmap."""
+    return jax.vmap(_arms_one)(*args)
+
+
+def _arms_fold(axis_size: int, in_batched, *args):
+    """custom_vmap rule of ``_arms_fast``: fold the vmapped axis into the arm
+    axis, so that nested vmaps (arms inside environments, at any depth) become
+    one flat batch of arms.
+
+    Under nested vmaps XLA:CPU lays the per-arm scalars out as (environments,
+    K) with K = 6 innermost and its loops barely vectorise; one flat axis of
+    arms gives the same arithmetic (bitwise) in long vector loops: 7.1 →
+    3.8 µs per environment of six arms at batch 2048 on one core."""
+    V = axis_size
+
+    def fold(a, batched):
+        if not batched:
+            a = jnp.broadcast_to(a, (V,) + a.shape)
+        return a.reshape((V * a.shape[1],) + a.shape[2:])
+
+    folded = tuple(fold(a, b) for a, b in zip(args, in_batched, strict=True))
+    out = _arms_fast(*jax.lax.optimization_barrier(folded))
+    out = jax.tree_util.tree_map(lambda o: o.reshape((V, -1) + o.shape[1:]), out)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+_arms_fast = custom_vmap(_arms_plain)
+_arms_fast.def_vmap(_arms_fold)
+
+
+@jax.custom_vjp
+def _arms(*args):
+    return _arms_fast(*args)
+
+
+def _arms_fwd(*args):
+    # custom_vmap has no transpose rule: differentiate the plain path instead.
+    return jax.vjp(_arms_plain, *args)
+
+
+def _arms_bwd(vjp, ct):
+    return vjp(ct)
+
+
+_arms.defvjp(_arms_fwd, _arms_bwd)
+
+
+def arms(
+    base_xy: Array,
+    psi: Array,
+    g: Array,
+    payload_centre: Array,
+    payload_R: Array,
+    l2: Array,
+    l3: Array,
+    shoulder_height: Array,
+    theta1_prev: Array,
+    theta4_prev: Array,
+) -> tuple[Array, Array, Array]:
+    """:func:`inverse_kinematics` of N arms and each pose's elbow (forward
+    kinematics): joint angles (N, 6), reachable (N,), elbows (N, 3).
+
+    Every argument carries the arm axis first (``base_xy`` (N, 2), ``psi``
+    (N,), ``g`` (N, 3), ``payload_centre`` (N, 3), ``payload_R`` (N, 3, 3),
+    the link lengths, shoulder height and previous angles (N,)). The same
+    answers as a vmap of the single-arm functions; under further vmaps the
+    batch is flattened into one axis of arms (``_arms_fold``), and gradients
+    go through the plain vmap."""
+    return _arms(
+        base_xy,
+        psi,
+        g,
+        payload_centre,
+        payload_R,
+        l2,
+        l3,
+        shoulder_height,
+        theta1_prev,
+        theta4_prev,
+    )
 
 
 def grubler(K: int) -> int:

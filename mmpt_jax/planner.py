@@ -143,28 +143,20 @@ def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta_prev, mas
     centre = jnp.concatenate([x_B, params.payload_height[None]])
     R = payload_rotation(psi_B, phi)
 
-    def one(xk, g_k, prev):
-        return kinematics.inverse_kinematics(
-            xk,
-            psi_B,
-            g_k,
-            centre,
-            R,
-            params.l2,
-            params.l3,
-            params.shoulder_height,
-            prev[0],
-            prev[3],
-        )
-
-    theta, reachable = jax.vmap(one)(x_k, g, theta_prev)
-    elbows = jax.vmap(
-        lambda xk, th: (
-            kinematics.forward_kinematics(
-                xk, psi_B, th, params.l2, params.l3, params.shoulder_height
-            ).elbow
-        )
-    )(x_k, theta)
+    K = x_k.shape[0]
+    per_arm = lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a))
+    theta, reachable, elbows = kinematics.arms(
+        x_k,
+        per_arm(psi_B),
+        g,
+        per_arm(centre),
+        per_arm(R),
+        per_arm(params.l2),
+        per_arm(params.l3),
+        per_arm(params.shoulder_height),
+        theta_prev[:, 0],
+        theta_prev[:, 3],
+    )
     theta = jnp.where(mask[:, None], theta, 0.0)
     return g, theta, reachable | ~mask, elbows
 

@@ -280,3 +280,44 @@ def test_arm_plane_keeps_its_side_when_the_grasp_passes_over_the_base():
     elbows, thetas = np.asarray(elbows), np.asarray(thetas)
     assert np.all(elbows[:, 1] < 0.0)  # the plane faces +y: the elbow stays at −y
     assert np.max(np.abs(np.diff(thetas[:, :3], axis=0))) < 0.1
+
+
+def test_arms_batch_fold_equals_plain_vmap_and_differentiates():
+    """kinematics.arms under nested vmaps (folded into one axis of arms by its
+    custom_vmap rule) gives the plain nested vmap's answers and gradients,
+    with some arguments unbatched at either level."""
+    rng = np.random.default_rng(11)
+    V, W, N = 5, 4, 25  # outer batch, inner batch, arms: V·W·N = N_SMALL
+    base_xy, psi, g, centre, R, prev = _cases(rng, V * W * N, 0.0, 3.5)
+    t4 = jnp.asarray(rng.uniform(-np.pi, np.pi, size=V * W * N), jnp.float32)
+    shape = lambda a: a.reshape((V, W, N) + a.shape[1:])
+    one = lambda a: jnp.broadcast_to(jnp.float32(a), (N,))
+    batched = tuple(map(shape, (base_xy, psi, g, centre, R, prev, t4)))
+
+    def call(fn, bxy, ps, gg, c, RR, t1, t4_, l2):
+        return fn(bxy, ps, gg, c, RR, l2, one(L3), one(H_S), t1, t4_)
+
+    plain = lambda *a: jax.vmap(kinematics._arms_one)(*a)
+    # l2 unbatched over the inner level, batched over the outer one.
+    l2 = jnp.full((V, N), L2, jnp.float32)
+    axes_in = (0, 0, 0, 0, 0, 0, 0, None)
+    nest = lambda fn: jax.vmap(jax.vmap(lambda *a: call(fn, *a), in_axes=axes_in))
+    got = jax.jit(nest(kinematics.arms))(*batched, l2)
+    want = jax.jit(nest(plain))(*batched, l2)
+    d_theta = np.asarray(jnp.angle(jnp.exp(1j * (got[0] - want[0]))))
+    assert np.max(np.abs(d_theta)) < 1e-5
+    np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
+    np.testing.assert_allclose(np.asarray(got[2]), np.asarray(want[2]), atol=1e-5)
+    jaxpr = str(jax.make_jaxpr(nest(kinematics.arms))(*batched, l2))
+    assert f"f32[{V * W * N},3,3]" in jaxpr  # the rule folded both levels into one axis
+
+    weights = jnp.asarray(rng.normal(size=6), jnp.float32)
+
+    def loss(fn, gg):
+        th, _, elbow = nest(fn)(*batched[:2], gg, *batched[3:], l2)
+        return jnp.sum(jnp.sin(th) @ weights) + jnp.sum(elbow)
+
+    g_got = jax.jit(jax.grad(lambda gg: loss(kinematics.arms, gg)))(batched[2])
+    g_want = jax.jit(jax.grad(lambda gg: loss(plain, gg)))(batched[2])
+    assert _all_finite(g_got)
+    np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_want), rtol=1e-4, atol=1e-4)
