@@ -235,9 +235,12 @@ def _arms_fold(axis_size: int, in_batched, *args):
     one flat batch of arms.
 
     Under nested vmaps XLA:CPU lays the per-arm scalars out as (environments,
-    K) with K = 6 innermost and its loops barely vectorise; one flat axis of
-    arms gives the same arithmetic (bitwise) in long vector loops: 7.1 →
-    3.8 µs per environment of six arms at batch 2048 on one core."""
+    K) with K = 6 innermost and its loops barely vectorise; over one flat axis
+    of arms the loops are long. Six arms per environment, batch 2048, one
+    core: nested 6.6 µs per environment, folded 5.1, the flat function on
+    flat inputs 3.8 (docs/performance.md). The planning step's outputs are
+    bitwise those of the nested vmap; in isolation XLA may round differently.
+    """
     V = axis_size
 
     def fold(a, batched):
@@ -246,6 +249,8 @@ def _arms_fold(axis_size: int, in_batched, *args):
         return a.reshape((V * a.shape[1],) + a.shape[2:])
 
     folded = tuple(fold(a, b) for a, b in zip(args, in_batched, strict=True))
+    # Materialise the folded inputs rather than fuse their broadcasts into
+    # every consumer (the arms layer 8.4 → 7.6 µs per environment, one run).
     out = _arms_fast(*jax.lax.optimization_barrier(folded))
     out = jax.tree_util.tree_map(lambda o: o.reshape((V, -1) + o.shape[1:]), out)
     return out, jax.tree_util.tree_map(lambda _: True, out)

@@ -297,7 +297,7 @@ def test_arms_batch_fold_equals_plain_vmap_and_differentiates():
     def call(fn, bxy, ps, gg, c, RR, t1, t4_, l2):
         return fn(bxy, ps, gg, c, RR, l2, one(L3), one(H_S), t1, t4_)
 
-    plain = lambda *a: jax.vmap(kinematics._arms_one)(*a)
+    plain = kinematics._arms_plain  # the same vmap, no custom batching rule
     # l2 unbatched over the inner level, batched over the outer one.
     l2 = jnp.full((V, N), L2, jnp.float32)
     axes_in = (0, 0, 0, 0, 0, 0, 0, None)
