@@ -11,6 +11,15 @@ unchanged (``docs/performance.md``). :func:`configure_cpu` adds
 ``XLA_FLAGS`` say nothing about it; importing :mod:`mmpt_jax` calls it. Older
 jaxlibs, which do not know the flag (XLA aborts on an unknown flag), are left
 alone.
+
+A single environment's products are small in another sense: XLA:CPU runs
+each on Eigen's intra-op thread pool, and handing a 26 × 26 by 26 × 2 product
+to the pool and waiting for it costs about 1.4 µs where the product itself
+takes 0.4 µs on the calling thread (``docs/performance.md``). A planning step
+makes about a hundred such products, so the single-environment step compiles
+with ``xla_cpu_multi_thread_eigen`` off (:func:`single_env_options`, used by
+:class:`mmpt_jax.realtime.RealtimeStep`). Batched steps keep the pool: their
+products are large, and one device's batch may use both cores.
 """
 
 from __future__ import annotations
@@ -43,6 +52,19 @@ def backend_started() -> bool:
         return bool(xla_bridge._backends)  # noqa: SLF001 - no public query exists
     except Exception:  # pragma: no cover - JAX internals moved
         return True
+
+
+def single_env_options(backend: str | None = None) -> dict[str, bool]:
+    """Compiler options for a single environment's step (module docstring):
+    Eigen's products on the calling thread, on the CPU backend and unless the
+    user's ``XLA_FLAGS`` choose ``xla_cpu_multi_thread_eigen`` themselves."""
+    import jax
+
+    if (backend or jax.default_backend()) != "cpu":
+        return {}
+    if "xla_cpu_multi_thread_eigen" in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    return {"xla_cpu_multi_thread_eigen": False}
 
 
 def configure_cpu() -> bool:

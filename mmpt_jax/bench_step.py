@@ -60,7 +60,8 @@ def _latency(params, calls: int, rounds: int = 5) -> dict:
 
     ``plan_step``: the jitted pytree function (65 arrays in, 64 out);
     ``realtime``: :class:`mmpt_jax.realtime.RealtimeStep`, the same step on
-    packed buffers. Each call's inputs are on the device and the clock stops
+    packed buffers, compiled with Eigen's products on the calling thread
+    (:func:`mmpt_jax._xla.single_env_options`). Each call's inputs are on the device and the clock stops
     when its new state is ready. The two are timed in alternating rounds (the
     VM's speed drifts within minutes), ``calls`` samples each."""
     import jax
@@ -316,7 +317,8 @@ def markdown(rep: dict) -> str:
         "",
         "The jitted step of one environment, inputs on the device, until its new "
         "state is ready. `plan_step`: the pytree function (65 arrays in, 64 out); "
-        "`realtime`: `RealtimeStep`, the same step on packed buffers (one per dtype). "
+        "`realtime`: `RealtimeStep`, the same step on packed buffers (one per dtype), "
+        "its matrix products on the calling thread (`xla_cpu_multi_thread_eigen` off). "
         "The pinned rows ran in a fresh process pinned to one CPU core, as a real-time "
         "controller is deployed. Reference planner (NumPy + OSQP + SciPy): "
         f"{rep['reference_steps_per_s']:.0f} steps/s.",

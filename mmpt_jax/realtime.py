@@ -12,12 +12,15 @@ with each of the four pytrees (parameters, environment, state, record)
 packed into one flat buffer per dtype (float32, int32, bool): three or fewer
 arrays in and out per pytree. Unpacking is slicing inside the compiled
 program, so it fuses into the consumers; packing the outputs is one
-concatenation per dtype.
+concatenation per dtype. The step compiles with Eigen's matrix products on
+the calling thread (:func:`mmpt_jax._xla.single_env_options`): for one
+environment they are too small for a thread pool.
 
 Nothing else changes: the step computes exactly what ``plan_step`` computes
-(tests/test_realtime.py compares the two), and :meth:`RealtimeStep.record`
-gives the record back as a :class:`~mmpt_jax.planner.Record` of NumPy views
-of the returned buffers. ``mmpt bench step`` times both calls side by side
+when compiled with the same options (tests/test_realtime.py compares the two
+bitwise, and with the default options within float rounding), and
+:meth:`RealtimeStep.record` gives the record back as a
+:class:`~mmpt_jax.planner.Record` of NumPy views of the returned buffers. ``mmpt bench step`` times both calls side by side
 (``docs/performance.md``).
 
 Typical use::
@@ -38,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax import planner
+from mmpt_jax import _xla, planner
 
 Array = Any
 
@@ -140,7 +143,7 @@ class RealtimeStep:
     dtypes and the static Dims); the step is compiled here. Call it with the
     buffers of :meth:`pack_params`, :meth:`pack_env` and :meth:`pack_state`;
     it returns the new state's buffers (feed them to the next call) and the
-    record's."""
+    record's. ``compiler_options`` are the options the step compiled with."""
 
     def __init__(self, params, env, state):
         self.params_layout = Layout.of(params)
@@ -150,7 +153,8 @@ class RealtimeStep:
         if Layout.of(new) != self.state_layout:  # pragma: no cover - plan_step's contract
             raise AssertionError("plan_step changed the state's layout")
         self.record_layout = Layout.of(record)
-        self._step = jax.jit(self._packed)
+        self.compiler_options = _xla.single_env_options()
+        self._step = jax.jit(self._packed, compiler_options=self.compiler_options)
         self._step.lower(
             self.pack_params(params), self.pack_env(env), self.pack_state(state)
         ).compile()

@@ -14,6 +14,8 @@ from mmpt_jax.realtime import Layout, RealtimeStep
 from mmpt_jax.types import make_env
 
 STEP_1 = jax.jit(planner.plan_step)  # tests/test_planner.py compiles the same program
+# The options RealtimeStep compiles with (Eigen's products on the calling thread).
+STEP_1_SINGLE = jax.jit(planner.plan_step, compiler_options=_xla.single_env_options())
 
 
 def _leaves_equal(a, b):
@@ -37,15 +39,39 @@ def case():
     return params, env, state, RealtimeStep(params, env, state)
 
 
+def _leaves_close(a, b):
+    """Float leaves within float rounding of products summed in another order
+    (the QPs' residuals and duals move most, ~5e-4 relative); others equal."""
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=2e-3, atol=1e-4)
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
 def test_realtime_step_equals_plan_step_over_a_closed_loop(case):
+    """Bitwise plan_step compiled with RealtimeStep's options; within float
+    rounding plan_step with the default options."""
     params, env, state, rt = case
+    assert rt.compiler_options == _xla.single_env_options()
     p, s_b = rt.pack_params(params), rt.pack_state(state)
-    s = state
+    s = s_default = state
+    differs = False
     for _ in range(4):  # the packed state feeds the next call, as in a controller
-        s, rec = STEP_1(params, env, s)
+        s, rec = STEP_1_SINGLE(params, env, s)
+        s_default, rec_default = STEP_1(params, env, s_default)
         s_b, r_b = rt(p, rt.pack_env(env), s_b)
         _leaves_equal(rt.state(s_b), s)
         _leaves_equal(rt.record(r_b), rec)
+        _leaves_close(rt.state(s_b), s_default)
+        _leaves_close(rt.record(r_b), rec_default)
+        differs = differs or not all(
+            np.array_equal(x, y)
+            for x, y in zip(jax.tree_util.tree_leaves(rec), jax.tree_util.tree_leaves(rec_default))
+        )
+    # The options reach the compiler: the products' rounding differs somewhere.
+    assert differs or not rt.compiler_options
     assert isinstance(rt.record(r_b), planner.Record)
     assert int(rt.state(s_b).step) == 4
 
@@ -105,6 +131,14 @@ def test_ynn_fusions_are_off_in_this_process():
     hlo = f.lower(jnp.ones((26, 26)), jnp.ones((26, 2))).compile().as_text()
     if _xla._jaxlib_version() >= _xla._MIN_JAXLIB:
         assert "__ynn_fusion" not in hlo  # the fusion kind YNNPACK's calls have
+
+
+def test_single_env_options_run_products_on_the_calling_thread(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert _xla.single_env_options("cpu") == {"xla_cpu_multi_thread_eigen": False}
+    assert _xla.single_env_options("gpu") == {}  # a CPU setting only
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+    assert _xla.single_env_options("cpu") == {}  # the user's own choice stays
 
 
 def test_configure_cpu_respects_the_user_and_old_jaxlibs(monkeypatch):
