@@ -61,9 +61,10 @@ def _latency(params, calls: int, rounds: int = 5) -> dict:
     ``plan_step``: the jitted pytree function (65 arrays in, 64 out);
     ``realtime``: :class:`mmpt_jax.realtime.RealtimeStep`, the same step on
     packed buffers, compiled with Eigen's products on the calling thread
-    (:func:`mmpt_jax._xla.single_env_options`). Each call's inputs are on the device and the clock stops
-    when its new state is ready. The two are timed in alternating rounds (the
-    VM's speed drifts within minutes), ``calls`` samples each."""
+    (:func:`mmpt_jax._xla.single_env_options`). Each call's inputs are on
+    the device and the clock stops when its new state is ready. The two are
+    timed in alternating rounds (the VM's speed drifts within minutes),
+    ``calls`` samples each."""
     import jax
 
     from mmpt_jax import planner

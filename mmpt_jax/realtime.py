@@ -20,8 +20,8 @@ Nothing else changes: the step computes exactly what ``plan_step`` computes
 when compiled with the same options (tests/test_realtime.py compares the two
 bitwise, and with the default options within float rounding), and
 :meth:`RealtimeStep.record` gives the record back as a
-:class:`~mmpt_jax.planner.Record` of NumPy views of the returned buffers. ``mmpt bench step`` times both calls side by side
-(``docs/performance.md``).
+:class:`~mmpt_jax.planner.Record` of NumPy views of the returned buffers.
+``mmpt bench step`` times both calls side by side (``docs/performance.md``).
 
 Typical use::
 

@@ -66,10 +66,9 @@ def test_realtime_step_equals_plan_step_over_a_closed_loop(case):
         _leaves_equal(rt.record(r_b), rec)
         _leaves_close(rt.state(s_b), s_default)
         _leaves_close(rt.record(r_b), rec_default)
-        differs = differs or not all(
-            np.array_equal(x, y)
-            for x, y in zip(jax.tree_util.tree_leaves(rec), jax.tree_util.tree_leaves(rec_default))
-        )
+        leaves = jax.tree_util.tree_leaves
+        pairs = zip(leaves(rec), leaves(rec_default), strict=True)
+        differs = differs or not all(np.array_equal(x, y) for x, y in pairs)
     # The options reach the compiler: the products' rounding differs somewhere.
     assert differs or not rt.compiler_options
     assert isinstance(rt.record(r_b), planner.Record)
