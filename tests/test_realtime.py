@@ -27,15 +27,30 @@ def _leaves_equal(a, b):
         np.testing.assert_array_equal(x, y)
 
 
-@pytest.fixture(scope="module")
-def case():
+def _case_inputs():
     """Paper parameters, a 4-robot environment in a 6-robot padding (masked
-    robots), a static and a moving obstacle, and the compiled RealtimeStep."""
+    robots), a static and a moving obstacle."""
     params = Params().as_arrays()
     env = make_env(
         params.dims, (6.0, 2.0), 4, [((3.0, 3.5), 0.5)], [((4.0, -1.0), (-0.3, 0.2), 0.4)]
     )
-    state = planner.initial_state(params, env, jnp.zeros(2), 0.3)
+    return params, env, planner.initial_state(params, env, jnp.zeros(2), 0.3)
+
+
+def _compile_option_programs(tmp):
+    """Compile RealtimeStep and STEP_1_SINGLE for the case (an AHEAD setup: the
+    session's persistent compilation cache then holds both programs)."""
+    params, env, state = _case_inputs()
+    RealtimeStep(params, env, state)
+    STEP_1_SINGLE.lower(params, env, state).compile()
+    return True
+
+
+@pytest.fixture(scope="module")
+def case(ahead):
+    """The case's inputs and its compiled RealtimeStep."""
+    ahead(_compile_option_programs)
+    params, env, state = _case_inputs()
     return params, env, state, RealtimeStep(params, env, state)
 
 
@@ -168,7 +183,7 @@ def _pinned_worker_run(tmp):
     return bench_step._latency_pinned(calls=5)  # noqa: SLF001
 
 
-AHEAD = (_pinned_worker_run,)
+AHEAD = (_compile_option_programs, _pinned_worker_run)
 
 
 def test_bench_step_times_both_calls_in_a_pinned_process(ahead):
