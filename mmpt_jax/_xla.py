@@ -14,8 +14,8 @@ alone.
 
 A single environment's products are small in another sense: XLA:CPU runs
 each on Eigen's intra-op thread pool, and handing a 26 × 26 by 26 × 2 product
-to the pool and waiting for it costs about 1.4 µs where the product itself
-takes 0.4 µs on the calling thread (``docs/performance.md``). A planning step
+to the pool and waiting for it costs about 1.5 µs where the product itself
+takes 0.5 µs on the calling thread (``docs/performance.md``). A planning step
 makes about a hundred such products, so the single-environment step compiles
 with ``xla_cpu_multi_thread_eigen`` off (:func:`single_env_options`, used by
 :class:`mmpt_jax.realtime.RealtimeStep`). Batched steps keep the pool: their
