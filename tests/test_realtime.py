@@ -72,7 +72,7 @@ def test_realtime_step_equals_plan_step_over_a_closed_loop(case):
     assert rt.compiler_options == _xla.single_env_options()
     p, s_b = rt.pack_params(params), rt.pack_state(state)
     s = s_default = state
-    differs = False
+    differs, leaves = False, jax.tree_util.tree_leaves
     for _ in range(4):  # the packed state feeds the next call, as in a controller
         s, rec = STEP_1_SINGLE(params, env, s)
         s_default, rec_default = STEP_1(params, env, s_default)
@@ -81,7 +81,6 @@ def test_realtime_step_equals_plan_step_over_a_closed_loop(case):
         _leaves_equal(rt.record(r_b), rec)
         _leaves_close(rt.state(s_b), s_default)
         _leaves_close(rt.record(r_b), rec_default)
-        leaves = jax.tree_util.tree_leaves
         pairs = zip(leaves(rec), leaves(rec_default), strict=True)
         differs = differs or not all(np.array_equal(x, y) for x, y in pairs)
     # The options reach the compiler: the products' rounding differs somewhere.
