@@ -97,12 +97,17 @@ def time_call(fn, *args, repeats: int = 5, block=None) -> float:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file and a rename."""
+    """Write ``text`` (UTF-8) to ``path`` via a temporary file and a rename;
+    the temporary file is removed if either fails."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def markdown_table(rows: list[dict], columns: list[tuple[str, str]]) -> str:

@@ -50,6 +50,12 @@ def _tune(args: argparse.Namespace, rest: list[str]) -> int:
     return tune.main(rest)
 
 
+def _fidelity(args: argparse.Namespace, rest: list[str]) -> int:
+    from mmpt_jax import fidelity
+
+    return fidelity.main(rest)
+
+
 SUBCOMMANDS = {
     "simulate": (
         _simulate,
@@ -58,6 +64,7 @@ SUBCOMMANDS = {
     "sweep": (_sweep, "run a parameter sweep (SWEEP.toml) over randomised environments"),
     "report": (_report, "rebuild a sweep's report.md and plots from its stored cells"),
     "tune": (_tune, "tune the planner's weights by gradient descent through the closed loop"),
+    "fidelity": (_fidelity, "the paper's claims beside one simulate run, as docs/fidelity.md"),
 }
 
 

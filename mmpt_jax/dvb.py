@@ -118,10 +118,22 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
         x_n, fp_n, t_n = inputs
         w = carry[3]
         r_n = half_diagonal(sys.l_B, w)
-        r_sys = jnp.maximum(r_n, r_arm)  # the system's radius for the fields
+        # the system's radius for the fields (docs/model.md, "The arms' reach")
+        r_sys = jnp.maximum(r_n, params.arm_reach_fields * r_arm)
         dyn_c = env.dyn_p + t_n * env.dyn_v  # constant-velocity forecast
         f_dyn = fields.obstacle_field(
             x_n, dyn_c, env.dyn_r, env.dyn_mask, r_sys, params.delta, F_max
+        ) + fields.dynamic_tangent_field(
+            x_n,
+            dyn_c,
+            env.dyn_v,
+            env.dyn_r,
+            env.dyn_mask,
+            env.target,
+            r_sys,
+            params.delta,
+            params.k_dyn_tangent,
+            F_max,
         )
         f_sta = fields.obstacle_field(x_n, sc, sr, sm, r_sys, params.delta, F_max)
         f_ang = fields.approach_angle_field(
@@ -139,11 +151,19 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
         # body avoids reductions over length-2 axes (one XLA kernel each)
         rep = f_dyn + f_sta + f_ang
         rep_x, rep_y = safe.clamp_norm_xy(rep[0], rep[1], F_max)
+        keep = 1.0 - params.field_filter * params.kappa  # docs/model.md, "Fields"
         f_x, f_y = safe.clamp_norm_xy(
-            rep_x + params.kappa * fp_n[0], rep_y + params.kappa * fp_n[1], F_max
+            keep * rep_x + params.kappa * fp_n[0], keep * rep_y + params.kappa * fp_n[1], F_max
         )
-        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, F_max)
-        w_next = w - params.k_s * safe.norm_xy(f_x, f_y) + params.k_e * f_e
+        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, F_max, params.expansion_reach)
+        # The shrink rate: the paper's ‖f(n)‖, or the obstacle field alone
+        # (docs/model.md, "Deformation").
+        obs = f_dyn + f_sta
+        obs_x, obs_y = safe.clamp_norm_xy(obs[0], obs[1], F_max)
+        drive = params.shrink_total * safe.norm_xy(f_x, f_y) + (
+            1.0 - params.shrink_total
+        ) * safe.norm_xy(obs_x, obs_y)
+        w_next = w - params.k_s * drive + params.k_e * f_e
         w_next = jnp.clip(w_next, sys.w_min, sys.w_max)
         # one vector [f_x, f_y, f_e, w_B(n+1)], carried and returned: the
         # scalar chain then compiles to one kernel (separate outputs would
@@ -184,19 +204,72 @@ def yaw_step(params: Params, psi, psi_TB):
     return jnp.clip(params.yaw_gain * safe.wrap(psi_TB - psi), -lim, lim)
 
 
-def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0) -> qp.QP:
+def safe_boxes(params: Params, env: Env, centres, rho, goal, x_lo, x_hi):
+    """Per-step boxes for the centroid that keep the system off the static obstacles.
+
+    ``centres`` (N, 2): the previous plan's positions for the same times as the
+    QP's states x_B(1..N); ``rho`` (N,): the system's radius at those steps
+    (``max(r_B(n), r_arm)``); ``goal`` (2,): where the DVB heads (the target).
+    Obstacle i, with inflated radius ``R_i = rho + radius_i + obstacle_margin``,
+    cuts the box along one world axis, at ``S_i ∓ R_i``: every point of the box
+    then keeps a distance ≥ R_i from S_i along that axis, so ≥ R_i in the
+    plane. Of the two axes, those whose cut keeps the centre are candidates,
+    and the one that leaves more of the segment from the centre towards the
+    goal is taken (so a gate's obstacles cut sideways, not across the way
+    through). Where neither axis keeps the centre (the system is already
+    within R_i of the obstacle along both), the box is cut at the centre
+    itself along the axis of larger separation: no closer along that axis.
+    Every cut keeps the centre, so the box is never empty; the boxes are plain
+    state bounds, so the QP's A (and its factorisation) stays shared
+    (docs/model.md, "Static obstacles as constraints").
+    """
+    R = rho[:, None] + env.static_r[None, :] + params.obstacle_margin  # (N, M)
+    c = centres[:, None, :]  # (N, 1, 2)
+    S = env.static_c[None, :, :]  # (1, M, 2)
+    delta = S - c
+    plus = delta > 0.0  # the obstacle lies on the + side of the centre, per axis
+    bound = jnp.where(plus, S - R[..., None], S + R[..., None])  # (N, M, 2)
+    keeps = jnp.abs(delta) >= R[..., None]
+    # share of the segment centre -> goal on the kept side of each cut
+    to_goal = goal - c
+    crossing = jnp.where(plus, goal > bound, goal < bound)
+    share = jnp.where(
+        crossing, safe.divide(bound - c, jnp.where(jnp.abs(to_goal) > 1e-9, to_goal, 1e-9)), 1.0
+    )
+    score = jnp.where(keeps, share, -1.0 - jnp.abs(delta) / (1.0 + jnp.abs(delta)))
+    use_x = score[..., 0] >= score[..., 1]
+    bound = jnp.where(keeps, bound, c)
+    big = jnp.asarray(jnp.inf, centres.dtype)
+    real = env.static_mask[None, :]
+
+    def cut(sel, a):
+        use = sel & real
+        hi = jnp.min(jnp.where(use & plus[..., a], bound[..., a], big), axis=1)
+        lo = jnp.max(jnp.where(use & ~plus[..., a], bound[..., a], -big), axis=1)
+        return lo, hi
+
+    lo_x, hi_x = cut(use_x, 0)
+    lo_y, hi_y = cut(~use_x, 1)
+    lo = jnp.maximum(jnp.stack([lo_x, lo_y], axis=-1), x_lo)
+    hi = jnp.minimum(jnp.stack([hi_x, hi_y], axis=-1), x_hi)
+    return lo, jnp.maximum(hi, lo)
+
+
+def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
     """§2.4: the condensed DVB MPC for controls u_B(0..H).
 
     The centroid's bounds are the workspace shrunk by ``margin`` (the planner
     passes r_max, so that the whole DVB, and with it every base's region,
-    stays inside the workspace).
+    stays inside the workspace), intersected with ``box`` (per-step lo, hi
+    (H+1, 2), :func:`safe_boxes`) where given.
     """
     n = H + 1
     m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
     ref = jnp.broadcast_to(x_Bd, (n, 2))
     ws = params.workspace - margin
     u_lo, u_hi = control_bounds(params, f)
-    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, -ws, ws)
+    x_lo, x_hi = (-ws, ws) if box is None else box
+    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, x_lo, x_hi)
 
 
 def control_bounds(params: Params, f):
@@ -214,11 +287,19 @@ def control_bounds(params: Params, f):
 
 
 def solve_dvb(
-    params: Params, dims: Dims, x0, x_Bd, f, warm: QPWarm, settings: qp.Settings, margin=0.0
+    params: Params,
+    dims: Dims,
+    x0,
+    x_Bd,
+    f,
+    warm: QPWarm,
+    settings: qp.Settings,
+    margin=0.0,
+    box=None,
 ):
     """Solve the DVB QP; on infeasibility keep the clamped least-violation u."""
     H = dims.horizon
-    problem = dvb_qp(params, H, x0, x_Bd, f, margin)
+    problem = dvb_qp(params, H, x0, x_Bd, f, margin, box)
     sol = qp.solve(problem, settings, warm_start=_warm(warm))
     u_lo, u_hi = control_bounds(params, f)
     u = jnp.clip(sol.x.reshape(H + 1, 2), u_lo, u_hi)
@@ -240,14 +321,26 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     f, f_dyn, f_sta, f_ang, f_e, w = horizon_fields(
         params, sys, env, x_plan, state.f_prev, state.w_B, H, r_arm
     )
+    box = plan_boxes(params, sys, env, x_plan, w, r_arm)
     u, x_next, sol = solve_dvb(
-        params, dims, state.x_B, x_Bd, f, state.dvb_warm, settings, sys.r_max
+        params, dims, state.x_B, x_Bd, f, state.dvb_warm, settings, sys.r_max, box
     )
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)
     r = half_diagonal(sys.l_B, w)
     plan = DVBPlan(x_Bd, psi_TB, x, u, f, f_dyn, f_sta, f_ang, f_e, w, r, psi, sol.info)
     return plan, QPWarm(sol.x, sol.z, sol.y)
+
+
+def plan_boxes(params: Params, sys: System, env: Env, x_plan, w, r_arm):
+    """The safe boxes of x_B(1..H+1) around the previous plan (:func:`safe_boxes`),
+    or the workspace alone where ``params.safe_box`` is off (the paper)."""
+    ws = params.workspace - sys.r_max
+    centres = jnp.concatenate([x_plan[1:], x_plan[-1:]])
+    rho = jnp.maximum(half_diagonal(sys.l_B, w[1:]), params.arm_reach_fields * r_arm)
+    lo, hi = safe_boxes(params, env, centres, rho, env.target, -ws, ws)
+    on = params.safe_box > 0.5
+    return jnp.where(on, lo, -ws), jnp.where(on, hi, ws)
 
 
 def execute_dvb(params: Params, state: State, plan: DVBPlan):

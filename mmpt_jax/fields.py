@@ -213,19 +213,65 @@ def approach_angle_combine(f: Array, side: Array, left_x: Array, left_y: Array) 
     return jnp.stack([s * left_x, s * left_y], axis=-1)
 
 
-def expansion_field(r_B: ArrayLike, r_min: ArrayLike, r_max: ArrayLike, F_max: ArrayLike) -> Array:
-    """SPEC §2.3 expansion field ``f_e = F(r_B)`` with ``d_min = r_min``, ``d_max = r_max``."""
-    return magnitude(r_B, r_min, r_max, F_max)
+def expansion_field(
+    r_B: ArrayLike, r_min: ArrayLike, r_max: ArrayLike, F_max: ArrayLike, reach: ArrayLike = 0.0
+) -> Array:
+    """Expansion field ``f_e = F(r_B)`` with ``d_min = r_min``, ``d_max = r_max + reach``.
+
+    ``reach = 0`` is the paper's literal range, whose field vanishes (cubically)
+    at r_max, so the DVB never quite regains its full size; a positive reach
+    keeps ``f_e(r_max) > 0`` and the width recursion's clip at ``w_max``
+    completes the expansion (docs/model.md, "Deformation").
+    """
+    return magnitude(r_B, r_min, r_max + reach, F_max)
 
 
 def total_field(f_dyn: Array, f_sta: Array, f_ang: Array, F_max: ArrayLike) -> Array:
-    """SPEC §2.2 ``f_rep = f_dyn + f_sta + f_ang``, clamped to norm ``F_max``."""
+    """``f_rep = f_dyn + f_sta + f_ang``, clamped to norm ``F_max`` (docs/model.md, "Fields")."""
     return safe.clamp_norm(f_dyn + f_sta + f_ang, F_max)
 
 
-def smooth(f_rep: Array, f_prev: Array, kappa: ArrayLike, F_max: ArrayLike) -> Array:
-    """SPEC §2.2 κ smoothing: ``clamp(f_rep + κ f_prev, F_max)``."""
-    return safe.clamp_norm(f_rep + kappa * f_prev, F_max)
+def smooth(
+    f_rep: Array, f_prev: Array, kappa: ArrayLike, F_max: ArrayLike, gain: ArrayLike = 0.0
+) -> Array:
+    """κ smoothing ``clamp((1 − gain·κ) f_rep + κ f_prev, F_max)``.
+
+    ``gain = 0`` is the paper's literal ``f_rep + κ f_prev``, which doubles a
+    steady field (its DC gain is 1/(1 − κ)); ``gain = 1`` is the unit-gain
+    low-pass filter ``(1 − κ) f_rep + κ f_prev`` (docs/model.md, "Fields").
+    """
+    return safe.clamp_norm((1.0 - gain * kappa) * f_rep + kappa * f_prev, F_max)
+
+
+def dynamic_tangent_field(
+    x: Array,
+    centres: Array,
+    velocities: Array,
+    radii: Array,
+    mask: Array,
+    x_T: Array,
+    r_B: ArrayLike,
+    delta: ArrayLike,
+    gain: ArrayLike,
+    F_max: ArrayLike,
+) -> Array:
+    """Tangential part of the dynamic-obstacle field: go around, behind it, shape (2,).
+
+    For each real moving obstacle ahead of the DVB (on the target's side,
+    ``(D_i − x)·(x_T − x) > 0``): magnitude ``gain · F(d_i)`` (the radial
+    field's), direction perpendicular to ``β_i`` on the side opposite to the
+    obstacle's velocity, so the DVB passes behind it instead of being held
+    in place by a radial push that cancels its control (docs/model.md,
+    "Fields"). An obstacle at rest is passed counter-clockwise.
+    """
+    d, b_x, b_y = obstacle_geometry(x, centres, mask)
+    f = obstacle_magnitudes(d, radii, mask, r_B, delta, F_max)
+    t_x, t_y = -b_y, b_x  # β turned counter-clockwise
+    along = t_x * velocities[:, 0] + t_y * velocities[:, 1]
+    side = jnp.where(along > 0.0, -1.0, 1.0)
+    ahead = (centres[:, 0] - x[0]) * (x_T[0] - x[0]) + (centres[:, 1] - x[1]) * (x_T[1] - x[1])
+    f = jnp.where(ahead > 0.0, gain * f * side, 0.0)
+    return combine(f, t_x, t_y)
 
 
 def elbow_repulsion(

@@ -131,13 +131,21 @@ def _miss(v: Array, az: Array, p: Array, l2: ArrayLike, l3: ArrayLike) -> Array:
     return safe.norm(jnp.stack([lateral, radial]))
 
 
-def _wrist_angles(F: Array, e: Array, x_ref: Array, theta4_prev=None):
-    """theta4, theta5 (spherical angles of e in F) and theta6 (tool x towards x_ref).
+def _wrist_angles(F: Array, e: Array, x_ref: Array, theta4_prev=None, theta6_prev=None, step=None):
+    """theta4, theta5 (spherical angles of e in F), theta6 (tool x towards x_ref)
+    and the wrist's orientation error (rad).
 
     With ``theta4_prev`` the wrist stays on the branch nearer it ((θ4, θ5) and
     (θ4 + π, −θ5) give the same approach), and near the wrist singularity
     (|θ5| < ``THETA5_HOLD``, where θ4 is undefined) θ4 blends to its previous
-    value and θ6 takes up the twist, so the wrist does not spin.
+    value and θ6 takes up the twist. With ``step`` (the largest change of θ4
+    and θ6 in one step, ``wrist_rate_max · dt``) both are rate limited: θ4
+    moves at most ``step`` towards its target, θ5 is then the polar angle in
+    that azimuth's plane nearest the approach direction, and θ6 moves at most
+    ``step`` towards the twist that aligns the tool; what the limits leave
+    undone is the returned orientation error, the rotation angle between the
+    wrist's frame and the exact one (docs/model.md, "Kinematics"). A step of
+    π or more limits nothing.
     """
     e_f = F.T @ e
     theta5 = safe.atan2(safe.norm(e_f[1:]), e_f[0])
@@ -150,7 +158,22 @@ def _wrist_angles(F: Array, e: Array, x_ref: Array, theta4_prev=None):
         theta4 = safe.wrap(theta4_prev + w * safe.wrap(theta4 - theta4_prev))
     R45 = F @ _rot_x(theta4) @ _rot_z(theta5)
     theta6 = safe.atan2(x_ref @ R45[:, 2], x_ref @ R45[:, 1])
-    return theta4, theta5, theta6
+    if step is None or theta6_prev is None:
+        return theta4, theta5, theta6, jnp.zeros_like(theta4)
+    limited = step < jnp.pi
+    d4 = safe.wrap(theta4 - theta4_prev)
+    theta4_l = safe.wrap(theta4_prev + jnp.clip(d4, -step, step))
+    c4, s4 = jnp.cos(theta4_l), jnp.sin(theta4_l)
+    theta5_l = safe.atan2(e_f[1] * c4 + e_f[2] * s4, e_f[0])
+    R45_l = F @ _rot_x(theta4_l) @ _rot_z(theta5_l)
+    theta6_t = safe.atan2(x_ref @ R45_l[:, 2], x_ref @ R45_l[:, 1])
+    theta6_l = safe.wrap(theta6_prev + jnp.clip(safe.wrap(theta6_t - theta6_prev), -step, step))
+    exact = _rot_x(theta4) @ _rot_z(theta5) @ _rot_x(theta6)
+    got = _rot_x(theta4_l) @ _rot_z(theta5_l) @ _rot_x(theta6_l)
+    cos_err = 0.5 * (jnp.sum(exact * got) - 1.0)
+    err = jnp.where(limited, safe.acos(cos_err), 0.0)
+    pick = lambda a, b: jnp.where(limited, a, b)
+    return pick(theta4_l, theta4), pick(theta5_l, theta5), pick(theta6_l, theta6), err
 
 
 def _tool_x(e: Array, payload_R: Array) -> Array:
@@ -161,7 +184,14 @@ def _tool_x(e: Array, payload_R: Array) -> Array:
     return safe.normalize(jnp.where(safe.norm(x_proj) > 1e-3, x_proj, y_proj))
 
 
-def inverse_kinematics(
+def inverse_kinematics(*args, **kwargs) -> tuple[Array, Array]:
+    """SPEC §2.9 joint angles (6,) reaching g, and whether that pose reaches it:
+    :func:`inverse_kinematics_wrist` without the wrist's orientation error."""
+    theta, reachable, _ = inverse_kinematics_wrist(*args, **kwargs)
+    return theta, reachable
+
+
+def inverse_kinematics_wrist(
     base_xy: Array,
     psi: ArrayLike,
     g: Array,
@@ -172,8 +202,11 @@ def inverse_kinematics(
     shoulder_height: ArrayLike,
     theta1_prev: ArrayLike | None = None,
     theta4_prev: ArrayLike | None = None,
-) -> tuple[Array, Array]:
-    """SPEC §2.9 joint angles (6,) reaching g, and whether that pose reaches it.
+    theta6_prev: ArrayLike | None = None,
+    wrist_step: ArrayLike | None = None,
+) -> tuple[Array, Array, Array]:
+    """SPEC §2.9 joint angles (6,) reaching g, whether that pose reaches it, and
+    the wrist's orientation error.
 
     Unreachable g (outside ``|l2 − l3| ≤ ‖g − m1‖ ≤ l2 + l3``): the cosine is
     clamped and the arm points stretched / folded towards g. With
@@ -183,6 +216,8 @@ def inverse_kinematics(
     it at ρ = 0) and the arm reaches the nearest point of its plane;
     ``reachable`` is False whenever the returned pose misses g by more than
     ``REACH_TOL`` (computed analytically: out-of-plane and radial miss).
+    With ``theta6_prev`` and ``wrist_step`` the wrist is rate limited
+    (``_wrist_angles``); the third answer is its orientation error (rad).
     """
     v = g - _shoulder(base_xy, shoulder_height)
     rho = safe.norm(v[:2])
@@ -192,9 +227,11 @@ def inverse_kinematics(
     theta2, theta3 = _planar(p, v[2], l2, l3)
     F = _arm_frame(psi, theta1, theta2 + theta3)
     e = safe.normalize(payload_centre - g)
-    theta4, theta5, theta6 = _wrist_angles(F, e, _tool_x(e, payload_R), theta4_prev)
+    theta4, theta5, theta6, err = _wrist_angles(
+        F, e, _tool_x(e, payload_R), theta4_prev, theta6_prev, wrist_step
+    )
     theta = jnp.stack([theta1, theta2, theta3, theta4, theta5, theta6])
-    return theta, _miss(v, az, p, l2, l3) <= REACH_TOL
+    return theta, _miss(v, az, p, l2, l3) <= REACH_TOL, err
 
 
 def forward_kinematics(
@@ -215,12 +252,14 @@ def forward_kinematics(
     return ArmPose(shoulder, elbow, wrist, R_ee, F)
 
 
-def _arms_one(base_xy, psi, g, centre, R, l2, l3, h, theta1_prev, theta4_prev):
-    theta, reachable = inverse_kinematics(
-        base_xy, psi, g, centre, R, l2, l3, h, theta1_prev, theta4_prev
+def _arms_one(
+    base_xy, psi, g, centre, R, l2, l3, h, theta1_prev, theta4_prev, theta6_prev, wrist_step
+):
+    theta, reachable, err = inverse_kinematics_wrist(
+        base_xy, psi, g, centre, R, l2, l3, h, theta1_prev, theta4_prev, theta6_prev, wrist_step
     )
     elbow = forward_kinematics(base_xy, psi, theta, l2, l3, h).elbow
-    return theta, reachable, elbow
+    return theta, reachable, elbow, err
 
 
 # Enclosing vmaps (environments) folded into one flat axis of arms: the
@@ -241,9 +280,12 @@ def arms(
     shoulder_height: Array,
     theta1_prev: Array,
     theta4_prev: Array,
-) -> tuple[Array, Array, Array]:
+    theta6_prev: Array,
+    wrist_step: Array,
+) -> tuple[Array, Array, Array, Array]:
     """:func:`inverse_kinematics` of N arms and each pose's elbow (forward
-    kinematics): joint angles (N, 6), reachable (N,), elbows (N, 3).
+    kinematics): joint angles (N, 6), reachable (N,), elbows (N, 3), wrist
+    orientation errors (N,).
 
     Every argument carries the arm axis first (``base_xy`` (N, 2), ``psi``
     (N,), ``g`` (N, 3), ``payload_centre`` (N, 3), ``payload_R`` (N, 3, 3),
@@ -262,6 +304,8 @@ def arms(
         shoulder_height,
         theta1_prev,
         theta4_prev,
+        theta6_prev,
+        wrist_step,
     )
 
 

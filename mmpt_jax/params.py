@@ -70,6 +70,10 @@ class Params:
     dvb_u_max: float = _p(2.0, "DVB control limit per axis (m/s)")
     dvb_v_max: float = _p(1.5, "DVB executed velocity limit |u_B + f| per axis (m/s)")
     workspace: float = _p(30.0, "workspace half-size: [-w, w]^2 (m)")
+    safe_box: float = _p(
+        0.0, "static obstacles as hard state bounds (a safe box per step) in the DVB QP (1); 0 = paper"
+    )
+    obstacle_margin: float = _p(0.1, "safe-box clearance margin beyond the system's radius (m)")
     position_gain: float = _p(1.0, "executed DVB position P-gain (1/step)")
     yaw_gain: float = _p(0.5, "executed DVB yaw P-gain (1/step)")
     yaw_rate_max: float = _p(1.0, "DVB yaw rate limit (rad/s)")
@@ -81,9 +85,24 @@ class Params:
     k_ang: float = _p(0.3, "approach-angle force gain")
     delta_ang: float = _p(0.5, "approach-angle range (rad)")
     target_radius: float = _p(0.3, "radius of the target as an obstacle (m)")
+    field_filter: float = _p(
+        1.0, "kappa filter gain: 1 = unit gain (1-kappa) f_rep + kappa f_prev, 0 = paper's f_rep + kappa f_prev"
+    )
+    arm_reach_fields: float = _p(
+        1.0, "obstacle fields see the arms' reach: radius max(r_B, r_arm) (1) or r_B (0 = paper)"
+    )
+    k_dyn_tangent: float = _p(
+        0.5, "tangential gain of the dynamic-obstacle field (pass behind it); 0 = paper"
+    )
     # deformation (§2.3)
     k_s: float = _p(0.05, "DVB shrink gain (s)")
     k_e: float = _p(0.02, "DVB expansion gain (s)")
+    expansion_reach: float = _p(
+        0.3, "expansion field's d_max beyond r_max (m), so it reaches r_max; 0 = paper"
+    )
+    shrink_total: float = _p(
+        0.0, "shrink driven by the total field ||f|| (1 = paper) or the obstacle field alone (0)"
+    )
     # payload (§1, §2.5)
     payload_length: float = _p(3.0, "payload length L (m)")
     payload_width: float = _p(3.0, "payload width W (m)")
@@ -108,6 +127,9 @@ class Params:
     l2: float = _p(1.316, "upper arm length (m)")
     l3: float = _p(1.484, "forearm length (m)")
     link_radius: float = _p(0.05, "arm link radius (m)")
+    wrist_rate_max: float = _p(
+        0.9, "wrist theta4/theta6 rate limit (rad/s); >= pi/dt limits nothing (the paper)"
+    )
 
     @classmethod
     def names(cls) -> list[str]:

@@ -16,6 +16,7 @@ come from ``params.dims``; everything else is traced.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,6 +50,7 @@ class Record:
     | grasp        | (K, 3)           | grasp points at the executed pose          |
     | theta        | (K, 6)           | joint angles                               |
     | reachable    | (K,)             | IK reachability (True for absent robots)   |
+    | wrist_error  | (K,)             | wrist orientation error of the rate limit  |
     | robot_mask   | (K,)             | which robots exist                         |
     | w_min, r_min, r_max, d_des | () | the derived limits (D3)                  |
     """
@@ -66,6 +68,7 @@ class Record:
     grasp: Array
     theta: Array
     reachable: Array
+    wrist_error: Array
     robot_mask: Array
     w_min: Array
     r_min: Array
@@ -145,7 +148,7 @@ def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta_prev, mas
 
     K = x_k.shape[0]
     per_arm = lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a))
-    theta, reachable, elbows = kinematics.arms(
+    theta, reachable, elbows, wrist_error = kinematics.arms(
         x_k,
         per_arm(psi_B),
         g,
@@ -156,9 +159,12 @@ def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta_prev, mas
         per_arm(params.shoulder_height),
         theta_prev[:, 0],
         theta_prev[:, 3],
+        theta_prev[:, 5],
+        per_arm(params.wrist_rate_max * params.dt),
     )
     theta = jnp.where(mask[:, None], theta, 0.0)
-    return g, theta, reachable | ~mask, elbows
+    wrist_error = jnp.where(mask, wrist_error, 0.0)
+    return g, theta, reachable | ~mask, elbows, wrist_error
 
 
 def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
@@ -178,7 +184,7 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
     x_k = jnp.where(mask[:, None], state.x_k + params.dt * (u_k[:, 0] + f_k), state.x_k)
     psi_k = jnp.where(mask, psi_B, state.psi_k)
     with jax.named_scope("kinematics"):
-        g, theta, reachable, elbows = arm_poses(
+        g, theta, reachable, elbows, wrist_error = arm_poses(
             params, sys, x_B, psi_B, phi[1], x_k, state.theta, mask
         )
     new = State(
@@ -210,6 +216,7 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
         g,
         theta,
         reachable,
+        wrist_error,
         mask,
         sys.w_min,
         sys.r_min,
@@ -242,7 +249,9 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
     # the elbows start, and by continuity stay, outboard (kinematics._theta1).
     inboard = jax.vmap(lambda xk: _inboard_azimuth(x_B0, psi_B0, xk))(x_k)
     prev = jnp.zeros((K, 6), dtype).at[:, 0].set(inboard)
-    _, theta, _, elbows = arm_poses(params, sys, x_B0, psi_B0, zero, x_k, prev, env.robot_mask)
+    # no rate limit at rest: the wrists start at their exact poses
+    exact = dataclasses.replace(params, wrist_rate_max=jnp.asarray(1e3, dtype))
+    _, theta, _, elbows, _ = arm_poses(exact, sys, x_B0, psi_B0, zero, x_k, prev, env.robot_mask)
     n_dvb, n_form = d.horizon + 1, d.formation_horizon + 1
     return State(
         x_B=x_B0,

@@ -13,13 +13,19 @@ Pictures (all with the Agg renderer, no display, no pyplot state):
 
 * :func:`top_view` — Fig. 4a: obstacles, target path, dynamic-obstacle tracks,
   DVB snapshots and, at one highlighted instant, the DVB horizon, the regional
-  constraints, payload footprint, bases and arms;
+  constraints, payload footprint, bases and arms, and the DVB's d_min circles
+  (Fig. 3);
 * :func:`iso_view` — Fig. 4b: 3-D snapshots (payload as a rolled cuboid,
   obstacles and bases as cylinders, arms as thick lines);
 * :func:`time_series` — Fig. 5: DVB x, y, yaw, r_B, payload roll and rate;
-* :func:`robot_series` — Fig. 6: base positions, controls, joint angles;
+* :func:`robot_series` — Fig. 6: base positions, controls (with the limits in
+  force), joint angles, joint speeds and the elbow field;
 * :func:`animation` — the top view over time (GIF, and MP4 with ffmpeg);
 * :func:`plot_all` — all of them into one folder, each file written atomically.
+
+The time series and the robot series shade the phases τ1, τ2, τ3 of
+:func:`mmpt_jax.fidelity.phases` (from the run's geometry: the gate and the
+third static obstacle), and the top view always has a snapshot in the gate.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
-from mmpt_jax import metrics
+from mmpt_jax import fidelity, metrics
 
 Array = Any
 
@@ -99,6 +105,8 @@ class Scene:
     | reg_lo, reg_hi     | (T, K, Hr+1, 2)| regions in the DVB frame of x_B(n)       |
     | clearance          | (T,) or None   | least payload/base/arm–obstacle gap (m)  |
     | const              | dict           | l_B, w_max, r_min, r_max, phi_max, …     |
+    | joint_speed        | (T, K)         | each robot's fastest joint (rad/s)       |
+    | u_max, f_k         | (T, K), (T, K, 2) | control limit in force, elbow field (or None) |
     """
 
     t: np.ndarray
@@ -128,6 +136,9 @@ class Scene:
     reg_hi: np.ndarray | None
     clearance: np.ndarray | None
     const: dict
+    joint_speed: np.ndarray | None = None
+    u_max: np.ndarray | None = None
+    f_k: np.ndarray | None = None
 
     @property
     def T(self) -> int:
@@ -166,6 +177,8 @@ def _record_fields(rec, robots: np.ndarray, phi: np.ndarray, dt: float) -> dict:
             plan_psi=None,
             reg_lo=None,
             reg_hi=None,
+            u_max=None,
+            f_k=None,
         )
     return dict(
         omega=_np(rec.omega)[:, 0],
@@ -175,7 +188,17 @@ def _record_fields(rec, robots: np.ndarray, phi: np.ndarray, dt: float) -> dict:
         plan_psi=_np(rec.dvb.psi),
         reg_lo=_np(rec.regions.lo)[:, robots],
         reg_hi=_np(rec.regions.hi)[:, robots],
+        u_max=_np(rec.u_max_k)[:, robots],
+        f_k=_np(rec.f_k)[:, robots],
     )
+
+
+def _joint_speed(m, robots: np.ndarray, theta: np.ndarray, dt: float) -> np.ndarray:
+    """Each robot's fastest joint (T, K): the metrics' value, else |wrap(Δθ)|/dt."""
+    if m is not None and hasattr(m, "joint_speed"):
+        return _np(m.joint_speed)[:, robots]
+    d = np.abs(np.angle(np.exp(1j * np.diff(theta, axis=0)))).max(-1) / dt
+    return np.concatenate([np.zeros((1, theta.shape[1])), d])
 
 
 def _clearance(m) -> np.ndarray | None:
@@ -201,6 +224,7 @@ def scene(trace, env0, params, sys) -> Scene:
     sh, el, wr, verts = _geometry(params, sys, st)
     l_B, w_B = float(sys.l_B), _np(st.w_B)
     phi = _np(st.phi)
+    theta = _np(st.theta)[:, robots]
     n_wp = int(_np(w.n_waypoints)[0])
     const = dict(
         dt=dt,
@@ -216,6 +240,7 @@ def scene(trace, env0, params, sys) -> Scene:
         base_u_max=float(params.base_u_max),
         h_P=float(params.payload_height),
         omega_max=float(params.omega_max),
+        delta=float(params.delta),
     )
     return Scene(
         t=dt * np.arange(1, T + 1),
@@ -225,7 +250,8 @@ def scene(trace, env0, params, sys) -> Scene:
         r_B=0.5 * np.hypot(l_B, w_B),
         phi=phi,
         x_k=_np(st.x_k)[:, robots],
-        theta=_np(st.theta)[:, robots],
+        theta=theta,
+        joint_speed=_joint_speed(trace.metrics, robots, theta, dt),
         shoulder=sh[:, robots],
         elbow=el[:, robots],
         wrist=wr[:, robots],
@@ -338,6 +364,55 @@ def _view_limits(sc: Scene, pad: float = 2.5) -> tuple[tuple[float, float], tupl
     return (lo[0], hi[0]), (lo[1], hi[1])
 
 
+# --- the phases τ1, τ2, τ3 ------------------------------------------------------------
+
+C_PHASE = {"τ1": "#fdf2da", "τ2": "#e6eff9", "τ3": "#e7f4e2"}  # background tints
+C_BAND = "0.6"  # the paper's joint-speed band
+
+
+def scene_phases(sc: Scene) -> list[tuple[str, int, int]]:
+    """The run's phases ``(name, start, end)`` (:func:`mmpt_jax.fidelity.phases`);
+    empty when the run is a single phase (it never nears a gate)."""
+    delta = sc.const.get("delta", fidelity.PAPER_DELTA)
+    ph = fidelity.phases(sc.x_B, sc.static_c, sc.static_r, sc.const["r_max"], delta)
+    return ph if len(ph) > 1 else []
+
+
+def _shade_phases(ax, sc: Scene, phases, label: bool = True):
+    """Each phase as a tinted span of the time axis (step i covers (i dt, (i+1) dt]),
+    a dashed line where one begins and, with ``label``, its name above the axes."""
+    dt = sc.const["dt"]
+    for name, a, b in phases:
+        ax.axvspan(a * dt, b * dt, fc=C_PHASE.get(name, "0.93"), ec="none", zorder=0, gid=name)
+        if a > 0:
+            ax.axvline(a * dt, color="0.5", lw=0.6, ls="--", zorder=0.5)
+        if label:
+            ax.annotate(
+                name,
+                (0.5 * (a + b) * dt, 1.0),
+                xycoords=("data", "axes fraction"),
+                xytext=(0, 1),
+                textcoords="offset points",
+                ha="center",
+                va="bottom",
+                fontsize=8,
+                color="0.3",
+                gid=f"label {name}",
+            )
+
+
+def _gate_step(sc: Scene) -> int | None:
+    """The step at which the DVB centroid passes the gate (nearest its midpoint),
+    if it lies between the gate's two obstacles then; else None."""
+    delta = sc.const.get("delta", fidelity.PAPER_DELTA)
+    lay = fidelity.layout(sc.x_B, sc.static_c, sc.static_r, sc.const["r_max"], delta)
+    if lay.gate is None:
+        return None
+    a, b = sc.static_c[list(lay.gate)]
+    inside = np.linalg.norm(sc.x_B[lay.passage] - 0.5 * (a + b)) <= 0.5 * np.linalg.norm(b - a)
+    return lay.passage if inside else None
+
+
 # --- files ---------------------------------------------------------------------------
 
 
@@ -443,6 +518,17 @@ def _draw_horizon(ax, sc: Scene, i: int):
             )
 
 
+def _draw_d_min(ax, sc: Scene, i: int, count: int = 3):
+    """Fig. 3: the DVB's d_min circles, radius r_B(n) around the planned
+    centroid x_B(n), at ``count`` horizon steps from first to last (dotted)."""
+    H2 = sc.plan_x.shape[1]
+    for n in np.unique(np.linspace(0, H2 - 1, count).round().astype(int)):
+        r = 0.5 * np.hypot(sc.const["l_B"], sc.plan_w[i, n])
+        ax.add_patch(
+            Circle(sc.plan_x[i, n], r, fill=False, ec=C_DVB, ls=":", lw=1.0, zorder=5, gid="d_min")
+        )
+
+
 def _top_legend(has_plan: bool) -> list:
     h = [
         Patch(fc=C_STATIC, ec="#a0306f", label="static obstacle"),
@@ -468,6 +554,7 @@ def _top_legend(has_plan: bool) -> list:
             6, Line2D([], [], color=C_DVB, marker=".", lw=0.8, label="DVB horizon $x_B(0..H{+}1)$")
         )
         h.append(Patch(fc=C_REGION, ec="#c2185b", label="regional constraints"))
+        h.append(Line2D([], [], color=C_DVB, ls=":", lw=1.0, label="$d_{min} = r_B(n)$ (zoom)"))
     return h
 
 
@@ -481,13 +568,14 @@ def _nice_every(sc: Scene, max_snapshots: int = 7) -> int:
     return max(1, sc.T // max_snapshots)
 
 
-def _snapshots(sc: Scene, every: int, highlight: int) -> list[int]:
-    """Steps at t = every·dt, 2·every·dt, …, the last step, and the highlight;
-    snapshots closer than every/2 to the highlight or to the end are dropped."""
-    idx = [i for i in range(every - 1, sc.T, every) if abs(i - highlight) >= every / 2]
+def _snapshots(sc: Scene, every: int, highlight: int, keep: Sequence[int] = ()) -> list[int]:
+    """Steps at t = every·dt, 2·every·dt, …, the last step, the highlight and
+    ``keep``; regular snapshots closer than every/2 to one of those are dropped."""
+    fixed = {highlight, *keep}
+    idx = [i for i in range(every - 1, sc.T, every) if all(abs(i - j) >= every / 2 for j in fixed)]
     if idx and sc.T - 1 - idx[-1] < every / 2:
         idx.pop()
-    return sorted(set(idx) | {sc.T - 1, highlight})
+    return sorted(set(idx) | {sc.T - 1} | fixed)
 
 
 def _draw_dvb(ax, sc: Scene, i: int, alpha: float, lw: float = 1.0):
@@ -496,17 +584,20 @@ def _draw_dvb(ax, sc: Scene, i: int, alpha: float, lw: float = 1.0):
     return corners
 
 
-def _label_snapshots(ax, sc: Scene, tops: dict, highlight: int):
-    """Time labels above the snapshots; the highlight first, then every one
-    not within 1.5 m of a label already placed (where the DVB barely moved)."""
+def _label_snapshots(ax, sc: Scene, tops: dict, highlight: int, gate: int | None = None):
+    """Time labels above the snapshots; the highlight first, the one in the gate
+    next, then every one not within 1.5 m of a label already placed (where the
+    DVB barely moved)."""
     placed: list = []
-    for i in [highlight] + [i for i in tops if i != highlight]:
+    first = [highlight] + ([gate] if gate is not None and gate != highlight else [])
+    for i in first + [i for i in tops if i not in first]:
         if any(np.linalg.norm(tops[i] - p) < 1.5 for p in placed):
             continue
         placed.append(tops[i])
         hl = i == highlight
+        text = f"{sc.t[i]:.1f} s" if hl or i == gate else f"{sc.t[i]:.0f} s"
         ax.annotate(
-            f"{sc.t[i]:.1f} s" if hl else f"{sc.t[i]:.0f} s",
+            text + (" (gate)" if i == gate else ""),
             tops[i],
             xytext=(0, 3),
             textcoords="offset points",
@@ -519,8 +610,10 @@ def _label_snapshots(ax, sc: Scene, tops: dict, highlight: int):
 
 
 def _draw_overview(ax, sc: Scene, every: int, highlight: int, colours):
-    """The whole run: snapshots of DVB, payload and bases, tracks and paths."""
-    idx = _snapshots(sc, every, highlight)
+    """The whole run: snapshots of DVB, payload and bases (one of them in the
+    gate, where the run passes one), tracks and paths."""
+    gate = _gate_step(sc)
+    idx = _snapshots(sc, every, highlight, () if gate is None else (gate,))
     _draw_static(ax, sc)
     _draw_target_path(ax, sc)
     _draw_dynamic(ax, sc, idx)
@@ -531,7 +624,7 @@ def _draw_overview(ax, sc: Scene, every: int, highlight: int, colours):
         corners = _draw_dvb(ax, sc, i, alpha)
         _draw_system(ax, sc, i, colours, alpha=alpha, arms=False)
         tops[i] = corners[np.argmax(corners[:, 1])]
-    _label_snapshots(ax, sc, tops, highlight)
+    _label_snapshots(ax, sc, tops, highlight, gate)
     ax.plot(*sc.target[-1], "*", color="gold", mec="black", ms=11, zorder=8)
 
 
@@ -545,6 +638,7 @@ def _draw_zoom(ax, sc: Scene, i: int, colours, half: float):
     ax.plot(*sc.x_B[: i + 1].T, color=C_DVB, lw=1.0, ls=":", zorder=3)
     if sc.plan_x is not None:
         _draw_horizon(ax, sc, i)
+        _draw_d_min(ax, sc, i)
     _draw_dvb(ax, sc, i, 1.0, lw=1.6)
     _draw_system(ax, sc, i, colours)
     ax.plot(*sc.target[i], "*", color="gold", mec="black", ms=11, zorder=8)
@@ -784,13 +878,17 @@ def _roll_panels(axs, sc: Scene):
 
 
 def time_series(trace, env0, params, sys, path) -> Path:
-    """Fig. 5: (a–d) DVB x, y, yaw and scale r_B; (e–f) payload roll and roll rate."""
+    """Fig. 5: (a–d) DVB x, y, yaw and scale r_B; (e–f) payload roll and roll rate;
+    the phases τ1–τ3 shaded."""
     sc = _as_scene(trace, env0, params, sys)
     with matplotlib.rc_context(STYLE):
         fig = _new_figure((9.0, 7.2))
         axs = fig.subplots(3, 2, sharex=True)
         _dvb_panels(axs, sc)
         _roll_panels(axs, sc)
+        phases = scene_phases(sc)
+        for ax in axs.flat:
+            _shade_phases(ax, sc, phases, label=ax in axs[0])
         for ax in axs[-1]:
             ax.set_xlabel("time (s)")
         axs[0, 0].set_xlim(0, sc.t[-1])
@@ -801,6 +899,7 @@ def time_series(trace, env0, params, sys, path) -> Path:
             Line2D([], [], color=C_PAYLOAD, label="payload"),
             Line2D([], [], color=C_LIMIT, ls=":", lw=1.0, label="limits"),
         ]
+        handles += _phase_handles(phases)
         fig.legend(handles=handles, loc="outside lower center", ncols=5, frameon=False)
         fig.suptitle("DVB trajectory and scale, payload roll (Fig. 5)")
         return _save(fig, path)
@@ -809,15 +908,76 @@ def time_series(trace, env0, params, sys, path) -> Path:
 # --- Fig. 6: robots ----------------------------------------------------------------------
 
 
+def _phase_handles(phases) -> list:
+    return [Patch(fc=C_PHASE.get(n, "0.93"), label=f"phase {n}") for n, _, _ in phases]
+
+
+def _signed_joint_rate(sc: Scene) -> np.ndarray:
+    """Each robot's fastest joint rate (T, K): ``Scene.joint_speed`` (the metrics'
+    value, which fidelity quotes) with the sign of that joint's wrap(Δθ)."""
+    d = np.angle(np.exp(1j * np.diff(sc.theta, axis=0)))
+    j = np.abs(d).argmax(-1)[..., None]
+    sign = np.sign(np.take_along_axis(d, j, axis=-1)[..., 0])
+    sign = np.concatenate([np.ones((1, sc.K)), np.where(sign == 0, 1.0, sign)])
+    if sc.joint_speed is None:
+        return sign * np.concatenate([np.zeros((1, sc.K)), np.abs(d).max(-1) / sc.const["dt"]])
+    return sign * sc.joint_speed
+
+
+def _halved_text(sc: Scene) -> str:
+    """Which robots had their control limit halved (elbow field acting), how often."""
+    u_max = sc.const["base_u_max"]
+    share = np.mean(sc.u_max < u_max - 1e-6, axis=0)
+    groups: dict = {}
+    for k in np.flatnonzero(share > 0):
+        groups.setdefault(round(100 * share[k]), []).append(str(k + 1))
+    if not groups:
+        return f"limit ±{u_max:g} m/s, never halved"
+    parts = [f"robots {', '.join(ks)} ({p:g} % of steps)" for p, ks in sorted(groups.items())[::-1]]
+    return f"halved to ±{u_max / 2:g} m/s ($f_k \\neq 0$): " + "; ".join(parts)
+
+
+def _control_limits(axs, sc: Scene):
+    """The control limits in force: the tightest over robots (solid) and the
+    loosest (dashed) at each step, from the planner's record; else ±base_u_max."""
+    t, u_max = sc.t, sc.const["base_u_max"]
+    if sc.u_max is None:
+        for ax in axs:
+            _limit(ax, u_max, f"±{u_max:g} m/s (nominal)", below=True)
+            _limit(ax, -u_max)
+        return
+    lo, hi = sc.u_max.min(1), sc.u_max.max(1)
+    text = _halved_text(sc)
+    for ax in axs:
+        for sign in (1, -1):
+            ax.step(t, sign * lo, where="pre", color=C_LIMIT, lw=1.0, zorder=1, gid="u_max")
+            if not np.allclose(lo, hi):
+                ax.step(t, sign * hi, where="pre", color=C_LIMIT, lw=1.0, ls="--", zorder=1)
+        ax.set_ylim(-1.1 * hi.max(), 1.1 * hi.max())
+        ax.annotate(
+            text,
+            (0.99, 0.03),
+            xycoords="axes fraction",
+            ha="right",
+            va="bottom",
+            fontsize=6.5,
+            color="0.25",
+            bbox=dict(fc="white", ec="none", alpha=0.7, pad=1.0),
+        )
+
+
 def robot_series(trace, env0, params, sys, path) -> Path:
-    """Fig. 6: (a–d) base positions and controls u_k(0) per robot; (e–j) joint angles."""
+    """Fig. 6: (a–d) base positions and controls u_k(0) per robot with the
+    control limits in force; (e–j) joint angles; (k) the fastest joint's rate
+    with the paper's ±1 rad/s band; (l) the elbow field |f_k|; phases shaded."""
     sc = _as_scene(trace, env0, params, sys)
     t, colours = sc.t, robot_colours(sc.K)
     controls = sc.u_k if sc.u_k is not None else np.gradient(sc.x_k, sc.const["dt"], axis=0)
     u_name = "u" if sc.u_k is not None else "v"
+    phases = scene_phases(sc)
     with matplotlib.rc_context(STYLE):
-        fig = _new_figure((9.0, 10.5))
-        axs = fig.subplots(5, 2, sharex=True)
+        fig = _new_figure((9.0, 12.6))
+        axs = fig.subplots(6, 2, sharex=True)
         series = [
             (sc.x_k[..., 0], "(a) $x_k$ (m)"),
             (sc.x_k[..., 1], "(b) $y_k$ (m)"),
@@ -828,33 +988,46 @@ def robot_series(trace, env0, params, sys, path) -> Path:
             (_break_wraps(sc.theta[..., j]), rf"({'efghij'[j]}) $\theta_{j + 1}$ (rad)")
             for j in range(6)
         ]
-        for ax, (y, label) in zip(axs.flat, series, strict=True):
+        series.append((_signed_joint_rate(sc), r"(k) fastest joint $\dot\theta$ (rad/s)"))
+        if sc.f_k is not None:
+            series.append((np.linalg.norm(sc.f_k, axis=-1), "(l) elbow field $|f_k|$ (m/s)"))
+        for ax, (y, label) in zip(axs.flat, series, strict=False):
             for k in range(sc.K):
                 ax.plot(t, y[:, k], color=colours[k], lw=0.9)
             ax.set_ylabel(label)
-        if sc.u_k is not None:
-            u_max = sc.const["base_u_max"]
-            for ax in axs[1]:
-                ax.annotate(
-                    f"limits ±{u_max:g} m/s",
-                    (0.99, 0.97),
-                    xycoords="axes fraction",
-                    ha="right",
-                    va="top",
-                    fontsize=7,
-                    color="0.25",
-                )
-        for ax in axs[2:].flat:
+        if sc.f_k is None:
+            axs[5, 1].set_ylabel("(l) elbow field $|f_k|$")
+            axs[5, 1].annotate(
+                "no planner record", (0.5, 0.5), xycoords="axes fraction", ha="center"
+            )
+        _control_limits(axs[1], sc)
+        for ax in axs[2:5].flat:
             ax.set_ylim(-np.pi - 0.2, np.pi + 0.2)
             ax.set_yticks(
                 [-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi],
                 ["$-\\pi$", "$-\\pi/2$", "0", "$\\pi/2$", "$\\pi$"],
             )
+        ax = axs[5, 0]
+        band = fidelity.PAPER_JOINT_SPEED
+        ax.axhspan(-band, band, fc=C_BAND, alpha=0.3, ec="none", zorder=0.6, gid="band")
+        _limit(ax, band, f"±{band:g} rad/s (paper)", below=True)
+        _limit(ax, -band)
+        for ax in axs.flat:
+            _shade_phases(ax, sc, phases, label=ax in axs[0])
         for ax in axs[-1]:
             ax.set_xlabel("time (s)")
         axs[0, 0].set_xlim(0, t[-1])
         handles = [Line2D([], [], color=colours[k], label=f"robot {k + 1}") for k in range(sc.K)]
-        fig.legend(handles=handles, loc="outside lower center", ncols=min(sc.K, 8), frameon=False)
+        if sc.u_max is not None:
+            handles += [
+                Line2D([], [], color=C_LIMIT, lw=1.0, label="tightest control limit in force"),
+                Line2D([], [], color=C_LIMIT, lw=1.0, ls="--", label="loosest control limit"),
+            ]
+        handles += [Patch(fc=C_BAND, alpha=0.3, label="±1 rad/s (paper)")]
+        handles += _phase_handles(phases)
+        fig.legend(
+            handles=handles, loc="outside lower center", ncols=min(len(handles), 6), frameon=False
+        )
         fig.suptitle("Mobile bases and manipulator joints (Fig. 6)")
         return _save(fig, path)
 
