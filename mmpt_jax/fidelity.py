@@ -296,7 +296,7 @@ def load_run(run_dir, scenario: str | None = None) -> dict:
     if T < 3 or bad or run["state.x_B"].shape[1:] != (2,):
         raise FidelityError(f"{path}: inconsistent arrays ({T} steps; {', '.join(bad) or 'x_B'})")
     run |= _scenario(summary, scenario)
-    return run | {"summary": summary, "run_dir": _display(run_dir)}
+    return run | {"summary": summary, "run_dir": _display(run_dir), "scenario_arg": scenario}
 
 
 def _scenario(summary: dict, name: str | None) -> dict:
@@ -371,6 +371,7 @@ def measures(run: Mapping) -> dict:
         js_max=js_max,
         js_share=float(np.mean(run["metrics.joint_speed"][mask] > PAPER_JOINT_SPEED)),
         lost=float(np.mean(run["metrics.target_lost"])),
+        lost_run=_longest_run(run["metrics.target_lost"]),
         track=float(np.mean(run["metrics.tracking_error"])),
         target_speed=float(np.mean(moved[moved > 1e-6])) if (moved > 1e-6).any() else 0.0,
         u0_max=float(u0.max()),
@@ -379,6 +380,13 @@ def measures(run: Mapping) -> dict:
         f_k=np.linalg.norm(run["record.f_k"][:, real].astype(float), axis=-1).max(1),
         centre_off=float(np.linalg.norm(x_k.mean(1) - x_B, axis=1).max()),
     )
+
+
+def _longest_run(flags) -> int:
+    """The longest stretch of consecutive True in ``flags`` (T,)."""
+    f = np.r_[False, np.asarray(flags, bool), False]
+    edges = np.flatnonzero(np.diff(f.astype(int)))
+    return int((edges[1::2] - edges[::2]).max()) if edges.size else 0
 
 
 def _t(m: dict, step: int) -> float:
@@ -544,7 +552,7 @@ def _evidence(run: Mapping, m: dict) -> dict:
         "tracked",
         f"lost {100 * m['lost']:.1f} % of steps; mean tracking error {_f(m['track'])} m",
         m["lost"] <= ACCEPT_LOST,
-        "the target is lost at times",
+        f"lost for up to {m['lost_run'] * dt:.1f} s in a row",
     )
     H, Hp = run["record.dvb.u"].shape[1] - 1, run["record.omega"].shape[1]
     Hr = run["record.u_k"].shape[2] - 1
@@ -819,10 +827,11 @@ def _table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
 
 def regenerate_command(run: Mapping, out: Path) -> str:
     """The shell line that rebuilds this page from scratch."""
-    s, sc = run["summary"], run["sc"]
+    s, sc, given = run["summary"], run["sc"], run.get("scenario_arg")
+    scenario = given or str(s["scenario"])
     sim = ["mmpt simulate"]
-    if s["scenario"] != "paper":
-        sim.append(f"--scenario {s['scenario']}")
+    if scenario != "paper":
+        sim.append(f"--scenario {scenario}")
     if int(s["steps"]) != sc.steps:
         sim.append(f"--steps {s['steps']}")
     if int(s["seed"]) != sc.seed:
@@ -830,6 +839,8 @@ def regenerate_command(run: Mapping, out: Path) -> str:
     if run["run_dir"] != f"results/simulate/{sc.name}":
         sim.append(f"--out {run['run_dir']}")
     fid = f"mmpt fidelity {run['run_dir']}"
+    if given:
+        fid += f" --scenario {given}"
     if _display(out) != DEFAULT_OUT.as_posix():
         fid += f" --out {_display(out)}"
     return f"{' '.join(sim)} && {fid}"
@@ -856,7 +867,7 @@ def render(run: Mapping, out: Path = DEFAULT_OUT) -> str:
     passage = (
         ""
         if lay.passage is None
-        else f", passed nearest its midpoint at t = {_t(m, lay.passage):.1f} s"
+        else f"; the DVB passes nearest its midpoint at t = {_t(m, lay.passage):.1f} s"
     )
     lines = [
         "# Fidelity: the paper's claims beside our run",
@@ -906,8 +917,9 @@ def render(run: Mapping, out: Path = DEFAULT_OUT) -> str:
         "## Phases τ1, τ2, τ3",
         "",
         f"From the run's geometry (`mmpt_jax.fidelity.layout`): the gate is {gate} (the "
-        "static pair of smallest gap whose connecting segment the DVB crosses"
-        f"{passage}); the third obstacle is {third}. With the field range r_max + δ = "
+        "static pair of smallest gap whose connecting segment the DVB crosses, else the pair "
+        f"whose midpoint it passes nearest){passage}; the third obstacle is {third}. With the "
+        "field range r_max + δ = "
         f"{m['r_max']:.2f} + {float(p.delta):g} m: τ1 runs until the DVB centroid comes "
         "within r_max + δ + gap/2 of the gate's midpoint; τ2 until, after the passage, it "
         "comes within r_max + δ of the third obstacle's surface; τ3 is the rest. Steps are "

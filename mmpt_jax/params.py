@@ -98,7 +98,7 @@ class Params:
     k_s: float = _p(0.05, "DVB shrink gain (s)")
     k_e: float = _p(0.02, "DVB expansion gain (s)")
     expansion_reach: float = _p(
-        0.3, "expansion field's d_max beyond r_max (m), so it reaches r_max; 0 = paper"
+        0.5, "expansion field's d_max beyond r_max (m), so it reaches r_max; 0 = paper"
     )
     shrink_total: float = _p(
         0.0, "shrink driven by the total field ||f|| (1 = paper) or the obstacle field alone (0)"

@@ -50,7 +50,8 @@ _SET_ELSEWHERE = {
 # Parameters that may be zero; every other one must be positive.
 _MAY_BE_ZERO = set(
     "k_ang d_des_margin cell_margin reach_eps outboard_min clearance_margin dvb_w_u form_w_u "
-    "roll_w1 roll_w2 target_radius shoulder_height".split()
+    "roll_w1 roll_w2 target_radius shoulder_height k_s k_e phi_max field_filter k_dyn_tangent "
+    "arm_reach_fields expansion_reach shrink_total safe_box obstacle_margin".split()
 )
 KEEP_CLEAR_LENGTH = 5.0  # m of the target's path kept free in random scenarios
 KEEP_CLEAR_MARGIN = 0.5  # m beyond r_max + radius around start and that path start
@@ -434,8 +435,11 @@ def _check_params(sc: Scenario) -> Params:
     p = scenario_params(sc)
     if not 0.0 < p.kappa < 1.0:
         _fail("planner.kappa", f"must be in (0, 1), got {p.kappa}")
-    if not p.k_s > p.k_e:
-        _fail("planner.k_s", f"must exceed k_e (SPEC §2.3), got k_s={p.k_s}, k_e={p.k_e}")
+    if not (p.k_s > p.k_e or p.k_s == p.k_e == 0.0):  # both 0: no deformation
+        _fail(
+            "planner.k_s",
+            f"must exceed k_e, or both be 0 (no deformation), got k_s={p.k_s}, k_e={p.k_e}",
+        )
     if not p.phi_max < 0.5 * math.pi:
         _fail("planner.phi_max", f"must be below pi/2, got {p.phi_max}")
     dims = {k: v for k, v in sc.planner.items() if k in DIMS_KEYS}

@@ -24,6 +24,10 @@ The sweep file (every key checked; anything wrong is one line and exit 2)::
     [planner]                     # fixed overrides for every cell
     k_s = 0.05
 
+    [variants]                    # optional: named sets of planner overrides, chosen
+    paper_filter = {field_filter = 0.0}   # per cell by the axis  variant = [...]
+    no_roll = {phi_max = 0.0}             # in [grid] (an ablation: sweeps/ablation.toml)
+
     [timing]
     latency_samples = 200         # single-environment planning-step calls per cell
     throughput_repeats = 3        # timed calls of the vmapped step per cell
@@ -81,7 +85,8 @@ RANDOM_DEFAULTS = {
     "dynamic_motion": "random_walk",
 }
 SYSTEM_AXES = ("robots",)
-AXES = SYSTEM_AXES + DIMS_KEYS[:3] + RANDOM_KEYS  # besides planner parameters
+VARIANT = "variant"  # the axis whose values name [variants] tables
+AXES = SYSTEM_AXES + DIMS_KEYS[:3] + RANDOM_KEYS + (VARIANT,)  # besides planner parameters
 INT_AXES = {"robots": 2, "dynamic_count": 0} | dict.fromkeys(DIMS_KEYS, 1)
 LAYERS = ("dvb", "formation", "roll")
 INFEASIBLE = (3, 4, 5, 6)
@@ -111,6 +116,7 @@ class Sweep:
     planner: dict[str, float]
     latency_samples: int = 200
     throughput_repeats: int = 3
+    variants: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)
 
     def cells(self) -> list[dict[str, Any]]:
         """Every cell: ``{"id", "values", "label"}`` in grid order."""
@@ -135,7 +141,7 @@ class Sweep:
             "random": self.random,
             "axes": {k: list(v) for k, v in self.axes.items()},
             "planner": self.planner,
-        }
+        } | ({"variants": self.variants} if self.variants else {})
 
     def digest(self) -> str:
         text = json.dumps(self.canonical(), sort_keys=True)
@@ -172,11 +178,16 @@ def _fail(key: str, problem: str):
     raise ScenarioError(key, problem)
 
 
-def _axis_values(name: str, values: Any) -> tuple:
+def _axis_values(name: str, values: Any, variants: dict | None = None) -> tuple:
     key = f"grid.{name}"
     if not isinstance(values, list) or not values:
         _fail(key, "must be a non-empty list of values")
-    if name in INT_AXES:
+    if name == VARIANT:
+        for i, v in enumerate(values):
+            if not isinstance(v, str) or v not in (variants or {}):
+                _fail(f"{key}[{i}]", f"must name a [variants] table, got {v!r}")
+        out = tuple(values)
+    elif name in INT_AXES:
         out = tuple(
             scenarios._integer(v, f"{key}[{i}]", minimum=INT_AXES[name])  # noqa: SLF001
             for i, v in enumerate(values)
@@ -189,6 +200,21 @@ def _axis_values(name: str, values: Any) -> tuple:
         )
     if len(set(out)) != len(out):
         _fail(key, "values must be distinct")
+    return out
+
+
+def _variants(t: Any) -> dict[str, dict[str, float]]:
+    """``[variants]``: name -> planner overrides (checked like ``[planner]``)."""
+    if not isinstance(t, dict):
+        _fail("variants", f"must be a table of name = {{overrides}}, got {t!r}")
+    out = {}
+    for name, overrides in t.items():
+        if not isinstance(overrides, dict):
+            _fail(f"variants.{name}", f"must be a table of planner overrides, got {overrides!r}")
+        try:
+            out[name] = scenarios._planner(overrides)  # noqa: SLF001
+        except ScenarioError as e:
+            _fail(f"variants.{name}.{e.key.removeprefix('planner.')}", e.problem)
     return out
 
 
@@ -220,7 +246,7 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
     """A :class:`Sweep` from a parsed TOML document (``source``: the file)."""
     top = (
         "name base environments steps seed payload_length_per_column "
-        "random grid planner timing".split()
+        "random grid planner timing variants".split()
     )
     scenarios._table(data, "", top, ("base", "environments", "steps", "grid"))  # noqa: SLF001
     name = data.get("name", Path(source).stem)
@@ -253,8 +279,11 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
     grid = scenarios._table(data["grid"], "grid", (*AXES, *Params.names()))  # noqa: SLF001
     if not grid:
         _fail("grid", "needs at least one axis")
-    axes = {k: _axis_values(k, v) for k, v in grid.items()}
+    variants = _variants(data.get("variants", {}))
+    axes = {k: _axis_values(k, v, variants) for k, v in grid.items()}
     planner = scenarios._planner(data.get("planner", {}))  # noqa: SLF001
+    if variants and VARIANT not in axes:
+        _fail("variants", f"given, but [grid] has no '{VARIANT}' axis")
     for k in axes:
         if k in planner:
             _fail(f"planner.{k}", "is also a grid axis")
@@ -278,6 +307,7 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
         throughput_repeats=scenarios._integer(  # noqa: SLF001
             timing.get("throughput_repeats", 3), "timing.throughput_repeats", minimum=1
         ),
+        variants=variants,
     )
     for cell in sw.cells():  # every cell must make a valid scenario
         try:
@@ -310,7 +340,10 @@ def cell_base(sw: Sweep, values: dict[str, Any]) -> Scenario:
     if sw.payload_length_per_column is not None:
         L = max(L, sw.payload_length_per_column * math.ceil(robots / 2))
     planner = dict(sw.base.planner) | sw.planner
-    planner |= {k: v for k, v in values.items() if k not in SYSTEM_AXES + RANDOM_KEYS}
+    if VARIANT in values:
+        planner |= sw.variants[values[VARIANT]]
+    skip = SYSTEM_AXES + RANDOM_KEYS + (VARIANT,)
+    planner |= {k: v for k, v in values.items() if k not in skip}
     try:
         Dims(**{k: int(planner.get(k, getattr(Dims(), k))) for k in DIMS_KEYS})
     except ValueError as e:
@@ -773,6 +806,7 @@ def from_json(d: dict) -> Sweep:
         random=d["random"],
         axes={k: tuple(v) for k, v in d["axes"].items()},
         planner=d["planner"],
+        variants=d.get("variants", {}),
     )
 
 

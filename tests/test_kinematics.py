@@ -295,7 +295,8 @@ def test_arms_batch_fold_equals_plain_vmap_and_differentiates():
     batched = tuple(map(shape, (base_xy, psi, g, centre, R, prev, t4)))
 
     def call(fn, bxy, ps, gg, c, RR, t1, t4_, l2):
-        return fn(bxy, ps, gg, c, RR, l2, one(L3), one(H_S), t1, t4_)
+        # θ6's previous value is θ4's; a 0.3 rad step limit binds for some arms
+        return fn(bxy, ps, gg, c, RR, l2, one(L3), one(H_S), t1, t4_, t4_, one(0.3))
 
     plain = kinematics._arms_plain  # the same vmap, no custom batching rule
     # l2 unbatched over the inner level, batched over the outer one.
@@ -309,13 +310,15 @@ def test_arms_batch_fold_equals_plain_vmap_and_differentiates():
     np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
     # angles within 1e-5 rad move an elbow by up to 1e-5 · l2 (plus float32 rounding)
     np.testing.assert_allclose(np.asarray(got[2]), np.asarray(want[2]), atol=3e-5)
+    np.testing.assert_allclose(np.asarray(got[3]), np.asarray(want[3]), atol=1e-5)
+    assert np.max(np.asarray(got[3])) > 0.01  # the wrist limit bound somewhere
     jaxpr = str(jax.make_jaxpr(nest(kinematics.arms))(*batched, l2))
     assert f"f32[{V * W * N},3,3]" in jaxpr  # the rule folded both levels into one axis
 
     weights = jnp.asarray(rng.normal(size=6), jnp.float32)
 
     def loss(fn, gg):
-        th, _, elbow = nest(fn)(*batched[:2], gg, *batched[3:], l2)
+        th, _, elbow, _ = nest(fn)(*batched[:2], gg, *batched[3:], l2)
         return jnp.sum(jnp.sin(th) @ weights) + jnp.sum(elbow)
 
     g_got = jax.jit(jax.grad(lambda gg: loss(kinematics.arms, gg)))(batched[2])

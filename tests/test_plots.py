@@ -4,13 +4,14 @@ K = 4 team padded to six robot slots and to spare obstacle slots."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 from PIL import Image
 
-from mmpt_jax import plots, rollout, scenarios, system
+from mmpt_jax import fidelity, plots, rollout, scenarios, system
 from mmpt_jax.params import Dims
 
 STEPS = 40
@@ -108,3 +109,54 @@ def test_geometry_helpers():
     assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) == pytest.approx(1.0)
     wrapped = plots._break_wraps(np.array([3.0, 3.1, 3.2, 3.3]))
     assert np.isnan(wrapped).sum() == 1 and np.nanmax(np.abs(wrapped)) <= np.pi
+
+
+def _x_extent(patch) -> tuple[float, float]:
+    xy = patch.get_patch_transform().transform(patch.get_path().vertices)
+    return float(xy[:, 0].min()), float(xy[:, 0].max())
+
+
+def test_phases_and_zoom_are_drawn(run, monkeypatch, tmp_path):
+    """On a path through the paper's gate: τ1–τ3 shaded (and labelled on the top
+    row) in every panel of the time and robot series; the zoom has d_min circles
+    and the overview a snapshot in the gate."""
+    trace, env0, params, sys = run
+    sc = plots.scene(*run)
+    # the 40-step run stops short of the gate: move its DVB along y = 0 through it
+    x_B = np.column_stack([np.linspace(0.0, 30.0, sc.T), np.zeros(sc.T)])
+    sc = dataclasses.replace(sc, x_B=x_B)
+    want = fidelity.phases(x_B, sc.static_c, sc.static_r, sc.const["r_max"], sc.const["delta"])
+    assert [name for name, _, _ in want] == ["τ1", "τ2", "τ3"]
+    assert plots.scene_phases(sc) == want
+    figs = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figs.append(fig) or Path(path))
+    plots.time_series(sc, env0, params, sys, tmp_path / "t.png")
+    plots.robot_series(sc, env0, params, sys, tmp_path / "r.png")
+    dt = sc.const["dt"]
+    for fig, n_axes in zip(figs, (6, 12), strict=True):
+        assert len(fig.axes) == n_axes
+        for ax in fig.axes:
+            spans = {
+                p.get_gid(): _x_extent(p)
+                for p in ax.patches
+                if p.get_gid() in fidelity.PAPER_PHASES
+            }
+            assert spans == {name: pytest.approx((a * dt, b * dt)) for name, a, b in want}
+        labels = [
+            t.get_text()
+            for ax in fig.axes
+            for t in ax.texts
+            if str(t.get_gid()).startswith("label")
+        ]
+        assert sorted(labels) == sorted(["τ1", "τ2", "τ3"] * 2)
+    robots = figs[1]
+    assert any(p.get_gid() == "band" for p in robots.axes[10].patches)  # ±1 rad/s
+    assert sum(line.get_gid() == "u_max" for line in robots.axes[2].lines) == 2
+    figs.clear()
+    plots.top_view(sc, env0, params, sys, tmp_path / "v.png", highlight=sc.T - 1)
+    zoom = figs[0].axes[1]
+    assert sum(p.get_gid() == "d_min" for p in zoom.patches) == 3
+    gate = plots._gate_step(sc)
+    assert gate is not None and abs(x_B[gate, 0] - 10.0) < 1.0
+    labels = [t.get_text() for t in figs[0].axes[0].texts]
+    assert f"{sc.t[gate]:.1f} s (gate)" in labels
