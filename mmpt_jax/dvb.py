@@ -47,6 +47,7 @@ class DVBPlan:
     | w       | (H+2,)   | w_B(0..H+1)                                    |
     | r       | (H+2,)   | r_B(0..H+1)                                    |
     | psi     | (H+2,)   | predicted yaw psi_B(0..H+1)                    |
+    | box_lo, box_hi | (H+1, 2) | the state bounds of x_B(1..H+1) (safe boxes) |
     | info    | qp.Info  | the DVB QP's solver info                       |
     """
 
@@ -62,6 +63,8 @@ class DVBPlan:
     w: Array
     r: Array
     psi: Array
+    box_lo: Array
+    box_hi: Array
     info: Any
 
 
@@ -236,7 +239,9 @@ def safe_boxes(params: Params, env: Env, centres, rho, goal, x_lo, x_hi):
     share = jnp.where(
         crossing, safe.divide(bound - c, jnp.where(jnp.abs(to_goal) > 1e-9, to_goal, 1e-9)), 1.0
     )
-    score = jnp.where(keeps, share, -1.0 - jnp.abs(delta) / (1.0 + jnp.abs(delta)))
+    # candidates score their share in [0, 1]; the others -2 + (a share of the
+    # separation), so that of two non-candidates the larger separation wins
+    score = jnp.where(keeps, share, -2.0 + jnp.abs(delta) / (1.0 + jnp.abs(delta)))
     use_x = score[..., 0] >= score[..., 1]
     bound = jnp.where(keeps, bound, c)
     big = jnp.asarray(jnp.inf, centres.dtype)
@@ -328,7 +333,10 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)
     r = half_diagonal(sys.l_B, w)
-    plan = DVBPlan(x_Bd, psi_TB, x, u, f, f_dyn, f_sta, f_ang, f_e, w, r, psi, sol.info)
+    box_lo, box_hi = (jnp.broadcast_to(b, (H + 1, 2)) for b in box)
+    plan = DVBPlan(
+        x_Bd, psi_TB, x, u, f, f_dyn, f_sta, f_ang, f_e, w, r, psi, box_lo, box_hi, sol.info
+    )
     return plan, QPWarm(sol.x, sol.z, sol.y)
 
 

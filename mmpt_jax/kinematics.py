@@ -170,8 +170,10 @@ def _wrist_angles(F: Array, e: Array, x_ref: Array, theta4_prev=None, theta6_pre
     theta6_l = safe.wrap(theta6_prev + jnp.clip(safe.wrap(theta6_t - theta6_prev), -step, step))
     exact = _rot_x(theta4) @ _rot_z(theta5) @ _rot_x(theta6)
     got = _rot_x(theta4_l) @ _rot_z(theta5_l) @ _rot_x(theta6_l)
-    cos_err = 0.5 * (jnp.sum(exact * got) - 1.0)
-    err = jnp.where(limited, safe.acos(cos_err), 0.0)
+    # the rotation angle between the two frames, 2 asin(‖A − B‖_F / (2√2)):
+    # accurate near 0, where acos of the trace would floor at float32's 5e-4
+    chord = safe.norm((exact - got).reshape(-1)) / (2.0 * jnp.sqrt(2.0))
+    err = jnp.where(limited, 2.0 * safe.asin(jnp.minimum(chord, 1.0)), 0.0)
     pick = lambda a, b: jnp.where(limited, a, b)
     return pick(theta4_l, theta4), pick(theta5_l, theta5), pick(theta6_l, theta6), err
 

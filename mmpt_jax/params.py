@@ -92,7 +92,7 @@ class Params:
         1.0, "obstacle fields see the arms' reach: radius max(r_B, r_arm) (1) or r_B (0 = paper)"
     )
     k_dyn_tangent: float = _p(
-        0.5, "tangential gain of the dynamic-obstacle field (pass behind it); 0 = paper"
+        0.0, "tangential gain of the dynamic-obstacle field (pass behind it); 0 = paper"
     )
     # deformation (§2.3)
     k_s: float = _p(0.05, "DVB shrink gain (s)")
@@ -101,7 +101,7 @@ class Params:
         0.5, "expansion field's d_max beyond r_max (m), so it reaches r_max; 0 = paper"
     )
     shrink_total: float = _p(
-        0.0, "shrink driven by the total field ||f|| (1 = paper) or the obstacle field alone (0)"
+        1.0, "shrink driven by the total field ||f|| (1 = paper) or the obstacle field alone (0)"
     )
     # payload (§1, §2.5)
     payload_length: float = _p(3.0, "payload length L (m)")

@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mmpt_jax import dvb, formation, kinematics, payload, qp, safe
+from mmpt_jax import dvb, formation, kinematics, mpc, payload, qp, safe
 from mmpt_jax.params import Params
 from mmpt_jax.system import System, grasp_world, make_system, payload_rotation
 from mmpt_jax.types import Env, QPWarm, State
@@ -76,11 +76,20 @@ class Record:
     d_des: Array
 
 
+# ρ on the DVB QP's state rows while the safe boxes are on (docs/model.md,
+# "Static obstacles as constraints"): the state bounds then bind, and with
+# ρ = 1 there 17 % of the paper run's DVB QPs did not converge; 30 with 50
+# iterations converged 97 % of them (docs/solver.md, "The planner's QPs").
+DVB_BOX_STATE_RHO = 30.0
+
+
 def dvb_settings(params: Params) -> qp.Settings:
-    """ρ = 1 on every row, warm started, the reduced iteration (docs/solver.md,
-    "The planner's QPs")."""
-    it = params.dims.dvb_iters
-    return qp.Settings(iters=it, rho=1.0, row_rho=False, check_every=it, reduced=True)
+    """ρ = 1 on every row (the state rows: ``DVB_BOX_STATE_RHO`` while the safe
+    boxes are on), warm started, the reduced iteration (docs/solver.md, "The
+    planner's QPs")."""
+    it, n = params.dims.dvb_iters, params.dims.horizon + 1
+    rho = mpc.row_rho(n, 1.0, jnp.where(params.safe_box > 0.5, DVB_BOX_STATE_RHO, 1.0))
+    return qp.Settings(iters=it, rho=rho, row_rho=False, check_every=it, reduced=True)
 
 
 def formation_settings(params: Params) -> qp.Settings:

@@ -41,13 +41,43 @@ purpose solvers instead of the planner's fixed-iteration ones:
   the wrist its branch (of (θ4, θ5) and (θ4 + π, −θ5), the one nearer the
   previous θ4, then held near the wrist singularity); reachability is
   checked by forward kinematics. :func:`initial_state` starts every arm
-  plane facing inboard (across the DVB towards its centre line).
+  plane facing inboard (across the DVB towards its centre line), its wrists
+  exact (no rate limit).
+
+The planner's departures from the paper's literal formulas (docs/model.md,
+"Where we depart from the paper's literal formulas"; each a ``Params``
+value, the paper's reading one of its values) are followed as well:
+
+* Fields (docs/model.md, "Fields"): the previous field is blended in as
+  ``(1 − field_filter·κ) f_rep + κ f_prev`` before the clamp (1: a low pass
+  of unit gain; 0: the paper's ``f_rep + κ f_prev``); every moving obstacle
+  in front of the DVB (an acute angle at the DVB between it and the target)
+  adds to ``f_dyn`` a push across its radial direction, ``k_dyn_tangent``
+  times the radial magnitude, turned against the obstacle's velocity (a
+  resting one: a quarter turn anticlockwise), so that the DVB goes round
+  behind it; the repulsive fields see the system's radius
+  ``max(r_B, arm_reach_fields · r_arm)`` (0: the paper's r_B).
+* Deformation (docs/model.md, "Deformation"): the expansion field is F(r_B)
+  between r_min and ``r_max + expansion_reach`` (0: the paper's r_max, where
+  it dies out before full width), and the width shrinks at ``k_s`` times
+  ``shrink_total·‖f‖ + (1 − shrink_total)·‖clamp(f_dyn + f_sta)‖`` (1: the
+  paper's total field; 0: the obstacles alone, the target among them).
+* Static obstacles as constraints (docs/model.md, same name): with
+  ``safe_box`` on (> 0.5) the DVB QP's states are bounded by per-step
+  boxes (:func:`safe_boxes`) around the previous plan, each obstacle
+  removing a half plane along one world axis so that the system's disc
+  plus ``obstacle_margin`` stays clear of it; off, the workspace alone.
+* Kinematics (docs/model.md, "Kinematics"): θ4 and θ6 move at most
+  ``wrist_rate_max · dt`` per step towards their exact values, θ5 is the
+  approach direction's polar angle in the limited θ4's plane, and the
+  rotation angle between the exact and the limited wrist frames is recorded
+  (``wrist_error``); a step of π or more limits nothing.
 
 Nothing here calls a numerical module of ``mmpt_jax``; only the parameter
-values (``Params``) and the containers (``Env``, ``State``, ``QPWarm``) are
-shared. The record is a plain dict of NumPy arrays (see :func:`reference_step`).
-It is the planner's test oracle (``tests/test_reference.py``) and the
-baseline of ``mmpt bench step``.
+values (``Params``, read through :func:`_p`) and the containers (``Env``,
+``State``, ``QPWarm``) are shared. The record is a plain dict of NumPy
+arrays (see :func:`reference_step`). It is the planner's test oracle
+(``tests/test_reference.py``) and the baseline of ``mmpt bench step``.
 """
 
 from __future__ import annotations
@@ -224,8 +254,9 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
     + f(n)). Cost Σ w_u‖u(n)‖² + w_x‖x(n+1) − x_ref(n)‖². |Eᵀu| ≤ u_max per
     axis of the frame ``u_frame`` (E, 2×2 rotation; default the world); or,
     with ``u_max = (lo, hi)`` (each (N, 2)), lo(n) ≤ Eᵀu(n) ≤ hi(n).
-    |x| ≤ ws, and optional rows ``(a (N,R,2), lo (N,R), hi (N,R))``:
-    lo ≤ a·x(n+1) ≤ hi.
+    |x| ≤ ws, or with ``ws = (lo, hi)`` (each (N, 2), world frame) per-step
+    boxes lo(n) ≤ x(n+1) ≤ hi(n); and optional rows ``(a (N,R,2), lo (N,R),
+    hi (N,R))``: lo ≤ a·x(n+1) ≤ hi.
     Returns (u (N,2), status). An infeasible problem is re-solved with slacks
     on the state and region rows (least violation within the control box).
     """
@@ -254,7 +285,11 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
     E = np.eye(2) if u_frame is None else np.asarray(u_frame)
     Au = np.hstack([np.kron(np.eye(N), E.T), np.zeros((nu, nu))])
     soft_A = [np.hstack([np.zeros((nu, nu)), np.eye(nu)])]
-    soft_l, soft_u = [np.full(nu, -ws)], [np.full(nu, ws)]
+    if isinstance(ws, tuple):
+        soft_l = [np.asarray(ws[0], float).reshape(-1)]
+        soft_u = [np.asarray(ws[1], float).reshape(-1)]
+    else:
+        soft_l, soft_u = [np.full(nu, -float(ws))], [np.full(nu, float(ws))]
     if rows is not None:
         a, lo, hi = rows
         R = a.shape[1]
@@ -317,6 +352,69 @@ def rollout(x0, u, f, dt):
     return x0[None, :] + dt * np.cumsum(u + f, axis=0)
 
 
+def safe_boxes(p: dict, env: dict, centres, rho, goal, lim):
+    """Per-step boxes (lo, hi), each (N, 2), for the DVB centroid that keep the
+    system clear of the static obstacles (docs/model.md, "Static obstacles as
+    constraints"), within the square |x| ≤ ``lim`` per axis.
+
+    Box n is built around ``centres[n]`` (the previous plan at the time of
+    the QP's state x_B(n+1)) for a system of radius ``rho[n]``. Every real
+    static obstacle, with its clearance ``R = rho[n] + radius + obstacle_margin``,
+    removes from the box a half plane along one world axis: the side of the
+    line ``S_a − R`` (obstacle on the + side of the centre along axis a) or
+    ``S_a + R`` (on the − side) that holds the obstacle; what remains is at
+    least R from the obstacle's centre along that axis, hence in the plane.
+    An axis qualifies if its line leaves the centre in the box (the centre is
+    at least R from the obstacle along it); of qualifying axes the one whose
+    line lets the centre get further along the straight way to ``goal`` is
+    used (the whole way if the line does not cross it; ties: x). If neither
+    axis qualifies, the line is drawn through the centre itself, across the
+    axis along which the centre is further from the obstacle. The centre is
+    thus always in the box, which is never empty. Returns (lo, hi,
+    centre_cut), the last (N,) True for the boxes that some obstacle cut at
+    their centre.
+    """
+    margin = p["obstacle_margin"]
+    obstacles = [
+        (env["static_c"][i], float(env["static_r"][i]))
+        for i in range(len(env["static_r"]))
+        if env["static_mask"][i]
+    ]
+    N = centres.shape[0]
+    lo, hi = np.full((N, 2), -np.inf), np.full((N, 2), np.inf)
+    centre_cut = np.zeros(N, bool)
+    for n in range(N):
+        c = centres[n]
+        for S, rad in obstacles:
+            R = rho[n] + rad + margin
+            options = []  # (qualifies, score, axis, obstacle on the + side, line)
+            for a in (0, 1):
+                gap = S[a] - c[a]
+                pos = gap > 0.0
+                line = S[a] - R if pos else S[a] + R
+                if abs(gap) >= R:
+                    crosses = goal[a] > line if pos else goal[a] < line
+                    way = goal[a] - c[a]
+                    share = (line - c[a]) / (way if abs(way) > 1e-9 else 1e-9) if crosses else 1.0
+                    options.append((True, share, a, pos, line))
+                else:
+                    options.append((False, abs(gap), a, pos, c[a]))
+            ox, oy = options
+            if ox[0] and oy[0]:
+                _, _, a, pos, line = ox if ox[1] >= oy[1] else oy
+            elif ox[0] or oy[0]:
+                _, _, a, pos, line = ox if ox[0] else oy
+            else:  # the axis of larger separation
+                _, _, a, pos, line = ox if ox[1] >= oy[1] else oy
+                centre_cut[n] = True
+            if pos:
+                hi[n, a] = min(hi[n, a], line)
+            else:
+                lo[n, a] = max(lo[n, a], line)
+    lo, hi = np.maximum(lo, -lim), np.minimum(hi, lim)
+    return lo, np.maximum(hi, lo), centre_cut
+
+
 # ----------------------------------------------------------------------------- roll
 
 
@@ -330,6 +428,8 @@ class _RollProblem:
         self.phi_max, self.om_max = p["phi_max"], p["omega_max"]
         self.cum = np.tril(np.ones((self.H, self.H)))
         self.vy, self.vz = geo.vertices[:, 1], geo.vertices[:, 2]
+        # per-step range of the roll (plan_roll's ``sides`` narrows it)
+        self.lo, self.hi = np.zeros(self.H), np.full(self.H, self.phi_max)
 
     def phi(self, om):
         return self.phi0 + self.dt * np.cumsum(om)
@@ -354,7 +454,9 @@ class _RollProblem:
         ph = self.phi(om)
         lat = self.lateral(ph)  # (H, V)
         half = (0.5 * self.w + slack)[:, None]
-        return np.concatenate([ph, self.phi_max - ph, (half - lat).ravel(), (half + lat).ravel()])
+        return np.concatenate(
+            [ph - self.lo, self.hi - ph, (half - lat).ravel(), (half + lat).ravel()]
+        )
 
     def cons_jac(self, om):
         ph = self.phi(om)
@@ -369,7 +471,9 @@ class _RollProblem:
 
     def range_rate_violation(self, om):
         ph = self.phi(om)
-        return max(0.0, np.max(-ph), np.max(ph - self.phi_max), np.max(np.abs(om)) - self.om_max)
+        return max(
+            0.0, np.max(self.lo - ph), np.max(ph - self.hi), np.max(np.abs(om)) - self.om_max
+        )
 
     def solve(self, om0, slack):
         cons = {"type": "ineq", "fun": lambda o: self.cons(o, slack), "jac": self.cons_jac}
@@ -394,7 +498,7 @@ def _track(phi0, targets, dt, om_max):
     return om
 
 
-def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None):
+def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None, sides=None):
     """SPEC §2.5 by SLSQP from several starts. Returns phi (Hp+1,), omega (Hp,), info.
 
     A vertex within ROLL_TOL of the DVB edge counts as inside (as in the
@@ -407,6 +511,9 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None)
     with the roll), which SLSQP cannot cross from one start: the starts track
     the lowest feasible roll of the bottom interval up to a step m and of the
     top interval from m on, for every m, and the best feasible result wins.
+    ``sides`` (Hp,) of "bottom" / "top" / None, if given, keeps each step
+    where both intervals exist in the one named (the optimum for a given
+    choice of intervals, which is a convex problem).
     """
     phi_max, om_max, dt = p["phi_max"], p["omega_max"], p["dt"]
     phi0 = float(np.clip(phi0, 0.0, phi_max))
@@ -436,6 +543,23 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None)
         for m in range(H + 1):
             tg = np.where((np.arange(H) < m) & ~np.isnan(bottom), bottom, top)
             starts.append(_track(phi0, tg, dt, om_max))
+    if sides is not None:
+        both = ~np.isnan(bottom) & ~np.isnan(top) & (top > 0.0)
+        for n, s in enumerate(sides):
+            if not both[n] or s is None:
+                continue
+            if s == "top":
+                prob.lo[n] = top[n]
+            else:  # the bottom interval ends at the first roll that does not fit
+                i = int(np.nonzero(~ok[n])[0][0])
+                prob.hi[n] = brentq(
+                    lambda x, w=prob.w[n], t=tol[n]: prob.excess(x, w) - t,
+                    g[i - 1],
+                    g[i],
+                    xtol=1e-14,
+                )
+        on_top = np.array([s == "top" for s in sides]) | ~both
+        starts = [_track(phi0, np.nan_to_num(np.where(on_top, top, bottom)), dt, om_max)]
     best, best_obj = None, np.inf
     slack = tol
     for st in starts:
@@ -483,8 +607,26 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None)
 
 
 def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H, r_arm=0.0):
-    """SPEC §2.2–2.3 over n = 0..H (docs/model.md: one scan). The repulsive
-    fields use the system's radius max(r_B, r_arm), r_arm the arms' reach."""
+    """SPEC §2.2–2.3 over n = 0..H, one step after the other (docs/model.md).
+
+    At step n the system's radius for the repulsive fields is
+    ``max(r_B(n), arm_reach_fields · r_arm)``, r_arm the arms' reach
+    (docs/model.md, "The arms' reach in the obstacle fields"; 0 gives the
+    paper's r_B). The dynamic-obstacle field ``f_dyn`` is the radial push
+    plus, per obstacle lying ahead (the angle at the DVB between it and the
+    target is acute), a sideways push ``k_dyn_tangent · F(d)``,
+    perpendicular to the radial direction and pointing against the
+    obstacle's velocity, so that the DVB is led round behind it (an obstacle
+    that does not move: the radial direction turned a quarter anticlockwise)
+    (docs/model.md, "Fields"). The smoothed field is
+    ``clamp((1 − field_filter·κ) f_rep + κ f_prev, F_max)``: 1 the unit-gain
+    low pass, 0 the paper's ``f_rep + κ f_prev`` ("Fields"). The expansion
+    field is F(r_B) on ``[r_min, r_max + expansion_reach]`` and the width
+    shrinks at ``k_s`` times ``shrink_total·‖f‖ + (1 − shrink_total)·
+    ‖clamp(f_dyn + f_sta, F_max)‖`` (the target counted as a static
+    obstacle; docs/model.md, "Deformation"). Returns the per-step parts and
+    ``w`` (H+2,), w_B(0..H+1).
+    """
     F_max, delta = p["F_max"], p["delta"]
     T = env["target"]
     statics = [
@@ -497,21 +639,31 @@ def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H, r_a
         for i in range(len(env["dyn_r"]))
         if env["dyn_mask"][i]
     ]
-    out = {k: np.zeros((H + 1, 2)) for k in ("f", "f_dyn", "f_sta", "f_ang")}
+    keep = 1.0 - p["field_filter"] * p["kappa"]
+    s_tot = p["shrink_total"]
+    out = {k: np.zeros((H + 1, 2)) for k in ("f", "f_dyn", "f_tan", "f_sta", "f_ang")}
     out["f_e"] = np.zeros(H + 1)
     w = np.zeros(H + 2)
     w[0] = w0
     for n in range(H + 1):
         x = x_plan[n]
         r_B = 0.5 * math.hypot(geo.l_B, w[n])
-        r_sys = max(r_B, r_arm)
+        r_sys = max(r_B, p["arm_reach_fields"] * r_arm)
         t = n * p["dt"]
-        f_dyn = np.zeros(2)
+        f_dyn, f_tan = np.zeros(2), np.zeros(2)
         for c, v, rad in dynamics:
             c_n = c + t * v
             d = float(np.linalg.norm(x - c_n))
             d_min = r_sys + rad
-            f_dyn += field_magnitude(d, d_min, d_min + delta, F_max) * unit(x - c_n)
+            mag = field_magnitude(d, d_min, d_min + delta, F_max)
+            away = unit(x - c_n)
+            f_dyn += mag * away
+            if float(np.dot(c_n - x, T - x)) > 0.0:  # ahead of the DVB
+                side = np.array([-away[1], away[0]])  # a quarter turn anticlockwise
+                if float(np.dot(side, v)) > 0.0:  # that way the obstacle moves
+                    side = -side
+                f_tan += p["k_dyn_tangent"] * mag * side
+        f_dyn += f_tan
         f_sta = np.zeros(2)
         for c, rad in statics + [(T, p["target_radius"])]:
             d = float(np.linalg.norm(x - c))
@@ -535,12 +687,14 @@ def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H, r_a
             cross = v_TS[0] * v_TB[1] - v_TS[1] * v_TB[0]
             f_ang += mag * (1.0 if cross >= 0.0 else -1.0) * left
         f_rep = clamp_norm(f_dyn + f_sta + f_ang, F_max)
-        f = clamp_norm(f_rep + p["kappa"] * f_prev[n], F_max)
-        f_e = field_magnitude(r_B, geo.r_min, geo.r_max, F_max)
-        w[n + 1] = np.clip(
-            w[n] - p["k_s"] * np.linalg.norm(f) + p["k_e"] * f_e, geo.w_min, geo.w_max
+        f = clamp_norm(keep * f_rep + p["kappa"] * f_prev[n], F_max)
+        f_e = field_magnitude(r_B, geo.r_min, geo.r_max + p["expansion_reach"], F_max)
+        squeeze = s_tot * float(np.linalg.norm(f)) + (1.0 - s_tot) * float(
+            np.linalg.norm(clamp_norm(f_dyn + f_sta, F_max))
         )
+        w[n + 1] = np.clip(w[n] - p["k_s"] * squeeze + p["k_e"] * f_e, geo.w_min, geo.w_max)
         out["f"][n], out["f_dyn"][n], out["f_sta"][n], out["f_ang"][n] = f, f_dyn, f_sta, f_ang
+        out["f_tan"][n] = f_tan
         out["f_e"][n] = f_e
     out["w"] = w
     return out
@@ -624,8 +778,69 @@ def _nearer(a, alt, prev):
     return a if abs(float(wrap(a - prev))) <= abs(float(wrap(alt - prev))) else alt
 
 
-def inverse_kinematics(p: dict, x_k, psi, g, centre, R, theta1_prev=None, theta4_prev=None):
+def inverse_kinematics(
+    p: dict,
+    x_k,
+    psi,
+    g,
+    centre,
+    R,
+    theta1_prev=None,
+    theta4_prev=None,
+    theta6_prev=None,
+    wrist_step=None,
+):
     """SPEC §2.9 closed form; returns (theta (6,), reachable).
+
+    :func:`inverse_kinematics_wrist` without the wrist's orientation error.
+    """
+    theta, reachable, _ = inverse_kinematics_wrist(
+        p, x_k, psi, g, centre, R, theta1_prev, theta4_prev, theta6_prev, wrist_step
+    )
+    return theta, reachable
+
+
+def _rx(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rz(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _twist(F, th4, th5, xr):
+    """θ6 that turns the tool's x (the wrist's y after the roll) onto xr."""
+    W = F @ _rx(th4) @ _rz(th5)
+    return bearing(np.array([xr @ W[:, 1], xr @ W[:, 2]]))
+
+
+def rotation_angle(A, B):
+    """The angle of the rotation taking frame A to frame B (rad, in [0, π])."""
+    Q = A.T @ B
+    axis = np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
+    return math.atan2(0.5 * float(np.linalg.norm(axis)), 0.5 * (float(np.trace(Q)) - 1.0))
+
+
+def _step_towards(prev, target, step):
+    """The angle at most ``step`` from ``prev`` towards ``target`` (the short way)."""
+    return float(wrap(prev + float(np.clip(float(wrap(target - prev)), -step, step))))
+
+
+def inverse_kinematics_wrist(
+    p: dict,
+    x_k,
+    psi,
+    g,
+    centre,
+    R,
+    theta1_prev=None,
+    theta4_prev=None,
+    theta6_prev=None,
+    wrist_step=None,
+):
+    """SPEC §2.9 closed form; returns (theta (6,), reachable, wrist_error).
 
     Without previous angles: θ1 faces g (the SPEC formula) and θ4 is the
     spherical angle of the approach in the forearm frame (θ5 ∈ [0, π]). With
@@ -636,6 +851,18 @@ def inverse_kinematics(p: dict, x_k, psi, g, centre, R, theta1_prev=None, theta4
     wrist takes whichever of (θ4, θ5) and (θ4 + π, −θ5) has θ4 nearer it, and
     below |θ5| = THETA5_HOLD θ4 blends to ``theta4_prev``; θ6 then follows
     from the chosen θ4, θ5.
+
+    The wrist's rate limit (docs/model.md, "Kinematics"): with
+    ``theta6_prev`` and a ``wrist_step`` below π (``wrist_rate_max · dt``;
+    needs ``theta4_prev``) θ4 advances from ``theta4_prev`` by at most
+    ``wrist_step`` towards the angle above; θ5 becomes the polar angle,
+    within the plane of that limited azimuth, of the approach direction's
+    projection on it (its nearest direction there); θ6 advances from
+    ``theta6_prev`` by at most ``wrist_step`` towards the twist that aligns
+    the tool for those θ4, θ5. The wrist centre, and so reachability, does
+    not depend on the wrist angles. ``wrist_error`` is then the angle of the
+    rotation between the exact wrist frame Rx(θ4) Rz(θ5) Rx(θ6) and the
+    limited one (0 without the limit).
     """
     l2, l3 = p["l2"], p["l3"]
     v = g - np.array([x_k[0], x_k[1], p["shoulder_height"]])
@@ -669,33 +896,55 @@ def inverse_kinematics(p: dict, x_k, psi, g, centre, R, theta1_prev=None, theta4
     if np.linalg.norm(xr) <= 1e-3:
         xr = py - (py @ e) * e
     xr = unit(xr)
-    c4, s4, c5, s5 = math.cos(th4), math.sin(th4), math.cos(th5), math.sin(th5)
-    Rx4 = np.array([[1, 0, 0], [0, c4, -s4], [0, s4, c4]])
-    Rz5 = np.array([[c5, -s5, 0], [s5, c5, 0], [0, 0, 1]])
-    R45 = F @ Rx4 @ Rz5
-    th6 = bearing(np.array([xr @ R45[:, 1], xr @ R45[:, 2]]))
+    th6 = _twist(F, th4, th5, xr)
+    err = 0.0
+    if theta6_prev is not None and wrist_step is not None and wrist_step < math.pi:
+        if theta4_prev is None:
+            raise ValueError("the wrist's rate limit needs theta4_prev")
+        exact = _rx(th4) @ _rz(th5) @ _rx(th6)
+        th4 = _step_towards(float(theta4_prev), th4, wrist_step)
+        # the approach direction projected on the plane of x_F and the
+        # limited azimuth's direction (0, cos θ4, sin θ4) of the forearm frame
+        along = eF[1] * math.cos(th4) + eF[2] * math.sin(th4)
+        th5 = math.atan2(along, eF[0])
+        th6 = _step_towards(float(theta6_prev), _twist(F, th4, th5, xr), wrist_step)
+        err = rotation_angle(exact, _rx(th4) @ _rz(th5) @ _rx(th6))
     theta = np.array([th1, th2, th3, th4, th5, th6])
     _, wrist = forward_kinematics(p, x_k, psi, theta)
-    return theta, bool(np.linalg.norm(wrist - g) <= REACH_TOL)
+    return theta, bool(np.linalg.norm(wrist - g) <= REACH_TOL), err
 
 
-def arm_poses(p: dict, geo: Geometry, x_B, psi, phi, x_k, theta_prev, mask):
-    """§2.9 at a DVB pose: (grasp (K,3), theta (K,6), reachable (K,), elbows (K,3)).
+def arm_poses(p: dict, geo: Geometry, x_B, psi, phi, x_k, theta_prev, mask, wrist_step=None):
+    """§2.9 at a DVB pose: (grasp (K,3), theta (K,6), reachable (K,), elbows
+    (K,3), wrist_error (K,)); ``wrist_step`` the wrist's rate limit per step
+    (None: none).
 
-    Absent robots: theta 0, reachable, elbow of their (unused) IK pose."""
+    Absent robots: theta 0, reachable, wrist error 0, elbow of their (unused)
+    IK pose."""
     R = payload_R(psi, phi)
     centre = np.array([x_B[0], x_B[1], p["payload_height"]])
     grasp = centre[None, :] + geo.grasp @ R.T
     K = len(mask)
     theta, reachable, elbows = np.zeros((K, 6)), np.ones(K, bool), np.zeros((K, 3))
+    wrist_error = np.zeros(K)
     for k in range(K):
-        th, reach = inverse_kinematics(
-            p, x_k[k], psi, grasp[k], centre, R, float(theta_prev[k, 0]), float(theta_prev[k, 3])
+        prev = theta_prev[k]
+        th, reach, err = inverse_kinematics_wrist(
+            p,
+            x_k[k],
+            psi,
+            grasp[k],
+            centre,
+            R,
+            float(prev[0]),
+            float(prev[3]),
+            float(prev[5]),
+            wrist_step,
         )
         elbows[k] = forward_kinematics(p, x_k[k], psi, th)[0]
         if mask[k]:
-            theta[k], reachable[k] = th, reach
-    return grasp, theta, reachable, elbows
+            theta[k], reachable[k], wrist_error[k] = th, reach, err
+    return grasp, theta, reachable, elbows, wrist_error
 
 
 def _zero_warms(K, n_dvb, n_f):
@@ -725,7 +974,7 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
             x_k[k] = x_B0 + Rz @ (0.5 * (lo + hi))
         lateral = (Rz.T @ (x_k[k] - x_B0))[1]  # DVB-frame y of the base
         prev[k, 0] = -0.5 * math.pi if lateral >= 0.0 else 0.5 * math.pi
-    _, theta, _, elbows = arm_poses(p, geo, x_B0, psi0, 0.0, x_k, prev, mask)
+    _, theta, _, elbows, _ = arm_poses(p, geo, x_B0, psi0, 0.0, x_k, prev, mask)
     n_dvb, n_f = d.horizon + 1, d.formation_horizon + 1
     dvb_warm, form_warm = _zero_warms(K, n_dvb, n_f)
     return State(
@@ -752,21 +1001,31 @@ def _np(x):
     return np.asarray(x, dtype=np.float64)
 
 
-def reference_step(params: Params, env: Env, state: State, roll=None):
+def reference_step(params: Params, env: Env, state: State, roll=None, box=None, dvb_x=None):
     """One planning step (SPEC §2), plainly. Unbatched; returns (State, record dict).
 
     ``roll``: optional ``(phi (Hp+1,), omega (Hp,))`` used instead of planning
     the roll, so that a test can check the later layers on the same roll.
+    Likewise ``box``: optional ``(lo, hi)`` (H+1, 2) used as the DVB QP's
+    state bounds instead of its own (the record keeps its own in
+    ``box_lo``/``box_hi``); ``dvb_x``: optional DVB states x_B(0..H+1)
+    (H+2, 2) used by the later layers (predicted yaw, regions, execution)
+    instead of the QP's (the record keeps the QP's in ``dvb_u``, ``dvb_x``).
 
     Record keys: ``x_Bd`` (2,), ``psi_TB``, ``dvb_x`` (H+2,2) x_B(0..H+1),
-    ``dvb_u`` (H+1,2), ``f``, ``f_dyn``, ``f_sta``, ``f_ang`` (H+1,2), ``f_e``
-    (H+1,), ``w``, ``r``, ``psi`` (H+2,), ``phi`` (Hp+1,), ``omega`` (Hp,),
+    ``dvb_u`` (H+1,2), ``f``, ``f_dyn``, ``f_sta``, ``f_ang`` (H+1,2), ``f_tan``
+    (H+1,2) the tangential part of ``f_dyn``, ``f_e`` (H+1,), ``r_arm`` (the
+    arms' reach), ``w``, ``r``, ``psi`` (H+2,), ``box_lo``/``box_hi`` (H+1,2)
+    the DVB QP's state bounds of x_B(1..H+1) (the safe boxes with
+    ``safe_box`` on, else the workspace), ``box_centre_cut`` (H+1,) (the safe
+    boxes cut at their centre, computed either way), ``phi`` (Hp+1,), ``omega`` (Hp,),
     ``roll_info`` (dict), ``u_k`` (K,Hr+1,2), ``x_k_plan`` (K,Hr+1,2),
     ``region_lo``/``region_hi`` (K,Hr+1,2) DVB frame, ``x_ref`` (K,Hr+1,2),
     ``region_ok`` (K,Hr+1), ``f_k`` (K,2), ``u_max_k`` (K,), ``grasp`` (K,3),
-    ``theta`` (K,6), ``reachable`` (K,), ``elbows`` (K,3), ``dvb_status``
-    (int, OSQP), ``form_status`` (K,) (OSQP; 0 for absent robots), ``w_min``,
-    ``r_min``, ``r_max``, ``d_des``.
+    ``theta`` (K,6), ``reachable`` (K,), ``elbows`` (K,3), ``wrist_error``
+    (K,) (rad; 0 for absent robots), ``dvb_status`` (int, OSQP),
+    ``form_status`` (K,) (OSQP; 0 for absent robots), ``w_min``, ``r_min``,
+    ``r_max``, ``d_des``.
     """
     d = params.dims
     p = _p(params)
@@ -802,18 +1061,26 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
     # (and every base's region) stays inside (dvb.py, dvb_qp).
     # Controls: |u_B| ≤ dvb_u_max and the executed velocity |u_B + f| ≤ dvb_v_max.
     u_lo, u_hi = dvb_control_bounds(p, fl["f"])
+    # With safe_box on, the states x_B(1..H+1) are kept in boxes clear of the
+    # static obstacles, built around the previous plan at the same times
+    # (its last position twice) for the fields' radius at w_B(1..H+1).
+    ws_lim = p["workspace"] - geo.r_max
+    centres = np.vstack([x_plan[1:], x_plan[-1:]])
+    rho = np.maximum(0.5 * np.hypot(geo.l_B, fl["w"][1:]), p["arm_reach_fields"] * r_arm)
+    box_lo, box_hi, centre_cut = safe_boxes(p, e, centres, rho, x_T, ws_lim)
+    if p["safe_box"] > 0.5:
+        states = (box_lo, box_hi)
+    else:
+        states = (np.full((H + 1, 2), -ws_lim), np.full((H + 1, 2), ws_lim))
+    own_states = states
+    if box is not None:
+        states = (_np(box[0]), _np(box[1]))
     u_B, dvb_status = mpc_solve(
-        dt,
-        p["dvb_w_u"],
-        p["dvb_w_x"],
-        x_B,
-        ref,
-        fl["f"],
-        (u_lo, u_hi),
-        p["workspace"] - geo.r_max,
+        dt, p["dvb_w_u"], p["dvb_w_x"], x_B, ref, fl["f"], (u_lo, u_hi), states
     )
     u_B = np.clip(u_B, u_lo, u_hi)
-    x = np.vstack([x_B, rollout(x_B, u_B, fl["f"], dt)])  # x_B(0..H+1)
+    x_qp = np.vstack([x_B, rollout(x_B, u_B, fl["f"], dt)])  # x_B(0..H+1)
+    x = x_qp if dvb_x is None else _np(dvb_x)
 
     # predicted yaw over the horizon (docs/model.md)
     lim = p["yaw_rate_max"] * dt
@@ -906,9 +1173,18 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
             x_k_new[k] = x_k0[k] + dt * (u_k[k, 0] + f_k[k])
             psi_k_new[k] = psi_new
 
-    # §2.9 IK at the executed pose, the arms keeping their branches
-    grasp, theta, reachable, elbows = arm_poses(
-        p, geo, x_B_new, psi_new, phi_new, x_k_new, _np(state.theta), mask
+    # §2.9 IK at the executed pose, the arms keeping their branches, the
+    # wrists rate limited
+    grasp, theta, reachable, elbows, wrist_error = arm_poses(
+        p,
+        geo,
+        x_B_new,
+        psi_new,
+        phi_new,
+        x_k_new,
+        _np(state.theta),
+        mask,
+        p["wrist_rate_max"] * dt,
     )
 
     dvb_warm, form_warm = _zero_warms(K, H + 1, n_f)
@@ -930,10 +1206,12 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
     record = dict(
         x_Bd=x_Bd,
         psi_TB=psi_TB,
-        dvb_x=x,
+        dvb_x=x_qp,
         dvb_u=u_B,
         f=fl["f"],
         f_dyn=fl["f_dyn"],
+        f_tan=fl["f_tan"],
+        r_arm=r_arm,
         f_sta=fl["f_sta"],
         f_ang=fl["f_ang"],
         f_e=fl["f_e"],
@@ -955,7 +1233,11 @@ def reference_step(params: Params, env: Env, state: State, roll=None):
         theta=theta,
         reachable=reachable,
         elbows=elbows,
+        wrist_error=wrist_error,
         dvb_status=dvb_status,
+        box_lo=own_states[0],
+        box_hi=own_states[1],
+        box_centre_cut=centre_cut,
         form_status=form_status,
         w_min=geo.w_min,
         r_min=geo.r_min,

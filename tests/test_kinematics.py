@@ -306,7 +306,7 @@ def test_arms_batch_fold_equals_plain_vmap_and_differentiates():
     got = jax.jit(nest(kinematics.arms))(*batched, l2)
     want = jax.jit(nest(plain))(*batched, l2)
     d_theta = np.asarray(jnp.angle(jnp.exp(1j * (got[0] - want[0]))))
-    assert np.max(np.abs(d_theta)) < 1e-5
+    assert np.max(np.abs(d_theta)) < 3e-5  # the limited θ5's atan2 rounds a little more
     np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
     # angles within 1e-5 rad move an elbow by up to 1e-5 · l2 (plus float32 rounding)
     np.testing.assert_allclose(np.asarray(got[2]), np.asarray(want[2]), atol=3e-5)

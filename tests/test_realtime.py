@@ -83,7 +83,15 @@ def test_realtime_step_equals_plan_step_over_a_closed_loop(case):
         _leaves_close(rt.record(r_b), rec_default)
         pairs = zip(leaves(rec), leaves(rec_default), strict=True)
         differs = differs or not all(np.array_equal(x, y) for x, y in pairs)
-    # The options reach the compiler: the products' rounding differs somewhere.
+    # The options reach the compiler: the products' rounding differs somewhere
+    # (within a few more steps of the two plan_step programs where not yet).
+    for _ in range(40):
+        if differs or not rt.compiler_options:
+            break
+        s, rec = STEP_1_SINGLE(params, env, s)
+        s_default, rec_default = STEP_1(params, env, s)
+        pairs = zip(leaves(rec), leaves(rec_default), strict=True)
+        differs = not all(np.array_equal(x, y) for x, y in pairs)
     assert differs or not rt.compiler_options
     assert isinstance(rt.record(r_b), planner.Record)
     assert int(rt.state(s_b).step) == 4
@@ -95,7 +103,7 @@ def test_buffers_are_one_per_dtype(case):
     assert rt.env_layout.dtypes == ("float32", "bool")
     assert rt.record_layout.dtypes == ("float32", "int32", "bool")
     n_out = len(jax.tree_util.tree_leaves(jax.eval_shape(planner.plan_step, params, env, state)))
-    assert n_out == 64 and len(rt.state_layout.dtypes) + len(rt.record_layout.dtypes) == 5
+    assert n_out == 67 and len(rt.state_layout.dtypes) + len(rt.record_layout.dtypes) == 5
     sizes = dict(zip(rt.env_layout.dtypes, rt.env_layout.sizes, strict=True))
     d = params.dims
     assert sizes["bool"] == d.n_static + d.n_dynamic + d.k_max

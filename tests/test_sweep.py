@@ -61,7 +61,7 @@ BAD = {
     "repeated": ("[grid]\nrobots = [2, 2]\n", "grid.robots: values must be distinct"),
     "negative_density": ("[grid]\nstatic_density = [-1.0]\n", "must not be negative"),
     "inner_horizon": ("[grid]\nhorizon = [3, 6]\n", "payload_horizon must not exceed horizon"),
-    "param_axis": ("[grid]\nk_s = [0.05, -0.1]\n", "grid.k_s[1]: must be positive"),
+    "param_axis": ("[grid]\nk_s = [0.05, -0.1]\n", "grid.k_s[1]: must not be negative"),
     "bad_motion": (
         '[random]\ndynamic_motion = "teleport"\n[grid]\nrobots = [2]\n',
         "random.dynamic_motion: must be one of",
@@ -356,5 +356,5 @@ def test_params_file_reaches_every_cell_and_the_hash(tmp_path):
     for cell in tuned.cells():
         assert sweep.environment(tuned, cell["values"], 0).planner["k_s"] == 0.07
     bad = write(tmp_path, "[planner]\nk_s = -1.0\n", "bad.toml")
-    with pytest.raises(sweep.ScenarioError, match="planner.k_s: must be positive"):
+    with pytest.raises(sweep.ScenarioError, match="planner.k_s: must not be negative"):
         sweep.load(path, str(bad))
