@@ -35,6 +35,10 @@ def _scenario_runs(tmp):
         trace = runner.run(scenarios.to_arrays(sc, dims, n_wp), jax.random.key(sc.seed), sc.steps)
         s = metrics.summarize(trace.metrics, sc.dt, np.ones(1))
         s["final_target_distance"] = float(np.asarray(trace.metrics.target_distance)[-1])
+        # base-velocity reversals (per robot and axis, |v| > 0.5 m/s on both sides)
+        v = np.diff(np.asarray(trace.state.x_k)[:, : sc.robots], axis=0) / sc.dt
+        a, b = v[:-1], v[1:]
+        s["reversals"] = int((((a > 0.5) & (b < -0.5)) | ((a < -0.5) & (b > 0.5))).sum())
         out[sc.name] = (sc, s)
     return dims, n_wp, runner, out
 
@@ -70,8 +74,12 @@ def test_scenario_runs_safely(runs, name):
     assert s["steps"] == sc.steps and s["robots"] == sc.robots
     assert s["nonfinite_steps"] == 0
     c = s["collisions"]
-    for key in ("payload_static", "base_static", "base_base", "arm_arm", "arm_obstacle"):
+    for key in metrics.CLEARANCE_KEYS:  # every kind, moving obstacles included
         assert c[key] == 0, (key, s["min_clearance"][key])
+    # smooth: bases do not chatter, joints stay near the wrist's rate limit
+    # (docs/model.md, "Where we depart from the paper's literal formulas")
+    assert s["reversals"] <= 20, s["reversals"]
+    assert s["max_joint_speed"] <= 2.0, s["max_joint_speed"]
     assert s["ik_unreachable_steps"] == 0
     assert s["payload_outside_dvb_steps"] == 0
     g = scenarios.geometry(sc)

@@ -208,24 +208,25 @@ RUNNER = rollout.Runner(chunk=150)
 
 @pytest.fixture(scope="module")
 def crossing():
-    """One constant-velocity obstacle crossing the path 8 m ahead."""
+    """One constant-velocity obstacle crossing the path 3 m ahead of the DVB."""
     sc = Scenario(
         name="crossing",
         steps=450,
-        waypoints=((5.0, 0.0), (40.0, 0.0)),
-        dynamic_obstacles=(DynamicObstacle((13.0, 6.0), (0.0, -0.5), 0.4),),
+        waypoints=((5.0, 0.0), (25.0, 0.0)),
+        dynamic_obstacles=(DynamicObstacle((8.5, 6.0), (0.0, -0.5), 0.4),),
     )
     return _pair(sc, 450)
 
 
 @pytest.fixture(scope="module")
 def gate():
-    """The paper's gate: two 0.6 m pillars 6 m apart, the path through the middle."""
+    """A gate of two 0.6 m pillars 5.2 m apart (4.0 m between surfaces), the
+    path through the middle: the team passes only narrowed."""
     sc = Scenario(
         name="gate",
         steps=450,
-        waypoints=((5.0, 0.0), (40.0, 0.0)),
-        static_obstacles=(StaticObstacle((10.0, 3.0), 0.6), StaticObstacle((10.0, -3.0), 0.6)),
+        waypoints=((5.0, 0.0), (25.0, 0.0)),
+        static_obstacles=(StaticObstacle((10.0, 2.6), 0.6), StaticObstacle((10.0, -2.6), 0.6)),
     )
     return _pair(sc, 450)
 
@@ -251,14 +252,17 @@ def test_crossing_obstacle_dip_and_recovery(crossing):
 
 
 def test_gate_without_chatter(gate):
-    """Through the gate the default options give smooth base motion; the
-    paper's literal filter (its doubled field) makes it chatter."""
+    """Through a narrow gate the defaults move the bases smoothly (no velocity
+    reversals), keep the joints within the wrist limit and keep up with the
+    target; with the paper's literal field filter and expansion the doubled
+    field holds the team in front of the gate and the target is lost."""
     xk = np.asarray(gate.state.x_k)  # (2, T, K, 2)
-    rev_default, rev_paper = _reversals(xk[0]), _reversals(xk[1])
-    assert rev_default <= 5
-    assert rev_paper > rev_default
+    assert _reversals(xk[0]) <= 2
     js = np.asarray(gate.metrics.joint_speed)[0]
-    assert js.max() <= Params().wrist_rate_max + 0.5
+    assert js.max() <= Params().wrist_rate_max + 0.2
     assert np.asarray(gate.metrics.payload_static)[0].min() > 0.0
-    # both pass the gate and keep up with the target
-    assert np.asarray(gate.state.x_B)[0, -1, 0] > 15.0
+    assert np.asarray(gate.metrics.arm_obstacle)[0].min() > 0.0
+    lost = np.asarray(gate.metrics.target_lost).mean(axis=1)
+    x_end = np.asarray(gate.state.x_B)[:, -1, 0]
+    assert lost[0] == 0.0 and x_end[0] > 15.0  # through the gate, target kept
+    assert lost[1] > 0.2 and x_end[1] < 10.0  # the literal reading stalls before it
