@@ -38,6 +38,7 @@ class DVBPlan:
     | field   | shape    | meaning                                        |
     |---------|----------|------------------------------------------------|
     | x_Bd    | (2,)     | desired centroid                               |
+    | x_ref   | (H+1, 2) | the QP's references for x_B(1..H+1)            |
     | psi_TB  | ()       | bearing DVB → target                           |
     | x       | (H+2, 2) | x_B(0..H+1): now, then the QP's states         |
     | u       | (H+1, 2) | u_B(0..H)                                      |
@@ -52,6 +53,7 @@ class DVBPlan:
     """
 
     x_Bd: Array
+    x_ref: Array
     psi_TB: Array
     x: Array
     u: Array
@@ -263,6 +265,9 @@ def safe_boxes(params: Params, env: Env, centres, rho, goal, x_lo, x_hi):
 def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
     """§2.4: the condensed DVB MPC for controls u_B(0..H).
 
+    ``x_Bd`` is the reference of every state (2,), or one per state (H+1, 2)
+    (:func:`references`).
+
     The centroid's bounds are the workspace shrunk by ``margin`` (the planner
     passes r_max, so that the whole DVB, and with it every base's region,
     stays inside the workspace), intersected with ``box`` (per-step lo, hi
@@ -327,17 +332,30 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
         params, sys, env, x_plan, state.f_prev, state.w_B, H, r_arm
     )
     box = plan_boxes(params, sys, env, x_plan, w, r_arm)
+    x_ref = references(params, sys, x_Bd, env.target, x_plan)
     u, x_next, sol = solve_dvb(
-        params, dims, state.x_B, x_Bd, f, state.dvb_warm, settings, sys.r_max, box
+        params, dims, state.x_B, x_ref, f, state.dvb_warm, settings, sys.r_max, box
     )
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)
     r = half_diagonal(sys.l_B, w)
     box_lo, box_hi = (jnp.broadcast_to(b, (H + 1, 2)) for b in box)
     plan = DVBPlan(
-        x_Bd, psi_TB, x, u, f, f_dyn, f_sta, f_ang, f_e, w, r, psi, box_lo, box_hi, sol.info
+        x_Bd, x_ref, psi_TB, x, u, f, f_dyn, f_sta, f_ang, f_e, w, r, psi, box_lo, box_hi, sol.info
     )
     return plan, QPWarm(sol.x, sol.z, sol.y)
+
+
+def references(params: Params, sys: System, x_Bd, x_T, x_plan):
+    """The QP's references for x_B(1..H+1): the paper's one ``x_Bd`` for every
+    step, or (``reference_on_plan`` = 1) for each step the point at ``d_des``
+    from the target on the bearing of the previous plan at that time, so that
+    a plan that swerves keeps its distance to the target as reference and is
+    not pulled back onto the line (docs/model.md, "The DVB's reference over
+    the horizon"); values between blend the two."""
+    centres = jnp.concatenate([x_plan[1:], x_plan[-1:]])
+    per_step = jax.vmap(lambda c: target_point(c, x_T, sys.d_des)[0])(centres)
+    return x_Bd + params.reference_on_plan * (per_step - x_Bd)
 
 
 def plan_boxes(params: Params, sys: System, env: Env, x_plan, w, r_arm):

@@ -71,12 +71,16 @@ class Params:
     dvb_v_max: float = _p(1.5, "DVB executed velocity limit |u_B + f| per axis (m/s)")
     workspace: float = _p(30.0, "workspace half-size: [-w, w]^2 (m)")
     safe_box: float = _p(
-        0.0, "static obstacles as hard state bounds (a safe box per step) in the DVB QP (1); 0 = paper"
+        0.0,
+        "static obstacles as hard state bounds (a safe box per step) in the DVB QP (1); 0 = paper",
     )
     obstacle_margin: float = _p(0.1, "safe-box clearance margin beyond the system's radius (m)")
     position_gain: float = _p(1.0, "executed DVB position P-gain (1/step)")
     yaw_gain: float = _p(0.5, "executed DVB yaw P-gain (1/step)")
     yaw_rate_max: float = _p(1.0, "DVB yaw rate limit (rad/s)")
+    reference_on_plan: float = _p(
+        0.0, "DVB MPC reference per step on the previous plan's bearing (1), one x_Bd (0 = paper)"
+    )
     d_des_margin: float = _p(0.5, "d_des = r_max + r_T + delta + margin (m)")
     # fields (§2.2)
     F_max: float = _p(2.5, "field magnitude limit (m/s)")
@@ -86,7 +90,8 @@ class Params:
     delta_ang: float = _p(0.5, "approach-angle range (rad)")
     target_radius: float = _p(0.3, "radius of the target as an obstacle (m)")
     field_filter: float = _p(
-        1.0, "kappa filter gain: 1 = unit gain (1-kappa) f_rep + kappa f_prev, 0 = paper's f_rep + kappa f_prev"
+        1.0,
+        "kappa filter gain: 1 = unit gain (1-kappa) f_rep + kappa f_prev, 0 = paper's f_rep + kappa f_prev",
     )
     arm_reach_fields: float = _p(
         1.0, "obstacle fields see the arms' reach: radius max(r_B, r_arm) (1) or r_B (0 = paper)"

@@ -1057,6 +1057,16 @@ def reference_step(params: Params, env: Env, state: State, roll=None, box=None, 
 
     # §2.4 DVB MPC
     ref = np.tile(x_Bd, (H + 1, 1))
+    # reference_on_plan: each state's reference at d_des from the target on
+    # the previous plan's bearing at that time (docs/model.md, "The DVB's
+    # reference over the horizon"), blended with the one x_Bd
+    s_ref = p["reference_on_plan"]
+    if s_ref != 0.0:
+        later = np.concatenate([x_plan[1:], x_plan[-1:]])
+        for n in range(H + 1):
+            b = bearing(x_T - later[n])
+            own = x_T - geo.d_des * np.array([math.cos(b), math.sin(b)])
+            ref[n] = x_Bd + s_ref * (own - x_Bd)
     # The centroid keeps r_max from the workspace edge, so that the whole DVB
     # (and every base's region) stays inside (dvb.py, dvb_qp).
     # Controls: |u_B| ≤ dvb_u_max and the executed velocity |u_B + f| ≤ dvb_v_max.

@@ -441,10 +441,21 @@ def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
     w, outs = w0, []
     for n in range(H + 1):
         r_n = half_diagonal(sys.l_B, w)
-        r_sys = jnp.maximum(r_n, r_arm)
+        r_sys = jnp.maximum(r_n, params.arm_reach_fields * r_arm)
         dyn_c = env.dyn_p + n * params.dt * env.dyn_v
         f_dyn = fields.obstacle_field(
             x_plan[n], dyn_c, env.dyn_r, env.dyn_mask, r_sys, params.delta, params.F_max
+        ) + fields.dynamic_tangent_field(
+            x_plan[n],
+            dyn_c,
+            env.dyn_v,
+            env.dyn_r,
+            env.dyn_mask,
+            env.target,
+            r_sys,
+            params.delta,
+            params.k_dyn_tangent,
+            params.F_max,
         )
         f_sta = fields.obstacle_field(x_plan[n], sc, sr, sm, r_sys, params.delta, params.F_max)
         f_ang = fields.approach_angle_field(
@@ -463,9 +474,15 @@ def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
             f_prev[n],
             params.kappa,
             params.F_max,
+            params.field_filter,
         )
-        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, params.F_max)
-        w = jnp.clip(w - params.k_s * jnp.linalg.norm(f) + params.k_e * f_e, sys.w_min, sys.w_max)
+        f_e = fields.expansion_field(
+            r_n, sys.r_min, sys.r_max, params.F_max, params.expansion_reach
+        )
+        obstacles = jnp.linalg.norm(fields.total_field(f_dyn, f_sta, 0.0 * f_ang, params.F_max))
+        s_tot = params.shrink_total
+        drive = s_tot * jnp.linalg.norm(f) + (1.0 - s_tot) * obstacles
+        w = jnp.clip(w - params.k_s * drive + params.k_e * f_e, sys.w_min, sys.w_max)
         outs.append((f, f_dyn, f_sta, f_ang, f_e, w))
     f, f_dyn, f_sta, f_ang, f_e, w_next = (jnp.stack(v) for v in zip(*outs, strict=True))
     return f, f_dyn, f_sta, f_ang, f_e, jnp.concatenate([w0[None], w_next])
@@ -479,7 +496,8 @@ def test_horizon_fields_equal_step_by_step_fields():
     from mmpt_jax.system import make_system
     from mmpt_jax.types import make_env
 
-    params = Params().as_arrays()
+    # every option away from the paper's value, so that each is exercised
+    params = Params().with_overrides(shrink_total=0.5, k_dyn_tangent=0.5).as_arrays()
     dims, H = params.dims, params.dims.horizon
     rng = np.random.default_rng(5)
     hf = jax.jit(

@@ -128,7 +128,12 @@ def test_safe_boxes_keep_the_inflated_obstacles_out():
         M = 4
         c = rng.uniform(-6, 6, (M, 2))
         r = rng.uniform(0.2, 0.8, M)
-        env = make_env(Params().dims, (20.0, 0.0), 6, static=[(tuple(ci), ri) for ci, ri in zip(c, r, strict=True)])
+        env = make_env(
+            Params().dims,
+            (20.0, 0.0),
+            6,
+            static=[(tuple(ci), ri) for ci, ri in zip(c, r, strict=True)],
+        )
         centres = jnp.asarray(rng.uniform(-3, 3, (5, 2)), jnp.float32)
         rho = jnp.full(5, 1.6, jnp.float32)
         lo, hi = dvb.safe_boxes(p, env, centres, rho, env.target, -28.0, 28.0)
@@ -142,7 +147,9 @@ def test_safe_boxes_keep_the_inflated_obstacles_out():
             d = np.linalg.norm(pts[:, None, :] - c[None], axis=-1)
             assert np.all(d[:, kept] >= R[kept] - 1e-4), trial
     gate = make_env(Params().dims, (20.0, 0.0), 6, static=[((10.0, 3.0), 0.6), ((10.0, -3.0), 0.6)])
-    lo, hi = dvb.safe_boxes(p, gate, jnp.array([[7.0, 0.0]]), jnp.array([1.6]), gate.target, -28, 28)
+    lo, hi = dvb.safe_boxes(
+        p, gate, jnp.array([[7.0, 0.0]]), jnp.array([1.6]), gate.target, -28, 28
+    )
     np.testing.assert_allclose(np.asarray(hi)[0], [28.0, 3.0 - 2.3], atol=1e-5)
     np.testing.assert_allclose(np.asarray(lo)[0], [-28.0, -3.0 + 2.3], atol=1e-5)
 
@@ -156,8 +163,9 @@ def _wrist_pass(step: float | None):
     40 IK calls, 0.1 s apart."""
     base, psi = jnp.array([0.0, 0.0]), jnp.float32(0.0)
     g = jnp.array([1.5, 0.3, 2.0])
-    th0, _ = kinematics.inverse_kinematics(base, psi, g, g + jnp.array([0.0, 0.0, 1.0]),
-                                           jnp.eye(3), 1.316, 1.484, 0.2)
+    th0, _ = kinematics.inverse_kinematics(
+        base, psi, g, g + jnp.array([0.0, 0.0, 1.0]), jnp.eye(3), 1.316, 1.484, 0.2
+    )
     F = np.asarray(kinematics.forward_kinematics(base, psi, th0, 1.316, 1.484, 0.2).R_forearm)
     thetas, errs, prev = [], [], th0
     for i in range(40):
@@ -165,7 +173,17 @@ def _wrist_pass(step: float | None):
         e = F[:, 0] + s * F[:, 1] + 0.02 * F[:, 2]
         centre = g + 1.5 * jnp.asarray(e / np.linalg.norm(e), jnp.float32)
         th, ok, err = kinematics.inverse_kinematics_wrist(
-            base, psi, g, centre, jnp.eye(3), 1.316, 1.484, 0.2, prev[0], prev[3], prev[5],
+            base,
+            psi,
+            g,
+            centre,
+            jnp.eye(3),
+            1.316,
+            1.484,
+            0.2,
+            prev[0],
+            prev[3],
+            prev[5],
             None if step is None else jnp.float32(step),
         )
         assert bool(ok)

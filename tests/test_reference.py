@@ -482,7 +482,7 @@ def _dvb_problem(params, env, state, x_Bd, f, box_lo, box_hi):
 def _exact_dvb(params, env, state, rec, box):
     """The JAX planner's DVB QP solved by OSQP: u_B(0..H) (H+1, 2), clipped to
     its control bounds as dvb.solve_dvb clips the ADMM's."""
-    qp_ = _dvb_problem(params, env, state, rec.dvb.x_Bd, rec.dvb.f, *box)
+    qp_ = _dvb_problem(params, env, state, rec.dvb.x_ref, rec.dvb.f, *box)
     P, q, A, lo, hi = (np.asarray(a, float) for a in (qp_.P, qp_.q, qp_.A, qp_.l, qp_.u))
     x, _ = reference._osqp(P, q, A, np.clip(lo, -1e30, 1e30), np.clip(hi, -1e30, 1e30))
     u_lo, u_hi = reference.dvb_control_bounds(reference._p(params), np.asarray(rec.dvb.f, float))
@@ -570,6 +570,7 @@ OPTION_CASES = [
     ("shrink_total", 0.0, "approach_angle", 1, "w", TOL_GEOM),
     ("expansion_reach", 0.0, "target_behind", 0, "f_e", TOL_FIELD),
     ("k_dyn_tangent", 0.5, "crossing", 2, "f_dyn", TOL_FIELD),
+    ("reference_on_plan", 1.0, "crossing", 3, "dvb_x", TOL_DVB_X),
     ("arm_reach_fields", 0.0, "gap", 12, "f_sta", TOL_FIELD),
     ("safe_box", 1.0, "approach_angle", 0, "dvb_x", TOL_DVB_X),
     ("safe_box", 1.0, "gap", 6, "dvb_x", TOL_DVB_X),
