@@ -91,7 +91,7 @@ class Params:
     target_radius: float = _p(0.3, "radius of the target as an obstacle (m)")
     field_filter: float = _p(
         1.0,
-        "kappa filter gain: 1 = unit gain (1-kappa) f_rep + kappa f_prev, 0 = paper's f_rep + kappa f_prev",
+        "kappa filter: 1 = unit gain (1-kappa) f_rep + kappa f_prev; 0 = f_rep + kappa f_prev (paper)",
     )
     arm_reach_fields: float = _p(
         1.0, "obstacle fields see the arms' reach: radius max(r_B, r_arm) (1) or r_B (0 = paper)"

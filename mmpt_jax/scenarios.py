@@ -51,7 +51,8 @@ _SET_ELSEWHERE = {
 _MAY_BE_ZERO = set(
     "k_ang d_des_margin cell_margin reach_eps outboard_min clearance_margin dvb_w_u form_w_u "
     "roll_w1 roll_w2 target_radius shoulder_height k_s k_e phi_max field_filter k_dyn_tangent "
-    "arm_reach_fields expansion_reach shrink_total safe_box obstacle_margin reference_on_plan".split()
+    "arm_reach_fields expansion_reach shrink_total safe_box obstacle_margin "
+    "reference_on_plan".split()
 )
 KEEP_CLEAR_LENGTH = 5.0  # m of the target's path kept free in random scenarios
 KEEP_CLEAR_MARGIN = 0.5  # m beyond r_max + radius around start and that path start
