@@ -90,8 +90,7 @@ class Params:
     delta_ang: float = _p(0.5, "approach-angle range (rad)")
     target_radius: float = _p(0.3, "radius of the target as an obstacle (m)")
     field_filter: float = _p(
-        1.0,
-        "kappa filter: 1 = unit gain (1-kappa) f_rep + kappa f_prev; 0 = f_rep + kappa f_prev (paper)",
+        1.0, "kappa filter: 1 = unit gain (1-kappa) f_rep + kappa f_prev; 0 = the paper's sum"
     )
     arm_reach_fields: float = _p(
         1.0, "obstacle fields see the arms' reach: radius max(r_B, r_arm) (1) or r_B (0 = paper)"
