@@ -40,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mmpt_jax.benchtools import write_atomic
+from mmpt_jax.metrics import CLEARANCE_KEYS
 
 # --- what the paper says (Sec. V; Matlab on an i7-7700HQ) --------------------------------
 
@@ -90,15 +91,7 @@ END_TOL = 0.05  # m: r_B at the end within this of r_max
 ACCEPT_REVERSALS = 20
 
 DEFAULT_OUT = Path("docs/fidelity.md")
-COLLISION_KEYS = (
-    "payload_static",
-    "payload_dynamic",
-    "base_static",
-    "base_dynamic",
-    "base_base",
-    "arm_obstacle",
-    "arm_arm",
-)
+COLLISION_KEYS = CLEARANCE_KEYS  # the seven kinds of ground-truth clearance
 NPZ_KEYS = (
     "state.x_B",
     "state.x_k",

@@ -778,25 +778,10 @@ def _nearer(a, alt, prev):
     return a if abs(float(wrap(a - prev))) <= abs(float(wrap(alt - prev))) else alt
 
 
-def inverse_kinematics(
-    p: dict,
-    x_k,
-    psi,
-    g,
-    centre,
-    R,
-    theta1_prev=None,
-    theta4_prev=None,
-    theta6_prev=None,
-    wrist_step=None,
-):
-    """SPEC §2.9 closed form; returns (theta (6,), reachable).
-
-    :func:`inverse_kinematics_wrist` without the wrist's orientation error.
-    """
-    theta, reachable, _ = inverse_kinematics_wrist(
-        p, x_k, psi, g, centre, R, theta1_prev, theta4_prev, theta6_prev, wrist_step
-    )
+def inverse_kinematics(*args, **kwargs):
+    """SPEC §2.9 closed form; returns (theta (6,), reachable):
+    :func:`inverse_kinematics_wrist` without the wrist's orientation error."""
+    theta, reachable, _ = inverse_kinematics_wrist(*args, **kwargs)
     return theta, reachable
 
 
