@@ -255,10 +255,11 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
     # The DVB QP's state bounds (the safe boxes) are compared as a layer of
     # their own, and the reference's QP solved within the JAX planner's.
     box_j = tuple(np.asarray(b, float) for b in _jax_boxes(params, env, state, rec))
-    # Where the JAX DVB ADMM stops unconverged (MAX_ITER: active state
-    # bounds, safe_box), its QP is solved exactly instead and compared, and
-    # the later layers run on its plan.
-    dvb_max_iter = int(dv.info.status) == MAX_ITER
+    # Where the JAX DVB ADMM stops unconverged or inaccurate (MAX_ITER or
+    # SOLVED_INACCURATE: active state bounds, safe_box at the planner's 20
+    # iterations), its QP is solved exactly instead and compared, and the
+    # later layers run on its plan.
+    dvb_max_iter = int(dv.info.status) in (MAX_ITER, SOLVED_INACCURATE)
     rs, rr = reference.reference_step(
         ref_params,
         env,
