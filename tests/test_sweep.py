@@ -68,6 +68,15 @@ BAD = {
     ),
     "both": ("[planner]\nk_s = 0.1\n[grid]\nk_s = [0.1]\n", "planner.k_s: is also a grid axis"),
     "too_many_robots": ("[grid]\nrobots = [6, 40]\n", "cell robots=40"),
+    "unknown_variant": (
+        "[variants]\na = {}\n[grid]\nvariant = [\"a\", \"b\"]\n",
+        "grid.variant[1]: must name a [variants] table",
+    ),
+    "variant_bad_value": (
+        "[variants]\na = {k_s = -1.0}\n[grid]\nvariant = [\"a\"]\n",
+        "variants.a.k_s: must not be negative",
+    ),
+    "variants_without_axis": ("[variants]\na = {}\n[grid]\nrobots = [2]\n", "no 'variant' axis"),
 }
 HEAD = 'base = "paper"\nenvironments = 2\nsteps = 5\n'
 
@@ -105,6 +114,25 @@ def test_folder_of_another_sweep_is_refused(tmp_path, capsys):
     sweep.prepare_out(out, a, resume=True)  # the same sweep: fine
     with pytest.raises(sweep.SweepError, match="holds a different sweep"):
         sweep.prepare_out(out, b, resume=True)
+
+
+def test_variants_set_each_cells_planner(tmp_path):
+    """A [variants] axis: each cell takes its named overrides, on the same
+    (paired) environments, and the variants enter the hash."""
+    body = (
+        HEAD + '[variants]\nbase = {}\nflat = {field_filter = 0.0, k_ang = 0.0}\n'
+        '[grid]\nvariant = ["base", "flat"]\n'
+    )
+    sw = sweep.load(write(tmp_path, body))
+    cells = sw.cells()
+    assert [c["values"] for c in cells] == [{"variant": "base"}, {"variant": "flat"}]
+    a, b = (sweep.cell_base(sw, c["values"]) for c in cells)
+    assert "field_filter" not in a.planner and b.planner["field_filter"] == 0.0
+    assert b.planner["k_ang"] == 0.0
+    ea, eb = (sweep.environment(sw, c["values"], 1) for c in cells)
+    assert ea.static_obstacles == eb.static_obstacles and ea.seed == eb.seed
+    other = sweep.load(write(tmp_path, body.replace("k_ang = 0.0", "k_ang = 0.1"), "o.toml"))
+    assert other.digest() != sw.digest()
 
 
 def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
