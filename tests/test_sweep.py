@@ -69,11 +69,11 @@ BAD = {
     "both": ("[planner]\nk_s = 0.1\n[grid]\nk_s = [0.1]\n", "planner.k_s: is also a grid axis"),
     "too_many_robots": ("[grid]\nrobots = [6, 40]\n", "cell robots=40"),
     "unknown_variant": (
-        "[variants]\na = {}\n[grid]\nvariant = [\"a\", \"b\"]\n",
+        '[variants]\na = {}\n[grid]\nvariant = ["a", "b"]\n',
         "grid.variant[1]: must name a [variants] table",
     ),
     "variant_bad_value": (
-        "[variants]\na = {k_s = -1.0}\n[grid]\nvariant = [\"a\"]\n",
+        '[variants]\na = {k_s = -1.0}\n[grid]\nvariant = ["a"]\n',
         "variants.a.k_s: must not be negative",
     ),
     "variants_without_axis": ("[variants]\na = {}\n[grid]\nrobots = [2]\n", "no 'variant' axis"),
@@ -120,7 +120,7 @@ def test_variants_set_each_cells_planner(tmp_path):
     """A [variants] axis: each cell takes its named overrides, on the same
     (paired) environments, and the variants enter the hash."""
     body = (
-        HEAD + '[variants]\nbase = {}\nflat = {field_filter = 0.0, k_ang = 0.0}\n'
+        HEAD + "[variants]\nbase = {}\nflat = {field_filter = 0.0, k_ang = 0.0}\n"
         '[grid]\nvariant = ["base", "flat"]\n'
     )
     sw = sweep.load(write(tmp_path, body))
