@@ -255,10 +255,11 @@ def flops_per_solve(fam: Family, settings) -> float:
 
 
 def family_settings(name: str):
-    """The benchmark's settings for each family, chosen from its sweep
-    (docs/solver.md, "Defaults and why"): the reduced iteration, ρ per row
-    type (``mpc.row_rho``), 40 iterations, tolerances tested once at the end,
-    tiles of 512 sub-problems."""
+    """The benchmark's hand-tuned settings for each family, chosen from its
+    sweep (docs/solver.md, "Hand-tuned settings"): a fixed ρ per row type
+    (``mpc.row_rho``, ``rho_rule="fixed"``, one stage, no polishing), the
+    reduced iteration, 40 iterations, tolerances tested once at the end,
+    tiles of 512 sub-problems. ``Settings()`` needs none of this."""
     from mmpt_jax import mpc as M
     from mmpt_jax.qp import Settings
 
@@ -268,7 +269,17 @@ def family_settings(name: str):
     else:  # state rows inactive (the ±30 m box), the cell's rows tight
         rho = M.row_rho(N, control=1.0, state=1.0, halfplane=10.0, halfplanes_per_step=2)
     it = 40
-    return Settings(rho=rho, iters=it, row_rho=False, check_every=it, reduced=True, batch_tile=512)
+    return Settings(
+        rho=rho,
+        rho_rule="fixed",
+        rho_schedule=(1.0,),
+        polish=False,
+        iters=it,
+        row_rho=False,
+        check_every=it,
+        reduced=True,
+        batch_tile=512,
+    )
 
 
 def matmul_peak() -> float:

@@ -32,7 +32,7 @@ class Dims:
     horizon: int = 12  # H, DVB MPC
     payload_horizon: int = 5  # H_p, payload roll
     formation_horizon: int = 5  # H_r, formation MPC
-    dvb_iters: int = 20  # ADMM iterations of the DVB QP (docs/solver.md)
+    dvb_iters: int = 30  # ADMM iterations of the DVB QP (docs/solver.md)
     formation_iters: int = 50  # ADMM iterations of each robot's QP (docs/solver.md)
     roll_iters: int = 60  # projected-gradient iterations of the roll
 

@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mmpt_jax import dvb, formation, kinematics, mpc, payload, qp, safe
+from mmpt_jax import dvb, formation, kinematics, payload, qp, safe
 from mmpt_jax.params import Params
 from mmpt_jax.system import System, grasp_world, make_system, payload_rotation
 from mmpt_jax.types import Env, QPWarm, State
@@ -80,25 +80,37 @@ class Record:
 # "Static obstacles as constraints"): the state bounds then bind, and with
 # ρ = 1 there 17 % of the paper run's DVB QPs did not converge; 30 with 50
 # iterations converged 97 % of them (docs/solver.md, "The planner's QPs").
-DVB_BOX_STATE_RHO = 30.0
+# The planner's QPs take the solver's ρ rule with the three lowest rungs of
+# its ladder (docs/solver.md, "The planner's QPs").
+PLANNER_RHO_SCHEDULE = qp.RHO_LADDER[:3]
 
 
 def dvb_settings(params: Params) -> qp.Settings:
-    """ρ = 1 on every row (the state rows: ``DVB_BOX_STATE_RHO`` while the safe
-    boxes are on), warm started, the reduced iteration (docs/solver.md, "The
-    planner's QPs")."""
-    it, n = params.dims.dvb_iters, params.dims.horizon + 1
-    rho = mpc.row_rho(n, 1.0, jnp.where(params.safe_box > 0.5, DVB_BOX_STATE_RHO, 1.0))
-    return qp.Settings(iters=it, rho=rho, row_rho=False, check_every=it, reduced=True)
+    """The solver's ρ rule on the first two rungs of its ladder, warm started,
+    the reduced iteration, polished (docs/solver.md, "The planner's QPs")."""
+    it = params.dims.dvb_iters
+    return qp.Settings(
+        iters=it,
+        rho_schedule=PLANNER_RHO_SCHEDULE,
+        row_rho=False,
+        check_every=it,
+        reduced=True,
+        polish=True,
+    )
 
 
 def formation_settings(params: Params) -> qp.Settings:
-    """ρ = 1 on the control rows, 5 on the (tight) region rows; cold started:
-    the previous step's duals (diverged when it was infeasible) hurt."""
-    it, n = params.dims.formation_iters, 2 * (params.dims.formation_horizon + 1)
-    rho = jnp.concatenate([jnp.full(n, 1.0), jnp.full(n, 5.0)])
+    """The same rule, cold started (the previous step's duals, diverged when it
+    was infeasible, hurt), not polished (docs/solver.md, "The planner's QPs")."""
+    it = params.dims.formation_iters
     return qp.Settings(
-        iters=it, rho=rho, row_rho=False, check_every=it, warm_starting=False, reduced=True
+        iters=it,
+        rho_schedule=PLANNER_RHO_SCHEDULE,
+        row_rho=False,
+        check_every=it,
+        warm_starting=False,
+        reduced=True,
+        polish=False,
     )
 
 

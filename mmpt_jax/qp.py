@@ -37,6 +37,9 @@ PRIMAL_INFEASIBLE = 3
 DUAL_INFEASIBLE = 5
 MAX_ITER_REACHED = 7
 
+RHO_LADDER = (0.1, 0.3, 1.0, 3.0, 10.0)  # ρ multipliers, √10 apart: docs/solver.md, "ρ"
+RHO_RULE_TAU = 1.0  # the ρ rule regularises P by this share of its mean curvature
+RHO_MAX = 1e6  # largest ρ the rule gives (OSQP's RHO_MAX)
 INF = 1e20  # |bound| ≥ INF counts as infinite (OSQP uses 1e30)
 RHO_MIN = 1e-6  # ρ on free rows (OSQP's RHO_MIN)
 RHO_EQ_OVER_RHO_INEQ = 1e3  # ρ multiplier on equality rows (OSQP)
@@ -44,6 +47,9 @@ RHO_TOL = 1e-4  # u − l below this (scaled) makes an equality row (OSQP)
 MIN_SCALING, MAX_SCALING = 1e-4, 1e4  # Ruiz limits (OSQP)
 INACCURATE_FACTOR = 10.0  # tolerances × this give SOLVED_INACCURATE
 _DIV_TOL = 1e-30  # OSQP_DIVISION_TOL for the certificates
+POLISH_DELTA = 1e-5  # KKT regularisation of the polishing step, relative to max|P̄|
+POLISH_REFINE = 3  # iterative-refinement passes of the polishing step
+POLISH_UNROLLED_N = 16  # up to this n the polishing step's substitutions are written out
 SMALL_BATCH = 64  # up to this many instances the loop is unrolled 4× (latency)
 
 Array = jax.Array
@@ -107,14 +113,14 @@ class Settings:
     (infeasibility certificates).
     """
 
-    rho: Any = 4.0
+    rho: Any = 1.0
     sigma: Any = 1e-6
     alpha: Any = 1.6
     eps_abs: Any = 1e-4
     eps_rel: Any = 1e-4
     eps_prim_inf: Any = 1e-4
     eps_dual_inf: Any = 1e-4
-    iters: int = 100
+    iters: int = 200
     scaling: int = 0
     implicit_diff: bool = False
     check_every: int = 5
@@ -122,6 +128,9 @@ class Settings:
     batch_tile: int = 1024
     warm_starting: bool = True
     reduced: bool = False
+    polish: bool = True
+    rho_rule: str = "auto"
+    rho_schedule: tuple = RHO_LADDER[1:]
 
 
 @dataclass(frozen=True)
@@ -169,6 +178,9 @@ jax.tree_util.register_dataclass(
         "batch_tile",
         "warm_starting",
         "reduced",
+        "polish",
+        "rho_rule",
+        "rho_schedule",
     ],
 )
 jax.tree_util.register_dataclass(
@@ -246,6 +258,43 @@ def _row_rho(l_s: Array, u_s: Array, rho: Array, per_row: bool = True) -> Array:
     free = (l_s <= -INF) & (u_s >= INF)
     eq = (u_s - l_s) < RHO_TOL
     return jnp.where(free, RHO_MIN, jnp.where(eq, RHO_EQ_OVER_RHO_INEQ * rho, rho))
+
+
+def _rule_rho(sc: _Scaling, s: Settings) -> Array:
+    """ρ per row before the row classes and the schedule (``docs/solver.md``, "ρ").
+
+    ``rho_rule="auto"``: ``ρ_i = rho / (A (P + τI)⁻¹ Aᵀ)_ii`` on the scaled data,
+    the curvature the cost puts on row i's direction, so that ``ρ_i a_i a_iᵀ``
+    weighs like P along it (τ = max(σ, 10⁻³ mean diag P) keeps a singular P
+    usable); with no curvature at all (an LP) ``ρ_i = 0.1 rho``, OSQP's default.
+    ``rho_rule="fixed"``: ``rho`` as given (a scalar or one value per row)."""
+    if s.rho_rule == "fixed":
+        return jnp.asarray(s.rho)
+    if s.rho_rule != "auto":
+        raise ValueError(f"rho_rule must be 'auto' or 'fixed', not {s.rho_rule!r}")
+    P, A = sc.P, sc.A
+    n = P.shape[0]
+    curvature = jnp.mean(jnp.abs(jnp.diagonal(P)))
+    tau = jnp.maximum(s.sigma, RHO_RULE_TAU * curvature)
+    L = jnp.linalg.cholesky(P + tau * jnp.eye(n, dtype=P.dtype))
+    weight = jnp.sum(A.T * jax.scipy.linalg.cho_solve((L, True), A.T), axis=0)
+    base = jnp.where(curvature > 0, 1.0 / jnp.maximum(weight, 1e-12), 0.1)
+    return s.rho * jnp.clip(base, RHO_MIN, RHO_MAX)
+
+
+def _stage_lengths(s: Settings) -> tuple[int, ...]:
+    """Iterations per ρ stage: ``iters`` split evenly over ``rho_schedule``
+    (the remainder to the last stage; stages of no iteration dropped)."""
+    count = max(1, min(len(s.rho_schedule), s.iters))
+    base = s.iters // count
+    return tuple(base + (s.iters - base * count if i == count - 1 else 0) for i in range(count))
+
+
+def _rho_stages(sc: _Scaling, l_s: Array, u_s: Array, s: Settings) -> tuple[Array, ...]:
+    """ρ per row for each stage of the schedule, OSQP's row classes applied."""
+    base = _rule_rho(sc, s)
+    count = len(_stage_lengths(s))
+    return tuple(_row_rho(l_s, u_s, base * c, s.row_rho) for c in s.rho_schedule[:count])
 
 
 def _kkt_inverse(sc: _Scaling, rho_vec: Array, sigma: Array) -> Array:
@@ -365,10 +414,6 @@ def _unroll(batch: int) -> int:
     return 4 if batch <= SMALL_BATCH else 1
 
 
-def _with_ax(it: _Iterate, sc: _Scaling) -> _Iterate:
-    return replace(it, Ax=_mv(sc.A, it.x))
-
-
 def _initial(sc: _Scaling, x0, z0, y0, batch: int, iters: int) -> _Iterate:
     """Scale a warm start (x̄ = D⁻¹x, z̄ = Ez, ȳ = cE⁻¹y), batch last."""
     x = jnp.broadcast_to(x0 / sc.D, (x0.shape[0], batch))
@@ -423,14 +468,50 @@ def _box_bounds(A: Array, l: Array, u: Array, n: int):
     return x_lo, x_hi
 
 
-def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int, x_box):
-    """ADMM on batch-last data: q, l, u, warm, D, E as (·, B) or (·, 1); P, A,
-    Kinv shared (2-D) or batch-last (3-D); x_box the pure-box bounds on x."""
+def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
+    """ADMM on batch-last data: q, l, u, warm, D, E as (·, B) or (·, 1); P, A
+    shared (2-D); ``stages`` one ``(ρ per row, K⁻¹)`` per stage of the ρ
+    schedule; x_box the pure-box bounds on x."""
     q_s = sc.c * sc.D * qp.q
     l_s, u_s = sc.E * qp.l, sc.E * qp.u
     it0 = _initial(sc, *warm, batch, s.iters)
-    if s.reduced:
-        return _core_reduced(qp, sc, Kinv, rho_vec, s, it0, q_s, l_s, u_s, x_box)
+    test = lambda it: _tolerances_hold(it, q_s, sc, s)
+    check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
+    kits = [
+        (_reduced_kit if s.reduced else _full_kit)(sc, Kinv, rho_vec, q_s, l_s, u_s, it0, s)
+        for rho_vec, Kinv in stages
+    ]
+    # Each stage runs its iterations from the previous stage's (x, z, y),
+    # re-expressed for its own ρ; a fixed point of ADMM is one for every ρ.
+    state = (it0.x, it0.z, it0.y)
+    hit, conv = it0.hit, it0.conv
+    k = 1
+    lengths = _stage_lengths(s)
+    for i, ((step, to_carry, from_carry, unpack), length) in enumerate(
+        zip(kits, lengths, strict=True)
+    ):
+        carry = to_carry(state) + (hit, conv)
+        stepper = lambda c, kk, step=step, unpack=unpack: (
+            step(c, kk, unpack=unpack, check=check),
+            None,
+        )
+        final = i == len(kits) - 1
+        ks = jnp.arange(k, k + length - (1 if final else 0), dtype=jnp.int32)
+        carry, _ = lax.scan(stepper, carry, ks, unroll=_unroll(batch))
+        k += length
+        if not final:
+            state, hit, conv = from_carry(carry[:2]), carry[2], carry[3]
+            continue
+        prev = carry
+        last, _ = stepper(prev, jnp.int32(s.iters))
+        prev_it = unpack(*prev[:2])
+        last_it = replace(unpack(*last[:2]), hit=last[2], conv=last[3])
+    return _finish(qp, sc, s, q_s, last_it, prev_it, x_box, final_test=check is None)
+
+
+def _full_kit(sc: _Scaling, Kinv, rho_vec, q_s, l_s, u_s, it0, s: Settings):
+    """The full iteration's step, its carry ``(x, ζ)`` to and from ``(x, z, y)``,
+    and the iterate the residuals use."""
     G = _step_matrix(sc, Kinv, s.sigma)
     Kq = _mv(Kinv, q_s)
     c = jnp.concatenate([Kq, _mv(sc.A, Kq)], axis=0)
@@ -439,21 +520,28 @@ def _core(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, warm, batch: int, x_
         z = jnp.clip(zeta, l_s, u_s)
         return replace(it0, x=x, z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, x))
 
-    test = lambda it: _tolerances_hold(it, q_s, sc, s)
-    check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
-    kw = dict(G=G, c=c, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha, unpack=unpack, check=check)
-    step = lambda carry, k: (_admm_step(carry, k, **kw), None)
-    carry = (it0.x, it0.z + it0.y / rho_vec, it0.hit, it0.conv)
-    ks = jnp.arange(1, s.iters, dtype=jnp.int32)
-    prev, _ = lax.scan(step, carry, ks, unroll=_unroll(batch))
-    last, _ = step(prev, jnp.int32(s.iters))
-    hit, conv = last[2:]
-    prev, last = unpack(*prev[:2]), replace(unpack(*last[:2]), hit=hit, conv=conv)
-    return _finish(qp, sc, s, q_s, last, prev, x_box, final_test=check is None)
+    def step(carry, k, unpack, check):
+        return _admm_step(
+            carry,
+            k,
+            G=G,
+            c=c,
+            rho=rho_vec,
+            l_s=l_s,
+            u_s=u_s,
+            alpha=s.alpha,
+            unpack=unpack,
+            check=check,
+        )
+
+    to_carry = lambda st: (st[0], st[1] + st[2] / rho_vec)
+    from_carry = lambda cz: (lambda it: (it.x, it.z, it.y))(unpack(*cz))
+    return step, to_carry, from_carry, unpack
 
 
-def _core_reduced(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, it0, q_s, l_s, u_s, x_box):
-    """``_core`` with the reduced iteration (``Settings.reduced``)."""
+def _reduced_kit(sc: _Scaling, Kinv, rho_vec, q_s, l_s, u_s, it0, s: Settings):
+    """``_full_kit`` for the reduced iteration (``Settings.reduced``): the carry
+    is ``(ζ, v)``."""
     KAt = Kinv @ sc.A.T
     W = sc.A @ KAt
     Kq = _mv(Kinv, q_s)
@@ -464,18 +552,107 @@ def _core_reduced(qp: QP, sc: _Scaling, Kinv, rho_vec, s: Settings, it0, q_s, l_
         x = KAt @ v - Kq
         return replace(it0, x=x, z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, x))
 
-    test = lambda it: _tolerances_hold(it, q_s, sc, s)
-    check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
-    kw = dict(W=W, cz=cz, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha, unpack=unpack, check=check)
-    step = lambda carry, k: (_reduced_step(carry, k, **kw), None)
-    zeta0 = it0.z + it0.y / rho_vec
-    carry = (zeta0, _reflect(zeta0, l_s, u_s, rho_vec), it0.hit, it0.conv)
-    ks = jnp.arange(1, s.iters, dtype=jnp.int32)
-    prev, _ = lax.scan(step, carry, ks, unroll=_unroll(it0.z.shape[-1]))
-    last, _ = step(prev, jnp.int32(s.iters))
-    hit, conv = last[2:]
-    prev, last = unpack(*prev[:2]), replace(unpack(*last[:2]), hit=hit, conv=conv)
-    return _finish(qp, sc, s, q_s, last, prev, x_box, final_test=check is None)
+    def step(carry, k, unpack, check):
+        return _reduced_step(
+            carry,
+            k,
+            W=W,
+            cz=cz,
+            rho=rho_vec,
+            l_s=l_s,
+            u_s=u_s,
+            alpha=s.alpha,
+            unpack=unpack,
+            check=check,
+        )
+
+    def to_carry(st):
+        zeta = st[1] + st[2] / rho_vec
+        return zeta, _reflect(zeta, l_s, u_s, rho_vec)
+
+    def from_carry(cz_):
+        z = jnp.clip(cz_[0], l_s, u_s)
+        return None, z, rho_vec * (cz_[0] - z)
+
+    return step, to_carry, from_carry, unpack
+
+
+def _cholesky_solve(L: Array, r: Array) -> Array:
+    """``(LLᵀ)⁻¹ r`` batch last (``L`` (n, n, B), ``r`` (n, B)) by forward and back
+    substitution written out: for small n, elementwise passes over the batch
+    beat one LAPACK call per instance."""
+    n = L.shape[0]
+    y = r[:1] / L[0, 0]
+    for i in range(1, n):
+        acc = r[i] - jnp.sum(L[i, :i] * y, axis=0)
+        y = jnp.concatenate([y, (acc / L[i, i])[None]])
+    x = y[-1:] / L[-1, -1]
+    for i in reversed(range(n - 1)):
+        acc = y[i] - jnp.sum(L[i + 1 :, i] * x, axis=0)
+        x = jnp.concatenate([(acc / L[i, i])[None], x])
+    return x
+
+
+def _polish(sc: _Scaling, q_s, l_s, u_s, it: _Iterate, res, s: Settings):
+    """OSQP's solution polishing (§4 of the OSQP paper), batch last.
+
+    Guess the active set from the ADMM iterate (a row is active at its upper
+    bound when ``u − z < y``, at its lower bound when ``z − l < −y``), solve the
+    equality-constrained QP on those rows exactly (the KKT system
+    ``[[P + δI, A_𝒜ᵀ], [A_𝒜, −δI]]``, per instance, with iterative refinement
+    on the unregularised system), and keep the result per instance only where
+    it is at least as good: its residuals no larger than the ADMM iterate's
+    (or within the tolerances), and its duals of the right sign. Otherwise
+    the ADMM iterate is returned unchanged. ``docs/solver.md``, "Polishing"."""
+    n, m = it.x.shape[0], it.z.shape[0]
+    P, A = sc.P, sc.A
+    eq = (u_s - l_s) < RHO_TOL
+    upper = ((u_s - it.z) < it.y) & (u_s < INF)
+    lower = ~upper & ((it.z - l_s) < -it.y) & (l_s > -INF)
+    upper = upper | (eq & ~lower)
+    active = upper | lower
+    b = jnp.where(upper, u_s, jnp.where(lower, l_s, 0.0))
+    a = active.astype(P.dtype)  # (m, B)
+    # The regularised KKT system reduced to x: y_𝒜 = (A_𝒜x − b)/δ gives
+    # (P + δI + A_𝒜ᵀA_𝒜/δ) x = −q + A_𝒜ᵀb/δ, one n×n Cholesky per instance
+    # (a batched LAPACK call: n ≤ m, and n×n is the cheapest system here).
+    delta = POLISH_DELTA * jnp.maximum(1.0, jnp.max(jnp.abs(P), initial=0.0))
+    outer = (A[:, :, None] * A[:, None, :]).reshape(m, n * n)
+    K = (P + delta * jnp.eye(n, dtype=P.dtype))[None] + ((a / delta).T @ outer).reshape(-1, n, n)
+    L = jnp.linalg.cholesky(K)
+    if n <= POLISH_UNROLLED_N:
+        L_bl = jnp.moveaxis(L, 0, -1)  # (n, n, B)
+        solve = lambda r: _cholesky_solve(L_bl, r)
+    else:
+        solve = lambda r: jax.scipy.linalg.cho_solve((L, True), r.T[..., None])[..., 0].T
+
+    def correction(e_x, e_y):  # K_reg Δ = e, Δ = (Δx, Δy)
+        dx = solve(e_x + _mtv(A, a * e_y) / delta)
+        return dx, a * (_mv(A, dx) - e_y) / delta
+
+    x, y = correction(-q_s * jnp.ones_like(it.x), a * b)
+    for _ in range(POLISH_REFINE):  # refine on the unregularised system
+        e_x = -q_s - _mv(P, x) - _mtv(A, y)
+        e_y = a * (b - _mv(A, x))
+        dx, dy = correction(e_x, e_y)
+        x, y = x + dx, y + dy
+    y = jnp.where(active, y, 0.0)
+    Ax = _mv(A, x)
+    z = jnp.clip(Ax, l_s, u_s)
+    pol = replace(it, x=x, z=z, y=y, Ax=Ax)
+    pres = _residuals(pol, q_s, sc)
+    tol = 10.0 * s.eps_abs  # the duals' sign, scaled like the dual residual
+    signs = jnp.all(
+        jnp.where(upper & ~eq, y >= -tol, True) & jnp.where(lower & ~eq, y <= tol, True), axis=0
+    )
+    better = ((pres[0] <= res[0]) & (pres[2] <= res[2])) | _holds(pres, s)
+    take = signs & better & jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(y), axis=0)
+    pick = lambda new, old: jnp.where(take, new, old)
+    it = replace(
+        it, x=pick(pol.x, it.x), z=pick(pol.z, it.z), y=pick(pol.y, it.y), Ax=pick(pol.Ax, it.Ax)
+    )
+    res = tuple(pick(p_, r_) for p_, r_ in zip(pres, res, strict=True))
+    return it, res
 
 
 def _finish(
@@ -485,12 +662,15 @@ def _finish(
     ``final_test`` (no test ran inside the loop) the tolerances are tested
     here, on the same residuals the status and the info use."""
     l, u = qp.l, qp.u
-    res = _residuals(last, q_s, sc)
-    if final_test:
-        conv = _holds(res, s)
-        last = replace(last, conv=conv, hit=jnp.where(conv, s.iters, last.hit))
     prim_inf = _primal_infeasible(last.y - prev.y, sc, l, u, s.eps_prim_inf)
     dual_inf = _dual_infeasible(last, prev, q_s, sc, l, u, s.eps_dual_inf)
+    res = _residuals(last, q_s, sc)
+    if s.polish:
+        last, res = _polish(sc, q_s, sc.E * l, sc.E * u, last, res, s)
+    if final_test or s.polish:
+        conv = _holds(res, s)
+        hit = jnp.where(last.conv, last.hit, s.iters)
+        last = replace(last, conv=conv, hit=jnp.where(conv, hit, last.hit))
     loose = _holds(res, s, INACCURATE_FACTOR)
     status = jnp.where(
         last.conv,
@@ -524,12 +704,12 @@ def _solve_one(qp: QP, s: Settings, warm) -> Solution:
     """Plain single-instance solve (factorisation included); vmap batches it."""
     qp = replace(qp, P=0.5 * (qp.P + qp.P.T))
     sc = _ruiz(qp.P, qp.A, s.scaling)
-    rho_vec = _row_rho(sc.E * qp.l, sc.E * qp.u, s.rho, s.row_rho)
-    Kinv = _kkt_inverse(sc, rho_vec, s.sigma)
+    rhos = _rho_stages(sc, sc.E * qp.l, sc.E * qp.u, s)
+    stages = tuple((_column(r), _kkt_inverse(sc, r, s.sigma)) for r in rhos)
     cols = replace(qp, q=_column(qp.q), l=_column(qp.l), u=_column(qp.u))
     x_box = _box_bounds(qp.A, cols.l, cols.u, qp.P.shape[0])
     sc = replace(sc, D=_column(sc.D), E=_column(sc.E))
-    sol = _core(cols, sc, Kinv, _column(rho_vec), s, tuple(map(_column, warm)), 1, x_box)
+    sol = _core(cols, sc, stages, s, tuple(map(_column, warm)), 1, x_box)
     return jax.tree_util.tree_map(lambda a: a[..., 0], sol)
 
 
@@ -544,14 +724,14 @@ def _shared_bl(P: Array, A: Array, q: Array, l: Array, u: Array, warm, s: Settin
     batch = max(a.shape[-1] for a in (q, l, u, *warm))
     P = 0.5 * (P + P.T)
     sc = _ruiz(P, A, s.scaling)
-    rho_vec = _row_rho(sc.E[:, None] * l, sc.E[:, None] * u, s.rho, s.row_rho)[:, :1]
-    Kinv = _kkt_inverse(sc, rho_vec[:, 0], s.sigma)
+    rhos = _rho_stages(sc, sc.E[:, None] * l, sc.E[:, None] * u, s)
+    stages = tuple((r[:, :1], _kkt_inverse(sc, r[:, 0], s.sigma)) for r in rhos)
     x_lo, x_hi = _box_bounds(A, l, u, P.shape[0])
     sc = replace(sc, D=_column(sc.D), E=_column(sc.E))
 
     def run(q, l, u, x_lo, x_hi, *warm):
         b = max(a.shape[-1] for a in (q, l, u, *warm))
-        return _core(QP(P, q, A, l, u), sc, Kinv, rho_vec, s, warm, b, (x_lo, x_hi))
+        return _core(QP(P, q, A, l, u), sc, stages, s, warm, b, (x_lo, x_hi))
 
     args = (q, l, u, x_lo, x_hi, *warm)
     tile = s.batch_tile

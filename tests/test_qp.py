@@ -59,10 +59,10 @@ def random_qp(rng, n, m, n_eq, n_free):
 @pytest.mark.parametrize("reduced", [False, True])
 def test_random_dense_matches_osqp(x64, n, m, n_eq, n_free, reduced):
     rng = np.random.default_rng(n)
-    settings = Q.Settings(iters=3000, rho=0.5, scaling=10, eps_abs=1e-9, eps_rel=1e-9)
+    settings = Q.Settings(iters=3000, scaling=10, eps_abs=1e-9, eps_rel=1e-9)
     if reduced:  # no σx term: the fixed point is the QP with P + σI, so σ small
         settings = Q.Settings(
-            iters=3000, rho=0.5, scaling=10, eps_abs=1e-9, eps_rel=1e-9, sigma=1e-10, reduced=True
+            iters=3000, scaling=10, eps_abs=1e-9, eps_rel=1e-9, sigma=1e-10, reduced=True
         )
     solve = jax.jit(lambda qp: Q.solve(qp, settings))
     for _ in range(3):
@@ -229,15 +229,22 @@ def _cholesky_shapes(jaxpr) -> list[tuple]:
 
 
 def test_shared_factorisation(dvb):
-    """Shared P, A, l, u and batched q: one (n, n) Cholesky for the batch."""
+    """Shared P, A, l, u and batched q: one (n, n) Cholesky for the batch's
+    ADMM (one per ρ stage); polishing adds one batched (B, n, n) factorisation."""
     fam, _ = dvb
     small = fam.take(16)
     P, A, l, u = (jnp.asarray(v) for v in (small.P, small.A, small.l[0], small.u[0]))
-    fn = jax.vmap(lambda q: Q.solve(Q.QP(P, q, A, l, u)))
-    shapes = _cholesky_shapes(jax.make_jaxpr(fn)(jnp.asarray(small.q)).jaxpr)
-    assert shapes and all(len(s) == 2 for s in shapes)
+    stages = len(Q.Settings().rho_schedule)
+    for polish in (False, True):
+        s = Q.Settings(polish=polish)
+        fn = jax.vmap(lambda q, s=s: Q.solve(Q.QP(P, q, A, l, u), s))
+        shapes = _cholesky_shapes(jax.make_jaxpr(fn)(jnp.asarray(small.q)).jaxpr)
+        shared = [sh for sh in shapes if len(sh) == 2]
+        batched = [sh for sh in shapes if len(sh) == 3]
+        assert len(shared) >= stages  # the ρ rule's factor and one per stage
+        assert batched == ([(16,) + shared[0]] if polish else [])
     # batched bounds: the shared branch exists (the cond picks it at run time)
-    fn = jax.vmap(lambda q, l_, u_: Q.solve(Q.QP(P, q, A, l_, u_)))
+    fn = jax.vmap(lambda q, l_, u_: Q.solve(Q.QP(P, q, A, l_, u_), Q.Settings(polish=False)))
     args = (jnp.asarray(small.q), jnp.asarray(small.l), jnp.asarray(small.u))
     shapes = _cholesky_shapes(jax.make_jaxpr(fn)(*args).jaxpr)
     assert any(len(s) == 2 for s in shapes)
@@ -268,7 +275,7 @@ def test_jit_equals_eager_and_no_recompile(dvb):
 def test_warm_start_converges_immediately(x64):
     data = random_qp(np.random.default_rng(4), 8, 12, 1, 1)
     qp = Q.QP(*map(jnp.asarray, data))
-    s = Q.Settings(iters=3000, rho=0.5, check_every=1, eps_abs=1e-7, eps_rel=1e-7)
+    s = Q.Settings(iters=3000, check_every=1, eps_abs=1e-7, eps_rel=1e-7)
     cold = Q.solve(qp, s)
     warm = Q.solve(qp, s, warm_start=cold)
     assert int(warm.info.iter) <= 2 < int(cold.info.iter)
@@ -346,7 +353,7 @@ def test_blocks_nested_vmap_tiles_equal_the_plain_solve(dvb):
     fam, _ = dvb
     small = fam.take(64)
     plain = replace(small, blocks=1)
-    s = Q.Settings(iters=60)
+    s = Q.Settings(iters=60, polish=False)
     ref = bq.batched_solver(plain, s)(bq.as_qp(plain))
     split = bq.batched_solver(small, replace(s, batch_tile=32))(bq.as_qp(small))
     np.testing.assert_allclose(split.x, ref.x, atol=2e-5)

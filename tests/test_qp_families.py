@@ -1,0 +1,127 @@
+"""``qp.Settings()`` away from the planner's point: condensed-MPC families
+(``mmpt_jax.qp_families``) with other horizons, weights and binding bounds,
+in float32, against OSQP (docs/solver.md, "Defaults that need no tuning").
+
+For each family: the share of instances within 1e-3 of OSQP at eps 1e-9
+(polished) must be at least that of an OSQP loop at eps 1e-4 on the same
+instances, and ≥ 99 % wherever OSQP at 1e-4 reaches 99 %; every SOLVED status
+must pass OSQP's residual test recomputed in float64.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpt_jax import bench_qp as bq
+from mmpt_jax import qp as Q
+from mmpt_jax import qp_families as F
+
+COUNT = 128
+# The corners of the grid: shortest and longest horizon, control- and
+# state-dominated weights, each kind of binding bound.
+FAMILIES = [
+    (name, n, w_u, w_x, bounds)
+    for name, n, w_u, w_x, bounds in F.GRID
+    if n in (5, 25) and ("u100" in name or "x100" in name)
+] + [g for g in F.GRID if g[0] in ("N13_u1_state", "N13_x15_halfplanes")]
+
+
+def _quiet_osqp(fam, eps, polish):
+    saved, null = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    try:
+        x, status, _ = bq.osqp_solve(fam, eps, polish=polish)
+    finally:
+        os.dup2(saved, 1)
+        os.close(null)
+        os.close(saved)
+    return x, status
+
+
+def _share(x, x_ref, ok):
+    return float(np.mean(np.max(np.abs(x[ok] - x_ref[ok]), axis=1) <= 1e-3))
+
+
+def _osqp_residual_test(fam, sol, s: Q.Settings, slack: float = 1.0):
+    """OSQP's termination test on the returned (x, z, y), in float64."""
+    x, z, y = (np.asarray(v, float) for v in (sol.x, sol.z, sol.y))
+    P, A, q = fam.P.astype(float), fam.A.astype(float), fam.q.astype(float)
+    Ax, Px, Aty = x @ A.T, x @ P.T, y @ A
+    inf = lambda v: np.max(np.abs(v), axis=1)
+    prim = inf(Ax - z) <= slack * (s.eps_abs + s.eps_rel * np.maximum(inf(Ax), inf(z)))
+    scale = np.maximum(np.maximum(inf(Px), inf(Aty)), inf(q))
+    dual = inf(Px + q + Aty) <= slack * (s.eps_abs + s.eps_rel * scale)
+    return prim & dual
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=[f[0] for f in FAMILIES])
+def test_defaults_at_least_as_accurate_as_osqp(family):
+    name, n, w_u, w_x, bounds = family
+    fam = bq._to_family(name, F.family(COUNT, n, w_u, w_x, bounds, seed=n), blocks=None)
+    x_ref, status_ref = _quiet_osqp(fam, 1e-9, polish=True)
+    x_4, _ = _quiet_osqp(fam, 1e-4, polish=False)
+    ok = status_ref == Q.SOLVED
+    assert ok.mean() >= 0.99  # feasible by construction
+    s = Q.Settings()
+    sol = bq.batched_solver(fam, s)(bq.as_qp(fam))
+    x = np.asarray(sol.x, float)
+    ours, osqp = _share(x, x_ref, ok), _share(x_4, x_ref, ok)
+    print(name, f"ours {ours:.3f} osqp 1e-4 {osqp:.3f}")
+    assert ours >= osqp
+    if osqp >= 0.99:
+        assert ours >= 0.99
+    solved = np.asarray(sol.info.status) == Q.SOLVED
+    # float32 iterates: the float64 recomputation may differ by rounding only
+    assert np.all(_osqp_residual_test(fam, sol, s, slack=1.5)[solved])
+
+
+def test_equality_row_in_float32():
+    """min 2x₁² + x₂² + x₁ + x₂ s.t. x₁ + x₂ = 1: x = (1/3, 2/3), y = −7/3.
+    The equality row's ρ (10³ × the rule's) used to freeze the dual residual
+    in float32; the polished answer is the KKT solution."""
+    qp = Q.QP(
+        P=jnp.diag(jnp.array([4.0, 2.0])),
+        q=jnp.array([1.0, 1.0]),
+        A=jnp.array([[1.0, 1.0]]),
+        l=jnp.array([1.0]),
+        u=jnp.array([1.0]),
+    )
+    sol = Q.solve(qp)
+    assert int(sol.info.status) == Q.SOLVED
+    np.testing.assert_allclose(sol.x, [1 / 3, 2 / 3], atol=1e-5)
+    np.testing.assert_allclose(sol.y, [-7 / 3], atol=1e-4)
+
+
+def test_osqp_basic_qp_in_float32():
+    """OSQP's basic unit-test QP, its stored solution and objective."""
+    qp = Q.QP(
+        P=jnp.array([[4.0, 1.0], [1.0, 2.0]]),
+        q=jnp.array([1.0, 1.0]),
+        A=jnp.array([[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]]),
+        l=jnp.array([1.0, 0.0, 0.0]),
+        u=jnp.array([1.0, 0.7, 0.7]),
+    )
+    sol = Q.solve(qp)
+    assert int(sol.info.status) == Q.SOLVED
+    np.testing.assert_allclose(sol.x, [0.3, 0.7], atol=1e-5)
+    np.testing.assert_allclose(sol.y, [-2.9, 0.0, 0.2], atol=1e-4)
+    np.testing.assert_allclose(sol.info.obj_val, 1.88, atol=1e-5)
+
+
+def test_polishing_never_worse_and_optional():
+    """Polishing keeps the ADMM iterate wherever its own answer is not at
+    least as good; ``polish=False`` returns the plain ADMM iterate."""
+    fam = bq._to_family("x", F.family(64, 13, 0.1, 1.5, "state", seed=3), blocks=None)
+    x_ref, status_ref = _quiet_osqp(fam, 1e-9, polish=True)
+    ok = status_ref == Q.SOLVED
+    err = {}
+    for polish in (False, True):
+        s = Q.Settings(iters=40, polish=polish)
+        x = np.asarray(bq.batched_solver(fam, s)(bq.as_qp(fam)).x, float)
+        err[polish] = np.max(np.abs(x - x_ref), axis=1)[ok]
+    assert np.mean(err[True] <= 1e-3) > np.mean(err[False] <= 1e-3)
+    assert np.all(err[True] <= err[False] + 1e-3)
