@@ -36,6 +36,9 @@ SOLVED_INACCURATE = 2
 PRIMAL_INFEASIBLE = 3
 DUAL_INFEASIBLE = 5
 MAX_ITER_REACHED = 7
+NON_CVX = 9  # P is not positive semidefinite (OSQP refuses it at setup)
+UNSOLVED = 11  # the iterates are not finite: a numerical failure, never MAX_ITER_REACHED
+NON_CVX_TOL = 1e-6  # λ_min(P) below −this · max(1, max|P|) is non-convex
 
 RHO_LADDER = (0.1, 0.3, 1.0, 3.0, 10.0)  # ρ multipliers, √10 apart: docs/solver.md, "ρ"
 RHO_RULE_TAU = 1.0  # the ρ rule regularises P by this share of its mean curvature
@@ -355,7 +358,7 @@ def _step_matrix(sc: _Scaling, Kinv: Array, sigma) -> Array:
     return jnp.concatenate([top, sc.A @ top], axis=0)
 
 
-def _admm_step(carry, k, *, G, c, rho, l_s, u_s, alpha, unpack, check):
+def _admm_step(carry, *, G, c, rho, l_s, u_s, alpha):
     """One pass of Algorithm 1 (lines 3-7), batch on the last axis.
 
     The carry is ``x`` and ``ζ = ẑ + y/R``, the point that line 6 projects:
@@ -364,25 +367,16 @@ def _admm_step(carry, k, *, G, c, rho, l_s, u_s, alpha, unpack, check):
     with the stacked ``G`` (``c`` its constant part) and lines 5-7 become
     ``x ← αx̃ + (1 − α)x``, ``ζ ← ζ + α(z̃ − Π(ζ))``: one matmul and a few
     elementwise passes per iteration."""
-    x, zeta, hit, conv = carry
+    x, zeta = carry
     n = x.shape[0]
     proj = jnp.clip(zeta, l_s, u_s)
     t = G @ jnp.concatenate([x, rho * (2.0 * proj - zeta)], axis=0) - c
     x = alpha * t[:n] + (1.0 - alpha) * x
     zeta = zeta + alpha * (t[n:] - proj)
-    if check is None:  # tolerances tested once, after the loop
-        return x, zeta, hit, conv
-    iters, every, test = check
-    # Termination test every `check_every` iterations and at the last one
-    # (OSQP's check_termination): it costs three more products (Ax, Px, Aᵀy).
-    conv = lax.cond(
-        (k % every == 0) | (k == iters), lambda: test(unpack(x, zeta)), lambda: conv & False
-    )
-    hit = jnp.where((hit == iters) & conv, k, hit)
-    return x, zeta, hit, conv
+    return x, zeta
 
 
-def _reduced_step(carry, k, *, W, cz, rho, l_s, u_s, alpha, unpack, check):
+def _reduced_step(carry, *, W, cz, rho, l_s, u_s, alpha):
     """One pass of the reduced iteration (``Settings.reduced``): the carry is
     ``ζ`` and ``v = R(2Π(ζ) − ζ)``; ``z̃ = W v − c_z`` with ``W = AK⁻¹Aᵀ``,
     then ``ζ ← ζ + α(z̃ − Π(ζ))`` and the next ``v``. Carrying ``v`` leaves one
@@ -390,18 +384,10 @@ def _reduced_step(carry, k, *, W, cz, rho, l_s, u_s, alpha, unpack, check):
     the next ``v`` fuse into one kernel; with ``ζ`` alone the loop boundary
     splits them into three). ``x`` never feeds back (no ``σx`` term), so it
     is not carried: ``unpack`` recovers ``x = K⁻¹(Aᵀ v − q)``."""
-    zeta, v, hit, conv = carry
+    zeta, v = carry
     zt = W @ v - cz
     zeta = zeta + alpha * (zt - jnp.clip(zeta, l_s, u_s))
-    v = _reflect(zeta, l_s, u_s, rho)
-    if check is None:
-        return zeta, v, hit, conv
-    iters, every, test = check
-    conv = lax.cond(
-        (k % every == 0) | (k == iters), lambda: test(unpack(zeta, v)), lambda: conv & False
-    )
-    hit = jnp.where((hit == iters) & conv, k, hit)
-    return zeta, v, hit, conv
+    return zeta, _reflect(zeta, l_s, u_s, rho)
 
 
 def _reflect(zeta, l_s, u_s, rho):
@@ -475,38 +461,60 @@ def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
     q_s = sc.c * sc.D * qp.q
     l_s, u_s = sc.E * qp.l, sc.E * qp.u
     it0 = _initial(sc, *warm, batch, s.iters)
-    test = lambda it: _tolerances_hold(it, q_s, sc, s)
-    check = None if s.check_every >= s.iters else (s.iters, s.check_every, test)
+    checked = s.check_every < s.iters  # else: tested once, after the loop
     kits = [
         (_reduced_kit if s.reduced else _full_kit)(sc, Kinv, rho_vec, q_s, l_s, u_s, it0, s)
         for rho_vec, Kinv in stages
     ]
+
+    def check(it: _Iterate, k, watch):
+        """OSQP's check_termination every ``check_every`` iterations and at the
+        last: the tolerances, and the infeasibility certificates on the change
+        since the previous check (normalised, so the interval does not matter);
+        a certificate once fired is kept. Three more products (Ax, Px, Aᵀy)."""
+        hit, conv, fired, mark = watch
+        conv = _tolerances_hold(it, q_s, sc, s)
+        hit = jnp.where((hit == s.iters) & conv, k, hit)
+        prim = _primal_infeasible(it.y - mark.y, sc, qp.l, qp.u, s.eps_prim_inf)
+        dual = _dual_infeasible(it, mark, q_s, sc, qp.l, qp.u, s.eps_dual_inf)
+        cert = jnp.where(prim, PRIMAL_INFEASIBLE, jnp.where(dual, DUAL_INFEASIBLE, 0))
+        fired = jnp.where((fired == 0) & ~conv, cert, fired).astype(jnp.int32)
+        return hit, conv, fired, replace(mark, x=it.x, y=it.y, Ax=it.Ax)
+
+    def stepper(carry, k, step, unpack):
+        ab, watch = carry
+        ab = step(ab)
+        if checked:
+            at = (k % s.check_every == 0) | (k == s.iters)
+            idle = lambda: watch[:1] + (watch[1] & False,) + watch[2:]
+            watch = lax.cond(at, lambda: check(unpack(*ab), k, watch), idle)
+        return (ab, watch), None
+
     # Each stage runs its iterations from the previous stage's (x, z, y),
     # re-expressed for its own ρ; a fixed point of ADMM is one for every ρ.
     state = (it0.x, it0.z, it0.y)
-    hit, conv = it0.hit, it0.conv
+    watch = (it0.hit, it0.conv, jnp.zeros_like(it0.hit), it0)
     k = 1
     lengths = _stage_lengths(s)
     for i, ((step, to_carry, from_carry, unpack), length) in enumerate(
         zip(kits, lengths, strict=True)
     ):
-        carry = to_carry(state) + (hit, conv)
-        stepper = lambda c, kk, step=step, unpack=unpack: (
-            step(c, kk, unpack=unpack, check=check),
-            None,
-        )
+        run = lambda c, kk, step=step, unpack=unpack: stepper(c, kk, step, unpack)
         final = i == len(kits) - 1
         ks = jnp.arange(k, k + length - (1 if final else 0), dtype=jnp.int32)
-        carry, _ = lax.scan(stepper, carry, ks, unroll=_unroll(batch))
+        # unchecked, the watch stays out of the loop's carry
+        inside = watch if checked else ()
+        carry, _ = lax.scan(run, (to_carry(state), inside), ks, unroll=_unroll(batch))
         k += length
+        watch = carry[1] if checked else watch
         if not final:
-            state, hit, conv = from_carry(carry[:2]), carry[2], carry[3]
+            state = from_carry(carry[0])
             continue
-        prev = carry
-        last, _ = stepper(prev, jnp.int32(s.iters))
-        prev_it = unpack(*prev[:2])
-        last_it = replace(unpack(*last[:2]), hit=last[2], conv=last[3])
-    return _finish(qp, sc, s, q_s, last_it, prev_it, x_box, final_test=check is None)
+        (last, inside), _ = run(carry, jnp.int32(s.iters))
+        watch = inside if checked else watch
+        prev_it = unpack(*carry[0])
+        last_it = replace(unpack(*last), hit=watch[0], conv=watch[1])
+    return _finish(qp, sc, s, q_s, last_it, prev_it, x_box, not checked, fired=watch[2])
 
 
 def _full_kit(sc: _Scaling, Kinv, rho_vec, q_s, l_s, u_s, it0, s: Settings):
@@ -520,19 +528,8 @@ def _full_kit(sc: _Scaling, Kinv, rho_vec, q_s, l_s, u_s, it0, s: Settings):
         z = jnp.clip(zeta, l_s, u_s)
         return replace(it0, x=x, z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, x))
 
-    def step(carry, k, unpack, check):
-        return _admm_step(
-            carry,
-            k,
-            G=G,
-            c=c,
-            rho=rho_vec,
-            l_s=l_s,
-            u_s=u_s,
-            alpha=s.alpha,
-            unpack=unpack,
-            check=check,
-        )
+    def step(carry):
+        return _admm_step(carry, G=G, c=c, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha)
 
     to_carry = lambda st: (st[0], st[1] + st[2] / rho_vec)
     from_carry = lambda cz: (lambda it: (it.x, it.z, it.y))(unpack(*cz))
@@ -552,19 +549,8 @@ def _reduced_kit(sc: _Scaling, Kinv, rho_vec, q_s, l_s, u_s, it0, s: Settings):
         x = KAt @ v - Kq
         return replace(it0, x=x, z=z, y=rho_vec * (zeta - z), Ax=_mv(sc.A, x))
 
-    def step(carry, k, unpack, check):
-        return _reduced_step(
-            carry,
-            k,
-            W=W,
-            cz=cz,
-            rho=rho_vec,
-            l_s=l_s,
-            u_s=u_s,
-            alpha=s.alpha,
-            unpack=unpack,
-            check=check,
-        )
+    def step(carry):
+        return _reduced_step(carry, W=W, cz=cz, rho=rho_vec, l_s=l_s, u_s=u_s, alpha=s.alpha)
 
     def to_carry(st):
         zeta = st[1] + st[2] / rho_vec
@@ -575,6 +561,25 @@ def _reduced_kit(sc: _Scaling, Kinv, rho_vec, q_s, l_s, u_s, it0, s: Settings):
         return None, z, rho_vec * (cz_[0] - z)
 
     return step, to_carry, from_carry, unpack
+
+
+def _cholesky_bl(K: Array) -> Array:
+    """Lower Cholesky factor of ``K`` (n, n, B), batch last, written out
+    column by column (left-looking): elementwise passes over the batch, no
+    per-instance library call (which is slower for small n and, run inside a
+    ``lax.map`` beside another process, wedged XLA's CPU thread pool here)."""
+    n = K.shape[0]
+    cols = []  # cols[k]: column k of L below and on the diagonal, (n − k, B)
+    for j in range(n):
+        c = K[j:, j]
+        for k in range(j):
+            c = c - cols[k][j - k :] * cols[k][j - k]
+        d = jnp.sqrt(jnp.maximum(c[0], 0.0))
+        cols.append(c / d)
+    zero = jnp.zeros_like(K[0, 0])
+    return jnp.stack(
+        [jnp.stack([cols[k][i - k] if i >= k else zero for k in range(n)]) for i in range(n)]
+    )
 
 
 def _cholesky_solve(L: Array, r: Array) -> Array:
@@ -619,11 +624,11 @@ def _polish(sc: _Scaling, q_s, l_s, u_s, it: _Iterate, res, s: Settings):
     delta = POLISH_DELTA * jnp.maximum(1.0, jnp.max(jnp.abs(P), initial=0.0))
     outer = (A[:, :, None] * A[:, None, :]).reshape(m, n * n)
     K = (P + delta * jnp.eye(n, dtype=P.dtype))[None] + ((a / delta).T @ outer).reshape(-1, n, n)
-    L = jnp.linalg.cholesky(K)
     if n <= POLISH_UNROLLED_N:
-        L_bl = jnp.moveaxis(L, 0, -1)  # (n, n, B)
+        L_bl = _cholesky_bl(jnp.moveaxis(K, 0, -1))  # (n, n, B)
         solve = lambda r: _cholesky_solve(L_bl, r)
     else:
+        L = jnp.linalg.cholesky(K)
         solve = lambda r: jax.scipy.linalg.cho_solve((L, True), r.T[..., None])[..., 0].T
 
     def correction(e_x, e_y):  # K_reg Δ = e, Δ = (Δx, Δy)
@@ -655,8 +660,25 @@ def _polish(sc: _Scaling, q_s, l_s, u_s, it: _Iterate, res, s: Settings):
     return it, res
 
 
+def _non_convex(P: Array) -> Array:
+    """Whether the (symmetrised) P has an eigenvalue below ``−NON_CVX_TOL ·
+    max(1, max|P|)``: OSQP's NON_CVX. One small eigenvalue problem per P (per
+    batch where P is shared)."""
+    P = 0.5 * (P + P.T)
+    lam = jnp.linalg.eigvalsh(P)[0]
+    return lam < -NON_CVX_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(P), initial=0.0))
+
+
 def _finish(
-    qp: QP, sc: _Scaling, s: Settings, q_s, last: _Iterate, prev: _Iterate, x_box, final_test: bool
+    qp: QP,
+    sc: _Scaling,
+    s: Settings,
+    q_s,
+    last: _Iterate,
+    prev: _Iterate,
+    x_box,
+    final_test: bool,
+    fired=None,
 ):
     """Status from the final iterate, unscaled and clipped solution. With
     ``final_test`` (no test ran inside the loop) the tolerances are tested
@@ -664,6 +686,9 @@ def _finish(
     l, u = qp.l, qp.u
     prim_inf = _primal_infeasible(last.y - prev.y, sc, l, u, s.eps_prim_inf)
     dual_inf = _dual_infeasible(last, prev, q_s, sc, l, u, s.eps_dual_inf)
+    if fired is not None:  # a certificate fired at a check is kept (OSQP stops there)
+        prim_inf = prim_inf | (fired == PRIMAL_INFEASIBLE)
+        dual_inf = (dual_inf & ~prim_inf) | (fired == DUAL_INFEASIBLE)
     res = _residuals(last, q_s, sc)
     if s.polish:
         last, res = _polish(sc, q_s, sc.E * l, sc.E * u, last, res, s)
@@ -683,6 +708,9 @@ def _finish(
             ),
         ),
     ).astype(jnp.int32)
+    finite = jnp.all(jnp.isfinite(last.x), axis=0) & jnp.all(jnp.isfinite(last.y), axis=0)
+    status = jnp.where(finite, status, UNSOLVED)
+    status = jnp.where(_non_convex(qp.P), NON_CVX, status).astype(jnp.int32)
     prim, _, dual, _ = res
     x_lo, x_hi = x_box
     x = jnp.clip(sc.D * last.x, x_lo, x_hi)
@@ -831,7 +859,15 @@ def _batch_rule(axis_size: int, in_batched, qp: QP, s: Settings, warm):
 _solve_2d = custom_vmap(_solve_one)
 _solve_2d.def_vmap(_batch_rule)
 
-_STATUS_RANK = (SOLVED, SOLVED_INACCURATE, MAX_ITER_REACHED, DUAL_INFEASIBLE, PRIMAL_INFEASIBLE)
+_STATUS_RANK = (
+    SOLVED,
+    SOLVED_INACCURATE,
+    MAX_ITER_REACHED,
+    DUAL_INFEASIBLE,
+    PRIMAL_INFEASIBLE,
+    UNSOLVED,
+    NON_CVX,
+)
 
 
 def _worst_status(status: Array) -> Array:

@@ -170,7 +170,9 @@ def test_reduced_iteration_equals_the_full_one(dvb, formation):
     """Dropping the σx term changes the iterates by O(σ): below float32 here."""
     for fam, _ in (dvb, formation):
         small = fam.take(256)
-        s = Q.Settings(iters=60, rho=2.0, row_rho=False, check_every=5)
+        s = Q.Settings(  # one fixed ρ: the iterates themselves are compared
+            iters=60, rho=2.0, rho_rule="fixed", rho_schedule=(1.0,), row_rho=False, polish=False
+        )
         full = bq.batched_solver(small, s)(bq.as_qp(small))
         red = bq.batched_solver(small, replace(s, reduced=True))(bq.as_qp(small))
         # Same (z, y) iterates; x is the relaxed x_K (full) or the x that the

@@ -125,3 +125,31 @@ def test_polishing_never_worse_and_optional():
         err[polish] = np.max(np.abs(x - x_ref), axis=1)[ok]
     assert np.mean(err[True] <= 1e-3) > np.mean(err[False] <= 1e-3)
     assert np.all(err[True] <= err[False] + 1e-3)
+
+
+def test_non_convex_and_non_finite_statuses():
+    """A P with a negative eigenvalue is NON_CVX (OSQP refuses it at setup),
+    with or without constraints; a NaN in the data is UNSOLVED, never
+    MAX_ITER_REACHED."""
+    P = jnp.array([[1.0, 0.0], [0.0, -1.0]])
+    box = (jnp.array([[1.0, 0.0]]), jnp.array([-1.0]), jnp.array([1.0]))
+    assert int(Q.solve(Q.QP(P, jnp.ones(2), *box)).info.status) == Q.NON_CVX
+    free = Q.QP(P, jnp.ones(2), jnp.zeros((0, 2)), jnp.zeros(0), jnp.zeros(0))
+    assert int(Q.solve(free).info.status) == Q.NON_CVX
+    nan = Q.QP(jnp.eye(2), jnp.array([jnp.nan, 1.0]), *box)
+    assert int(Q.solve(nan).info.status) == Q.UNSOLVED
+
+
+def test_certificate_kept_once_fired():
+    """Primal infeasible: x₁ + x₂ ≥ 1 and x₁ + x₂ ≤ 0. Certified at every
+    iteration count, and the certificate found at a check survives the
+    growth of the diverging iterates."""
+    qp = Q.QP(
+        P=jnp.array([[4.0, 1.0], [1.0, 2.0]]),
+        q=jnp.ones(2),
+        A=jnp.array([[1.0, 1.0], [1.0, 1.0]]),
+        l=jnp.array([1.0, -jnp.inf]),
+        u=jnp.array([jnp.inf, 0.0]),
+    )
+    for iters in (40, 200, 2000):
+        assert int(Q.solve(qp, Q.Settings(iters=iters)).info.status) == Q.PRIMAL_INFEASIBLE
