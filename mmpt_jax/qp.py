@@ -131,7 +131,7 @@ class Settings:
     batch_tile: int = 1024
     warm_starting: bool = True
     reduced: bool = False
-    polish: bool = True
+    polish: bool = False
     rho_rule: str = "auto"
     rho_schedule: tuple = RHO_LADDER[1:]
 
@@ -669,6 +669,13 @@ def _non_convex(P: Array) -> Array:
     return lam < -NON_CVX_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(P), initial=0.0))
 
 
+def _with_convexity(sol: Solution, P: Array) -> Solution:
+    """NON_CVX where P is not positive semidefinite (tested once per P, outside
+    any loop over tiles)."""
+    status = jnp.where(_non_convex(P), NON_CVX, sol.info.status).astype(jnp.int32)
+    return replace(sol, info=replace(sol.info, status=status))
+
+
 def _finish(
     qp: QP,
     sc: _Scaling,
@@ -710,7 +717,6 @@ def _finish(
     ).astype(jnp.int32)
     finite = jnp.all(jnp.isfinite(last.x), axis=0) & jnp.all(jnp.isfinite(last.y), axis=0)
     status = jnp.where(finite, status, UNSOLVED)
-    status = jnp.where(_non_convex(qp.P), NON_CVX, status).astype(jnp.int32)
     prim, _, dual, _ = res
     x_lo, x_hi = x_box
     x = jnp.clip(sc.D * last.x, x_lo, x_hi)
@@ -737,7 +743,7 @@ def _solve_one(qp: QP, s: Settings, warm) -> Solution:
     cols = replace(qp, q=_column(qp.q), l=_column(qp.l), u=_column(qp.u))
     x_box = _box_bounds(qp.A, cols.l, cols.u, qp.P.shape[0])
     sc = replace(sc, D=_column(sc.D), E=_column(sc.E))
-    sol = _core(cols, sc, stages, s, tuple(map(_column, warm)), 1, x_box)
+    sol = _with_convexity(_core(cols, sc, stages, s, tuple(map(_column, warm)), 1, x_box), qp.P)
     return jax.tree_util.tree_map(lambda a: a[..., 0], sol)
 
 
@@ -764,7 +770,7 @@ def _shared_bl(P: Array, A: Array, q: Array, l: Array, u: Array, warm, s: Settin
     args = (q, l, u, x_lo, x_hi, *warm)
     tile = s.batch_tile
     if not tile or batch <= tile:
-        return run(*args)
+        return _with_convexity(run(*args), P)
     # Cache blocking: the iterations of one tile of the batch run to the end
     # before the next tile starts, so the iterates stay in cache.
     # Only the batched arguments are cut into tiles; the broadcast ones,
@@ -782,7 +788,7 @@ def _shared_bl(P: Array, A: Array, q: Array, l: Array, u: Array, warm, s: Settin
 
     out = lax.map(one_tile, tuple(split(a) for a, t in zip(args, tiled, strict=True) if t))
     merge = lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (count * tile,))[..., :batch]
-    return jax.tree_util.tree_map(merge, out)
+    return _with_convexity(jax.tree_util.tree_map(merge, out), P)
 
 
 def _fold_rule(axis_size: int, in_batched, P, A, q, l, u, warm, s):

@@ -32,8 +32,17 @@ import tempfile
 import threading
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
+# XLA's multi-threaded Eigen pool on the CPU wedged (every thread parked on a
+# futex, no progress) in the formation-family solve of test_qp while another
+# JAX computation ran beside it (docs/solver.md, "Polishing"). Setting the flag
+# here came too late to take effect (the README's test command sets it in the
+# environment, as does .ci/run); it stays for subprocesses.
+os.environ["XLA_FLAGS"] = " ".join(
+    filter(None, [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false"])
+)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import pytest
 
 from mmpt_jax.benchtools import use_host_devices

@@ -79,9 +79,9 @@ def test_dvb_qps_match_osqp(dumped):
 def test_formation_qps_match_osqp(dumped):
     """The tight-region formation QPs (regions down to zero width, the first
     step's region often barely reachable) converge slowly for ADMM: at the
-    planner's 50 cold-started iterations about 99.8 % are within 1e-3 of OSQP
-    (docs/solver.md, "The planner's QPs"); the rest are degenerate instances
-    with errors up to a few cm/s."""
+    planner's 50 cold-started iterations with the ρ rule about 99.9 % are
+    within 1e-3 of OSQP (docs/solver.md, "The planner's QPs"); the rest are
+    degenerate instances with errors up to about 1 cm/s."""
     dump, x_ref, status = dumped["formation"]
     err, viol, s = _compare(dump, x_ref, status)
     assert s["solved_by_osqp"] >= 1000

@@ -232,7 +232,8 @@ def _cholesky_shapes(jaxpr) -> list[tuple]:
 
 def test_shared_factorisation(dvb):
     """Shared P, A, l, u and batched q: one (n, n) Cholesky for the batch's
-    ADMM (one per ρ stage); polishing adds one batched (B, n, n) factorisation."""
+    ADMM (one per ρ stage); polishing factorises per instance, written out
+    batch last for n ≤ 16, so no batched library Cholesky appears."""
     fam, _ = dvb
     small = fam.take(16)
     P, A, l, u = (jnp.asarray(v) for v in (small.P, small.A, small.l[0], small.u[0]))
@@ -244,7 +245,7 @@ def test_shared_factorisation(dvb):
         shared = [sh for sh in shapes if len(sh) == 2]
         batched = [sh for sh in shapes if len(sh) == 3]
         assert len(shared) >= stages  # the ρ rule's factor and one per stage
-        assert batched == ([(16,) + shared[0]] if polish else [])
+        assert batched == []
     # batched bounds: the shared branch exists (the cond picks it at run time)
     fn = jax.vmap(lambda q, l_, u_: Q.solve(Q.QP(P, q, A, l_, u_), Q.Settings(polish=False)))
     args = (jnp.asarray(small.q), jnp.asarray(small.l), jnp.asarray(small.u))

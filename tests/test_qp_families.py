@@ -1,4 +1,4 @@
-"""``qp.Settings()`` away from the planner's point: condensed-MPC families
+"""``qp.Settings(polish=True)`` away from the planner's point: condensed-MPC families
 (``mmpt_jax.qp_families``) with other horizons, weights and binding bounds,
 in float32, against OSQP (docs/solver.md, "Defaults that need no tuning").
 
@@ -66,7 +66,7 @@ def test_defaults_at_least_as_accurate_as_osqp(family):
     x_4, _ = _quiet_osqp(fam, 1e-4, polish=False)
     ok = status_ref == Q.SOLVED
     assert ok.mean() >= 0.99  # feasible by construction
-    s = Q.Settings()
+    s = Q.Settings(polish=True)
     sol = bq.batched_solver(fam, s)(bq.as_qp(fam))
     x = np.asarray(sol.x, float)
     ours, osqp = _share(x, x_ref, ok), _share(x_4, x_ref, ok)
@@ -90,7 +90,7 @@ def test_equality_row_in_float32():
         l=jnp.array([1.0]),
         u=jnp.array([1.0]),
     )
-    sol = Q.solve(qp)
+    sol = Q.solve(qp, Q.Settings(polish=True))
     assert int(sol.info.status) == Q.SOLVED
     np.testing.assert_allclose(sol.x, [1 / 3, 2 / 3], atol=1e-5)
     np.testing.assert_allclose(sol.y, [-7 / 3], atol=1e-4)
@@ -105,7 +105,7 @@ def test_osqp_basic_qp_in_float32():
         l=jnp.array([1.0, 0.0, 0.0]),
         u=jnp.array([1.0, 0.7, 0.7]),
     )
-    sol = Q.solve(qp)
+    sol = Q.solve(qp, Q.Settings(polish=True))
     assert int(sol.info.status) == Q.SOLVED
     np.testing.assert_allclose(sol.x, [0.3, 0.7], atol=1e-5)
     np.testing.assert_allclose(sol.y, [-2.9, 0.0, 0.2], atol=1e-4)
