@@ -1,7 +1,7 @@
 """``mmpt bench qp``: our batched ADMM (``mmpt_jax.qp``) against OSQP, side by side.
 
-Builds the two QP families of the planner (SPEC §2.4, the DVB MPC with H = 12,
-i.e. N = 13 controls; §2.8, the formation MPC with H_r = 5, N = 6 controls and
+Builds the two QP families of the planner (docs/model.md: the DVB MPC with H = 12,
+i.e. N = 13 controls; the formation MPC with H_r = 5, N = 6 controls and
 two two-sided regional rows per step), solves them with OSQP in a loop (set up
 once, update q/l/u (and A), warm start) and with ``qp.solve`` jitted and vmapped,
 and writes ``results/bench_qp.json`` and ``results/bench_qp.md``. The family

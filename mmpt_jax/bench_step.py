@@ -1,4 +1,4 @@
-"""``mmpt bench step``: the planning step's speed, side by side (issue 3).
+"""``mmpt bench step``: the planning step's speed, side by side (docs/performance.md).
 
 One process, the paper's settings (K = 6, H = 12, H_p = 5, H_r = 5):
 

@@ -1,4 +1,4 @@
-"""The deformable virtual bounding box (paper §IV-A, SPEC §2.1–2.4).
+"""The deformable virtual bounding box (paper §IV-A; docs/model.md).
 
 Legend: ``x_T`` target; ``x_Bd`` the DVB's desired centroid at distance
 ``d_des`` from the target (§2.1, D1); ``f(n)`` the smoothed, clamped

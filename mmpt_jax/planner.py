@@ -85,33 +85,30 @@ class Record:
 PLANNER_RHO_SCHEDULE = qp.RHO_LADDER[:3]
 
 
-def dvb_settings(params: Params) -> qp.Settings:
-    """The solver's ρ rule on the first two rungs of its ladder, warm started,
-    the reduced iteration, polished (docs/solver.md, "The planner's QPs")."""
-    it = params.dims.dvb_iters
+def _planner_settings(iters: int, warm: bool, polish: bool) -> qp.Settings:
+    """The solver's ρ rule on ``PLANNER_RHO_SCHEDULE``, the reduced iteration,
+    one test after the loop, no run-time row classes (docs/solver.md, "The
+    planner's QPs")."""
     return qp.Settings(
-        iters=it,
+        iters=iters,
         rho_schedule=PLANNER_RHO_SCHEDULE,
         row_rho=False,
-        check_every=it,
+        check_every=iters,
+        warm_starting=warm,
         reduced=True,
-        polish=True,
+        polish=polish,
     )
+
+
+def dvb_settings(params: Params) -> qp.Settings:
+    """Warm started and polished."""
+    return _planner_settings(params.dims.dvb_iters, warm=True, polish=True)
 
 
 def formation_settings(params: Params) -> qp.Settings:
-    """The same rule, cold started (the previous step's duals, diverged when it
-    was infeasible, hurt), not polished (docs/solver.md, "The planner's QPs")."""
-    it = params.dims.formation_iters
-    return qp.Settings(
-        iters=it,
-        rho_schedule=PLANNER_RHO_SCHEDULE,
-        row_rho=False,
-        check_every=it,
-        warm_starting=False,
-        reduced=True,
-        polish=False,
-    )
+    """Cold started (the previous step's duals, diverged when it was
+    infeasible, hurt), not polished."""
+    return _planner_settings(params.dims.formation_iters, warm=False, polish=False)
 
 
 def _pad_to(x, n: int):
