@@ -1,5 +1,5 @@
 """Suite-wide setup: one persistent XLA compilation cache for the session, and
-expensive module setups started ahead in a background thread.
+expensive module setups started ahead, each in a process of its own.
 
 Compiling (XLA on 2 CPU cores) is most of the suite's time, so:
 
@@ -12,31 +12,35 @@ Compiling (XLA on 2 CPU cores) is most of the suite's time, so:
 * **Setups ahead of time.** A test module may list functions in ``AHEAD``:
   pure, deterministic setups (compiling and running fixed programs, reference
   runs in subprocesses), each taking a fresh temporary directory. When the
-  module is collected, they are started in module order on one background
-  thread at a lower CPU priority, so that they overlap with the tests of earlier
-  modules (the main thread seldom keeps both cores busy). The module's fixtures get the results
-  with the ``ahead`` fixture: ``ahead(fn)`` waits for the background result, or
-  runs ``fn`` itself when the background thread has not started it (once per
-  session either way). The tests see the same values; only the wall time
-  differs. A module whose tests count compilations must wait for its setups
-  before its first test (an autouse fixture), so that no compile overlaps them.
+  module is collected, each is started in module order, one at a time, in a
+  process of its own at a lower CPU priority (``tests/_ahead.py``), so that
+  its compilations overlap with the tests of earlier modules (the main
+  process seldom keeps both cores busy) and land in the persistent cache.
+  The module's fixtures get the results with the ``ahead`` fixture:
+  ``ahead(fn)`` waits for that process, then takes its pickled result or, if
+  the result does not pickle, runs ``fn`` itself (its programs then load
+  from the cache); when the process has not started yet, it is cancelled and
+  ``fn`` runs in the tests' process. The tests see the same values; only the
+  wall time differs. No JAX computation ever runs beside the tests in their
+  own process: two executions at once in one process wedged XLA's CPU
+  runtime (every thread parked on a futex) in the formation-family QP test.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import os
+import pickle
 import shutil
+import subprocess
 import sys
 import tempfile
 import threading
 from pathlib import Path
 
-# XLA's multi-threaded Eigen pool on the CPU wedged (every thread parked on a
-# futex, no progress) in the formation-family solve of test_qp while another
-# JAX computation ran beside it (docs/solver.md, "Polishing"). Setting the flag
-# here came too late to take effect (the README's test command sets it in the
-# environment, as does .ci/run); it stays for subprocesses.
+# Single-threaded Eigen, as the README's test command and .ci/run set it in
+# the environment (setting it here comes too late for this process, whose
+# backend the import below starts; it reaches the subprocesses).
 os.environ["XLA_FLAGS"] = " ".join(
     filter(None, [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false"])
 )
@@ -66,21 +70,20 @@ jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
-def _lower_priority():
-    """Run the background thread (and the threads and processes it starts) at a
-    lower CPU priority than the tests, so that it only uses what they leave idle
-    (Linux: the nice value is per thread and inherited)."""
-    if sys.platform == "linux":
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-        except OSError:
-            pass
-
-
-_POOL = concurrent.futures.ThreadPoolExecutor(
-    max_workers=1, thread_name_prefix="ahead", initializer=_lower_priority
-)
+_POOL = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="ahead")
 _FUTURES: dict = {}
+_WORKER = Path(__file__).with_name("_ahead.py")
+
+
+def _run_ahead(module_file: str, name: str, tmp: Path) -> Path:
+    """One setup in its own process (tests/_ahead.py); its folder, for the result."""
+    subprocess.run(
+        [sys.executable, str(_WORKER), module_file, name, str(tmp)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        check=False,
+    )
+    return tmp
 
 
 def pytest_collection_finish(session):
@@ -95,7 +98,7 @@ def pytest_collection_finish(session):
     for module in modules:
         for fn in getattr(module, "AHEAD", ()):
             tmp = Path(tempfile.mkdtemp(prefix=f"{fn.__name__}-", dir=_ROOT))
-            _FUTURES[fn] = _POOL.submit(fn, tmp)
+            _FUTURES[fn] = _POOL.submit(_run_ahead, module.__file__, fn.__name__, tmp)
 
 
 @pytest.fixture(scope="session")
@@ -107,8 +110,11 @@ def ahead(tmp_path_factory):
     def get(fn):
         if fn not in results:
             future = _FUTURES.pop(fn, None)
+            done = None
             if future is not None and not future.cancel():
-                results[fn] = future.result()
+                done = future.result() / "result.pkl"
+            if done is not None and done.exists():
+                results[fn] = pickle.loads(done.read_bytes())
             else:
                 results[fn] = fn(tmp_path_factory.mktemp(fn.__name__))
         return results[fn]

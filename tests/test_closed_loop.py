@@ -24,9 +24,9 @@ CHUNK = 100  # every single-environment run below: CHUNK steps per compiled call
 
 
 def _scenario_runs(tmp):
-    """(dims, waypoint slots, Runner, {name: (scenario, summary)}): every
-    scenario's full run, padded to common sizes. An AHEAD setup: tests/conftest.py
-    runs it in the background while the previous module's tests run."""
+    """(dims, waypoint slots, {name: (scenario, summary)}): every scenario's
+    full run, padded to common sizes. An AHEAD setup: tests/conftest.py runs it
+    in a process of its own while the previous modules' tests run."""
     scs = [scenarios.get_scenario(n) for n in NAMES]
     dims, n_wp = scenarios.dims_for(scs), max(len(s.waypoints) for s in scs)
     runner = rollout.Runner(chunk=CHUNK)
@@ -40,7 +40,7 @@ def _scenario_runs(tmp):
         a, b = v[:-1], v[1:]
         s["reversals"] = int((((a > 0.5) & (b < -0.5)) | ((a < -0.5) & (b > 0.5))).sum())
         out[sc.name] = (sc, s)
-    return dims, n_wp, runner, out
+    return dims, n_wp, out
 
 
 def _crowd_batch(tmp):
@@ -60,12 +60,13 @@ AHEAD = (_scenario_runs, _crowd_batch)
 @pytest.fixture(scope="module")
 def common(ahead):
     """(dims, waypoint slots, Runner) shared by the module's single runs."""
-    return ahead(_scenario_runs)[:3]
+    dims, n_wp, _ = ahead(_scenario_runs)
+    return dims, n_wp, rollout.Runner(chunk=CHUNK)
 
 
 @pytest.fixture(scope="module")
 def runs(ahead):
-    return ahead(_scenario_runs)[3]
+    return ahead(_scenario_runs)[2]
 
 
 @pytest.mark.parametrize("name", [Path(n).stem for n in NAMES])

@@ -43,7 +43,7 @@ INIT_B = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
 
 def _compile_programs(tmp):
     """Compile the programs of the tests below by calling them once on data of
-    the same shapes (an AHEAD setup: tests/conftest.py runs it in the background
+    the same shapes (an AHEAD setup: tests/conftest.py runs it in a process of its own
     while earlier modules' tests run)."""
     params = Params().as_arrays()
     envs, starts = random_envs(BATCH, params.dims, seed=0)

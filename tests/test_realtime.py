@@ -184,7 +184,7 @@ def test_configure_cpu_respects_the_user_and_old_jaxlibs(monkeypatch):
 
 def _pinned_worker_run(tmp):
     """`mmpt bench step`'s pinned worker, 5 calls of each kind (an AHEAD setup:
-    tests/conftest.py starts it in the background while earlier modules run)."""
+    tests/conftest.py starts it in a process of its own while earlier modules run)."""
     from mmpt_jax import bench_step
 
     return bench_step._latency_pinned(calls=5)  # noqa: SLF001

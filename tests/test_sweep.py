@@ -280,7 +280,7 @@ def _sweep_runs(tmp: Path) -> dict:
       first cell is written (``first_done``, ``finished_at_kill``), then run
       again with ``--resume``.
 
-    An AHEAD setup: tests/conftest.py starts it in the background while earlier
+    An AHEAD setup: tests/conftest.py starts it in a process of its own while earlier
     modules' tests run."""
     path = write(tmp, TINY)
     r = {"path": path, "full": tmp / "full", "cache": tmp / "cache", "one": tmp / "one"}

@@ -126,7 +126,7 @@ def test_target_lost_term_hand_values_and_gradient():
 def _small_problem(tmp):
     """tune.build of tests/tune_small.toml, with its gradient program (over a
     minute of XLA compile and tracing) and its Runner programs compiled by one
-    call each. An AHEAD setup: tests/conftest.py runs it in the background while
+    call each. An AHEAD setup: tests/conftest.py runs it in a process of its own while
     earlier modules' tests run."""
     prob = tune.build(tune.load_config(SMALL))
     theta = np.asarray(prob.space.initial(prob.params))
