@@ -22,12 +22,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax.benchtools import machine, markdown_table, use_host_devices, write_atomic
+from mmpt_jax import outdir
+from mmpt_jax.atomic import write_text_atomic
+from mmpt_jax.benchtools import machine, markdown_table, use_host_devices
+from mmpt_jax.tomlcheck import int_argument
 
 
 def _inputs(params, batch: int, seed: int = 0, k: int | None = None):
@@ -376,8 +380,15 @@ def markdown(rep: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mmpt bench step", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
-    ap.add_argument("--calls", type=int, default=1000, help="latency samples (default 1000)")
-    ap.add_argument("--devices", type=int, default=2, help="host devices to split batches over")
+    ap.add_argument(
+        "--calls", type=int_argument(1, 1_000_000), default=1000, help="latency samples"
+    )
+    ap.add_argument(
+        "--devices",
+        type=int_argument(1, 1024),
+        default=2,
+        help="host devices to split batches over",
+    )
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
     ap.add_argument("--latency-worker", type=int, metavar="CPU", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -385,11 +396,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--calls and --devices must be positive")
     if args.latency_worker is not None:
         return _latency_worker(args.latency_worker, args.calls)
+    problem = outdir.not_a_folder(args.out)
+    if problem:  # refused before any work
+        print(f"mmpt bench step: error: {problem}", file=sys.stderr)
+        return 2
     use_host_devices(args.devices)
     rep = run(quick=args.quick, calls=args.calls)
     md = markdown(rep)
-    write_atomic(args.out / "bench_step.json", json.dumps(rep, indent=2))
-    write_atomic(args.out / "bench_step.md", md)
+    write_text_atomic(args.out / "bench_step.json", json.dumps(rep, indent=2))
+    write_text_atomic(args.out / "bench_step.md", md)
     print(md)
     print(f"wrote {args.out / 'bench_step.json'} and {args.out / 'bench_step.md'}")
     return 0

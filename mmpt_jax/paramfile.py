@@ -23,21 +23,19 @@ import math
 from pathlib import Path
 from typing import Any
 
-from mmpt_jax import scenarios
+from mmpt_jax import scenarios, tomlcheck
 from mmpt_jax.params import Params
-from mmpt_jax.scenarios import ScenarioError
+from mmpt_jax.tomlcheck import ScenarioError
 
 
 def parse(data: dict, source: str | None = None) -> dict[str, float]:
     """The ``[planner]`` overrides of a parsed parameter document."""
     try:
-        scenarios._table(data, "", ("planner", "meta"), ("planner",))  # noqa: SLF001
-        table = scenarios._planner(data["planner"])  # noqa: SLF001
+        tomlcheck.table(data, "", ("planner", "meta"), ("planner",))
+        table = tomlcheck.planner_table(data["planner"])
         for k in table:
-            if k in scenarios.DIMS_KEYS:
-                scenarios._fail(  # noqa: SLF001
-                    f"planner.{k}", "a static dimension, not a tunable parameter"
-                )
+            if k in tomlcheck.DIMS_KEYS:
+                tomlcheck.fail(f"planner.{k}", "a static dimension, not a tunable parameter")
     except ScenarioError as e:
         raise ScenarioError(e.key, e.problem, source) from None
     return {k: float(v) for k, v in table.items()}
@@ -45,7 +43,7 @@ def parse(data: dict, source: str | None = None) -> dict[str, float]:
 
 def load(path: str | Path) -> dict[str, float]:
     """Read a parameter file; ScenarioError (one line, naming file and key) if bad."""
-    return parse(scenarios.read_toml(path, "parameter file"), str(path))
+    return parse(tomlcheck.read_toml(path, "parameter file"), str(path))
 
 
 def apply(sc: scenarios.Scenario, overrides: dict[str, float], source: str | None = None):

@@ -19,10 +19,8 @@ scenario into what the loop runs on: ``Params``, the padded ``Env``, the
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 import math
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,40 +30,32 @@ import numpy as np
 
 from mmpt_jax import world as world_mod
 from mmpt_jax.params import Dims, Params
+from mmpt_jax.tomlcheck import (
+    DIMS_KEYS,
+    MAX_OBSTACLES,
+    MAX_ROBOTS,
+    MAX_STEPS,
+    ScenarioError,
+    array_of_tables,
+    choice,
+    fail,
+    integer,
+    name,
+    number,
+    parameter,
+    planner_table,
+    read_toml,
+    seed,
+    table,
+    vector,
+)
 from mmpt_jax.types import make_env
 
-DIMS_KEYS = tuple(
-    "horizon payload_horizon formation_horizon dvb_iters formation_iters roll_iters".split()
-)
-_SET_ELSEWHERE = {
-    "k_max": "set by system.robots",
-    "n_static": "set by the number of static_obstacles",
-    "n_dynamic": "set by the number of dynamic_obstacles",
-    "dt": "set it at the top level (dt = ...)",
-    "payload_length": "set system.payload_size",
-    "payload_width": "set system.payload_size",
-    "payload_thickness": "set system.payload_size",
-    "payload_height": "set system.payload_height",
-}
-# Parameters that may be zero; every other one must be positive.
-_MAY_BE_ZERO = set(
-    "k_ang d_des_margin cell_margin reach_eps outboard_min clearance_margin dvb_w_u form_w_u "
-    "roll_w1 roll_w2 target_radius shoulder_height k_s k_e phi_max field_filter k_dyn_tangent "
-    "arm_reach_fields expansion_reach shrink_total safe_box obstacle_margin "
-    "reference_on_plan".split()
-)
+__all__ = ["DIMS_KEYS", "ScenarioError", "read_toml"]  # re-exported for the loaders
+
 KEEP_CLEAR_LENGTH = 5.0  # m of the target's path kept free in random scenarios
 KEEP_CLEAR_MARGIN = 0.5  # m beyond r_max + radius around start and that path start
 PATH_MARGIN = 0.3  # m beyond r_T + radius along the rest of the target's path
-
-
-class ScenarioError(ValueError):
-    """A scenario that cannot run; the message is one line naming the key."""
-
-    def __init__(self, key: str, problem: str, source: str | None = None):
-        self.key, self.problem = key, problem
-        parts = [x for x in (source, key, problem) if x]
-        super().__init__(" ".join(": ".join(parts).split()))
 
 
 @dataclass(frozen=True)
@@ -258,173 +248,77 @@ def start_pose(sc: Scenario, d_des: float | None = None) -> tuple[np.ndarray, fl
 # --- parsing (TOML, issue 4's format) -------------------------------------------
 
 
-def _fail(key: str, problem: str):
-    raise ScenarioError(key, problem)
-
-
-def _number(v: Any, key: str, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        _fail(key, f"must be a number, got {type(v).__name__} {v!r}")
-    if not math.isfinite(v):
-        _fail(key, f"must be finite, got {v!r}")
-    if positive and v <= 0:
-        _fail(key, f"must be positive, got {v!r}")
-    if nonneg and v < 0:
-        _fail(key, f"must not be negative, got {v!r}")
-    return float(v)
-
-
-def _integer(v: Any, key: str, minimum: int | None = None) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        _fail(key, f"must be an integer, got {type(v).__name__} {v!r}")
-    if minimum is not None and v < minimum:
-        _fail(key, f"must be at least {minimum}, got {v}")
-    return int(v)
-
-
-def _vector(v: Any, key: str, n: int, **kw) -> tuple[float, ...]:
-    if not isinstance(v, list) or len(v) != n:
-        _fail(key, f"must be a list of {n} numbers, got {v!r}")
-    return tuple(_number(x, f"{key}[{i}]", **kw) for i, x in enumerate(v))
-
-
-def _table(v: Any, key: str, allowed: Sequence[str], required: Sequence[str] = ()) -> dict:
-    if not isinstance(v, dict):
-        _fail(key, f"must be a table, got {type(v).__name__} {v!r}")
-    prefix = f"{key}." if key else ""
-    for k in v:
-        if k not in allowed:
-            _fail(f"{prefix}{k}", f"unknown key ({_suggest(k, allowed)})")
-    for k in required:
-        if k not in v:
-            _fail(f"{prefix}{k}", "missing (required)")
-    return v
-
-
-def _suggest(k: str, allowed: Sequence[str]) -> str:
-    close = difflib.get_close_matches(k, allowed, n=3)
-    if close:
-        return "did you mean " + " or ".join(repr(c) for c in close) + "?"
-    if len(allowed) > 8:
-        return "see the SPEC §4 names, Params.names()"
-    return "allowed: " + ", ".join(allowed)
-
-
-def _array_of_tables(v: Any, key: str) -> list:
-    if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
-        _fail(key, f"must be an array of tables ([[{key}]])")
-    return v
-
-
 def _waypoints(v: Any) -> tuple[tuple[float, float], ...]:
     if not isinstance(v, list) or not v:
-        _fail("target.waypoints", "must be a non-empty list of [x, y] points")
-    return tuple(_vector(p, f"target.waypoints[{i}]", 2) for i, p in enumerate(v))
-
-
-def _planner(v: Any) -> dict[str, float]:
-    allowed = sorted(set(Params.names()) | set(DIMS_KEYS) | set(_SET_ELSEWHERE))
-    t = _table(v, "planner", allowed)
-    out: dict[str, float] = {}
-    for k, x in t.items():
-        key = f"planner.{k}"
-        if k in _SET_ELSEWHERE:
-            _fail(key, f"not a planner override: {_SET_ELSEWHERE[k]}")
-        elif k in DIMS_KEYS:
-            out[k] = _integer(x, key, minimum=1)
-        else:
-            out[k] = _number(x, key, positive=k not in _MAY_BE_ZERO, nonneg=True)
-    return out
+        fail("target.waypoints", "must be a non-empty list of [x, y] points")
+    return tuple(vector(p, f"target.waypoints[{i}]", 2) for i, p in enumerate(v))
 
 
 def _static(i: int, t: dict) -> StaticObstacle:
     key = f"static_obstacles[{i}]"
-    _table(t, key, ("center", "radius"), ("center", "radius"))
+    table(t, key, ("center", "radius"), ("center", "radius"))
     return StaticObstacle(
-        _vector(t["center"], f"{key}.center", 2),
-        _number(t["radius"], f"{key}.radius", positive=True),
+        vector(t["center"], f"{key}.center", 2),
+        number(t["radius"], f"{key}.radius", positive=True),
     )
 
 
 def _dynamic(i: int, t: dict) -> DynamicObstacle:
     key = f"dynamic_obstacles[{i}]"
     allowed = ("position", "velocity", "radius", "motion", "heading_noise")
-    _table(t, key, allowed, ("position", "velocity", "radius"))
-    motion = t.get("motion", "constant")
-    if motion not in world_mod.MOTIONS:
-        _fail(f"{key}.motion", f"must be one of {', '.join(world_mod.MOTIONS)}, got {motion!r}")
+    table(t, key, allowed, ("position", "velocity", "radius"))
+    motion = choice(t.get("motion", "constant"), f"{key}.motion", tuple(world_mod.MOTIONS))
     if "heading_noise" in t and motion != "random_walk":
-        _fail(f"{key}.heading_noise", 'only applies to motion = "random_walk"')
+        fail(f"{key}.heading_noise", 'only applies to motion = "random_walk"')
     noise = t.get("heading_noise", world_mod.DEFAULT_HEADING_NOISE)
     return DynamicObstacle(
-        _vector(t["position"], f"{key}.position", 2),
-        _vector(t["velocity"], f"{key}.velocity", 2),
-        _number(t["radius"], f"{key}.radius", positive=True),
+        vector(t["position"], f"{key}.position", 2),
+        vector(t["velocity"], f"{key}.velocity", 2),
+        number(t["radius"], f"{key}.radius", positive=True),
         motion,
-        _number(noise, f"{key}.heading_noise", nonneg=True),
+        number(noise, f"{key}.heading_noise", nonneg=True),
     )
 
 
-def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
+def parse_scenario(data: dict, name_: str = "scenario") -> Scenario:
     """A :class:`Scenario` from a parsed TOML document (types checked, not yet validated)."""
     top = "name steps dt seed system target planner static_obstacles dynamic_obstacles".split()
-    _table(data, "", top, ("system", "target"))
-    system = _table(
+    table(data, "", top, ("system", "target"))
+    system = table(
         data["system"],
         "system",
         ("robots", "payload_size", "payload_height", "start"),
         ("robots", "payload_size"),
     )
-    target = _table(data["target"], "target", ("waypoints", "speed"), ("waypoints", "speed"))
-    if not isinstance(data.get("name", name), str):
-        _fail("name", f"must be a string, got {data['name']!r}")
+    target = table(data["target"], "target", ("waypoints", "speed"), ("waypoints", "speed"))
     start = system.get("start")
-    static = _array_of_tables(data.get("static_obstacles", []), "static_obstacles")
-    dynamic = _array_of_tables(data.get("dynamic_obstacles", []), "dynamic_obstacles")
+    static = array_of_tables(data.get("static_obstacles", []), "static_obstacles", MAX_OBSTACLES)
+    dynamic = array_of_tables(data.get("dynamic_obstacles", []), "dynamic_obstacles", MAX_OBSTACLES)
     return Scenario(
-        name=data.get("name", name),
-        steps=_integer(data.get("steps", 600), "steps", minimum=1),
-        dt=_number(data.get("dt", 0.1), "dt", positive=True),
-        seed=_integer(data.get("seed", 0), "seed", minimum=0),
-        robots=_integer(system["robots"], "system.robots", minimum=2),
-        payload_size=_vector(system["payload_size"], "system.payload_size", 3, positive=True),
-        payload_height=_number(
+        name=name(data.get("name", name_)),
+        steps=integer(data.get("steps", 600), "steps", minimum=1, maximum=MAX_STEPS),
+        dt=parameter("dt", data.get("dt", 0.1), "dt"),
+        seed=seed(data.get("seed", 0), "seed"),
+        robots=integer(system["robots"], "system.robots", minimum=2, maximum=MAX_ROBOTS),
+        payload_size=vector(system["payload_size"], "system.payload_size", 3, positive=True),
+        payload_height=number(
             system.get("payload_height", 1.8), "system.payload_height", positive=True
         ),
-        start=None if start is None else _vector(start, "system.start", 2),
+        start=None if start is None else vector(start, "system.start", 2),
         waypoints=_waypoints(target["waypoints"]),
-        speed=_number(target["speed"], "target.speed", nonneg=True),
-        planner=_planner(data.get("planner", {})),
+        speed=number(target["speed"], "target.speed", nonneg=True),
+        planner=planner_table(data.get("planner", {})),
         static_obstacles=tuple(_static(i, t) for i, t in enumerate(static)),
         dynamic_obstacles=tuple(_dynamic(i, t) for i, t in enumerate(dynamic)),
     )
 
 
-def read_toml(path: str | Path, what: str) -> dict:
-    """A TOML file's contents; ScenarioError naming the file if it is missing,
-    unreadable or not TOML (``what``: "sweep file", "config file", ...)."""
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError("", f"{what} not found", str(path)) from None
-    except OSError as e:
-        raise ScenarioError("", f"cannot read: {e.strerror or e}", str(path)) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
-
-
 def load_scenario(path: str | Path) -> Scenario:
     """Read, check and validate a scenario file; ScenarioError names file and key."""
     path = Path(path)
+    data = read_toml(path, "scenario file")
     try:
-        data = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise ScenarioError("", f"cannot read: {e.strerror or e}", str(path)) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
-    try:
-        return validate(parse_scenario(data, name=path.stem))
+        return validate(parse_scenario(data, name_=path.stem))
     except ScenarioError as e:
         raise ScenarioError(e.key, e.problem, str(path)) from None
 
@@ -432,24 +326,33 @@ def load_scenario(path: str | Path) -> Scenario:
 # --- semantic validation ----------------------------------------------------------
 
 
+_PARAM_KEYS = {
+    "dt": "dt",
+    "payload_length": "system.payload_size",
+    "payload_width": "system.payload_size",
+    "payload_thickness": "system.payload_size",
+    "payload_height": "system.payload_height",
+}
+
+
 def _check_params(sc: Scenario) -> Params:
     p = scenario_params(sc)
-    if not 0.0 < p.kappa < 1.0:
-        _fail("planner.kappa", f"must be in (0, 1), got {p.kappa}")
+    for k in Params.names():  # every value in its range, also those set elsewhere
+        problem = Params.range_problem(k, float(getattr(p, k)))
+        if problem:
+            fail(_PARAM_KEYS.get(k, f"planner.{k}"), f"{k} {problem}")
     if not (p.k_s > p.k_e or p.k_s == p.k_e == 0.0):  # both 0: no deformation
-        _fail(
+        fail(
             "planner.k_s",
             f"must exceed k_e, or both be 0 (no deformation), got k_s={p.k_s}, k_e={p.k_e}",
         )
-    if not p.phi_max < 0.5 * math.pi:
-        _fail("planner.phi_max", f"must be below pi/2, got {p.phi_max}")
     dims = {k: v for k, v in sc.planner.items() if k in DIMS_KEYS}
     try:
         Dims(**dims)
     except ValueError as e:
-        _fail("planner", str(e))
+        fail("planner", str(e))
     if sc.speed > p.dvb_u_max:
-        _fail(
+        fail(
             "target.speed",
             f"must not exceed the DVB speed limit {p.dvb_u_max:g} m/s, got {sc.speed:g}",
         )
@@ -458,7 +361,7 @@ def _check_params(sc: Scenario) -> Params:
 
 def _inside(xy, ws: float, key: str):
     if max(abs(xy[0]), abs(xy[1])) > ws:
-        _fail(key, f"{tuple(float(v) for v in xy)} lies outside the workspace [-{ws:g}, {ws:g}]^2")
+        fail(key, f"{tuple(float(v) for v in xy)} lies outside the workspace [-{ws:g}, {ws:g}]^2")
 
 
 def _check_places(sc: Scenario, p: Params, g: Geometry, x0: np.ndarray):
@@ -468,7 +371,7 @@ def _check_places(sc: Scenario, p: Params, g: Geometry, x0: np.ndarray):
     _inside(x0, ws, "system.start" + ("" if sc.start is not None else " (default)"))
     wp0 = np.asarray(sc.waypoints[0])
     if np.linalg.norm(wp0 - x0) < g.r_max + p.target_radius:
-        _fail(
+        fail(
             "target.waypoints[0]",
             f"the target starts on the system ({np.linalg.norm(wp0 - x0):.2f} m from the "
             f"start < r_max + r_T = {g.r_max + p.target_radius:.2f} m)",
@@ -485,7 +388,7 @@ def _check_places(sc: Scenario, p: Params, g: Geometry, x0: np.ndarray):
         _inside(c, ws, key)
         d = float(np.linalg.norm(np.asarray(c) - x0))
         if d < g.r_max + r:
-            _fail(
+            fail(
                 key,
                 f"on the start pose ({d:.2f} m from the DVB start "
                 f"< r_max + radius = {g.r_max + r:.2f} m)",
@@ -644,9 +547,9 @@ def random_scenario(
     on the target's path (r_T + radius + 0.3 m) or overlapping another.
     """
     if static_density < 0 or dynamic_count < 0 or dynamic_speed < 0:
-        _fail("random", "densities, counts and speeds must not be negative")
+        fail("random", "densities, counts and speeds must not be negative")
     if dynamic_motion not in world_mod.MOTIONS:
-        _fail("random.dynamic_motion", f"must be one of {', '.join(world_mod.MOTIONS)}")
+        fail("random.dynamic_motion", f"must be one of {', '.join(world_mod.MOTIONS)}")
     rng, seed = _rng(key_or_seed)
     sc = base.replace(
         robots=base.robots if robots is None else int(robots),
@@ -700,7 +603,7 @@ def dims_for(scenarios: Sequence[Scenario]) -> Dims:
     for k in DIMS_KEYS:
         values = {sc.planner.get(k, getattr(Dims(), k)) for sc in scenarios}
         if len(values) > 1:
-            _fail(f"planner.{k}", f"scenarios batched together must agree, got {sorted(values)}")
+            fail(f"planner.{k}", f"scenarios batched together must agree, got {sorted(values)}")
         common[k] = values.pop()
     return Dims(
         k_max=max(sc.robots for sc in scenarios),

@@ -6,6 +6,11 @@ Outputs in ``--out`` (default ``results/simulate/<name>``): ``summary.json``
 ``trajectory.npz`` (every field of the executed state, world, metrics and,
 for a single run, the planner's record, flattened as ``group.field``) and the
 pictures of :mod:`mmpt_jax.plots`. Every file is written atomically.
+
+The folder describes one run: ``--out`` must be a new or empty folder or one
+holding only these outputs (anything else, or an existing file, is refused
+before the run), and outputs of an earlier run that this one does not write
+(an old ``animation.gif`` beside ``--no-animation``) are removed at the end.
 """
 
 from __future__ import annotations
@@ -18,39 +23,45 @@ from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax.benchtools import use_host_devices, write_atomic
+from mmpt_jax import outdir, tomlcheck
+from mmpt_jax.atomic import atomic_path, write_text_atomic
+from mmpt_jax.benchtools import use_host_devices
+from mmpt_jax.tomlcheck import int_argument
+
+# Every file `mmpt simulate` writes (plots.plot_all's pictures and animation included).
+OUTPUTS = (
+    "summary.json",
+    "trajectory.npz",
+    "top_view.png",
+    "iso_view.png",
+    "time_series.png",
+    "robots.png",
+    "animation.gif",
+    "animation.mp4",
+)
 
 
 class SimulateError(Exception):
     """Bad command-line input: one line, exit status 2."""
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-
-
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mmpt simulate", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
-    ap.add_argument("--steps", type=_positive_int, help="steps to run (default: the scenario's)")
-    ap.add_argument("--seed", type=_int, help="PRNG seed (default: the scenario's)")
+    ap.add_argument(
+        "--steps",
+        type=int_argument(1, tomlcheck.MAX_STEPS),
+        help="steps to run (default: the scenario's)",
+    )
+    ap.add_argument(
+        "--seed",
+        type=int_argument(0, tomlcheck.SEED_MAX),
+        help="PRNG seed (default: the scenario's)",
+    )
     ap.add_argument("--out", type=Path, help="output folder (default results/simulate/<name>)")
     ap.add_argument(
         "--batch",
-        type=_positive_int,
+        type=int_argument(1, tomlcheck.MAX_BATCH),
         default=1,
         help="run B random variants of the scenario in one vmapped batch",
     )
@@ -125,10 +136,23 @@ def flatten(prefix: str, tree) -> dict[str, np.ndarray]:
 
 
 def _save_npz(path: Path, arrays: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, **arrays)
+
+
+def check_out(out: Path) -> None:
+    """Refuse (SimulateError) an ``--out`` that is a file or a non-empty folder
+    holding anything but simulate's outputs; writes nothing."""
+    problem = outdir.not_a_folder(out)
+    if problem:
+        raise SimulateError(problem)
+    other = outdir.foreign(out, OUTPUTS)
+    if other:
+        more = f" and {len(other) - 3} more" if len(other) > 3 else ""
+        raise SimulateError(
+            f"--out {out}: holds files that are not simulate outputs ({', '.join(other[:3])}"
+            f"{more}); choose an empty or new folder"
+        )
 
 
 def summary_line(name: str, s: dict) -> str:
@@ -217,6 +241,7 @@ def run(args: argparse.Namespace) -> dict:
     replay = args.replay is not None
     default_out = Path("results") / ("replay" if replay else "simulate") / sc.name
     out = args.out or default_out
+    check_out(out)
     batched = args.batch > 1
     if batched:
         scs = variants(sc, args.batch, seed, args.jitter)
@@ -250,7 +275,7 @@ def run(args: argparse.Namespace) -> dict:
     if sc.notes:
         summary["notes"] = list(sc.notes)
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "summary.json", json.dumps(summary, indent=2))
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     arrays = flatten("state", trace.state) | flatten("world", trace.world)
     arrays |= flatten("metrics", trace.metrics) | flatten("record", trace.record)
     _save_npz(out / "trajectory.npz", arrays)
@@ -263,6 +288,7 @@ def run(args: argparse.Namespace) -> dict:
             init0 = scenarios.to_arrays(scs[0])
             single = rollout.Runner(chunk=min(100, steps)).run(init0, keys[0], steps, records=True)
         written += plots.plot_all(single, env0, params0, sys0, out, animate=not args.no_animation)
+    outdir.remove_stale(out, OUTPUTS, keep=[p.name for p in written])
     print(summary_line(sc.name, summary))
     if stored is not None:
         print(_stored_line(stored))

@@ -47,9 +47,13 @@ The output folder (default ``results/sweeps/<name>``)::
     cells/<id>.json       timing and metadata, written last: the cell is finished
     report.md, plots/, gallery/   (mmpt_jax.report, rebuilt by ``mmpt report DIR``)
 
-Every file is written to a temporary name and renamed, so a run killed at any
-moment loses at most the cell it was running; ``--resume`` skips finished
-cells and gives exactly the results of an uninterrupted run (timing aside).
+Every file is written to a temporary name, flushed to disk and renamed
+(:mod:`mmpt_jax.atomic`), so a run killed at any moment loses at most the cell
+it was running; ``--resume`` skips finished cells and gives exactly the
+results of an uninterrupted run (timing aside). ``--out`` must be a new or
+empty folder or one holding this same sweep (its ``sweep.json``); an existing
+file, a folder of another sweep or a non-empty folder with no sweep of its own
+is refused before any work.
 """
 
 from __future__ import annotations
@@ -69,10 +73,12 @@ from typing import Any
 
 import numpy as np
 
-from mmpt_jax import scenarios
-from mmpt_jax.benchtools import use_host_devices, write_atomic
+from mmpt_jax import outdir, scenarios, tomlcheck
+from mmpt_jax.atomic import atomic_path, write_text_atomic
+from mmpt_jax.benchtools import use_host_devices
 from mmpt_jax.params import Dims, Params
-from mmpt_jax.scenarios import DIMS_KEYS, Scenario, ScenarioError
+from mmpt_jax.scenarios import Scenario
+from mmpt_jax.tomlcheck import DIMS_KEYS, ScenarioError, fail
 
 FORMAT = "mmpt-sweep/1"
 SEED_STRIDE = 1_000_000
@@ -87,7 +93,11 @@ RANDOM_DEFAULTS = {
 SYSTEM_AXES = ("robots",)
 VARIANT = "variant"  # the axis whose values name [variants] tables
 AXES = SYSTEM_AXES + DIMS_KEYS[:3] + RANDOM_KEYS + (VARIANT,)  # besides planner parameters
-INT_AXES = {"robots": 2, "dynamic_count": 0} | dict.fromkeys(DIMS_KEYS, 1)
+# integer axes: (minimum, maximum)
+INT_AXES = {
+    "robots": (2, tomlcheck.MAX_ROBOTS),
+    "dynamic_count": (0, tomlcheck.MAX_OBSTACLES),
+} | {k: (1, Dims.LIMITS[k]) for k in DIMS_KEYS}
 LAYERS = ("dvb", "formation", "roll")
 INFEASIBLE = (3, 4, 5, 6)
 NOT_CONVERGED = (2, 7)
@@ -174,70 +184,67 @@ def scenario_from_dict(d: dict) -> Scenario:
     return scenarios.validate(Scenario(**plain, static_obstacles=static, dynamic_obstacles=dynamic))
 
 
-def _fail(key: str, problem: str):
-    raise ScenarioError(key, problem)
-
-
 def _axis_values(name: str, values: Any, variants: dict | None = None) -> tuple:
     key = f"grid.{name}"
     if not isinstance(values, list) or not values:
-        _fail(key, "must be a non-empty list of values")
+        fail(key, "must be a non-empty list of values")
     if name == VARIANT:
         for i, v in enumerate(values):
             if not isinstance(v, str) or v not in (variants or {}):
-                _fail(f"{key}[{i}]", f"must name a [variants] table, got {v!r}")
+                fail(f"{key}[{i}]", f"must name a [variants] table, got {v!r}")
         out = tuple(values)
     elif name in INT_AXES:
+        lo, hi = INT_AXES[name]
         out = tuple(
-            scenarios._integer(v, f"{key}[{i}]", minimum=INT_AXES[name])  # noqa: SLF001
+            tomlcheck.integer(v, f"{key}[{i}]", minimum=lo, maximum=hi)
             for i, v in enumerate(values)
         )
-    else:
-        zero_ok = name in RANDOM_KEYS or name in scenarios._MAY_BE_ZERO  # noqa: SLF001
-        out = tuple(
-            scenarios._number(v, f"{key}[{i}]", positive=not zero_ok, nonneg=True)  # noqa: SLF001
-            for i, v in enumerate(values)
-        )
+    elif name in RANDOM_KEYS:
+        out = tuple(tomlcheck.number(v, f"{key}[{i}]", nonneg=True) for i, v in enumerate(values))
+    else:  # a planner parameter: its documented range
+        out = tuple(tomlcheck.parameter(name, v, f"{key}[{i}]") for i, v in enumerate(values))
     if len(set(out)) != len(out):
-        _fail(key, "values must be distinct")
+        fail(key, "values must be distinct")
     return out
 
 
 def _variants(t: Any) -> dict[str, dict[str, float]]:
     """``[variants]``: name -> planner overrides (checked like ``[planner]``)."""
     if not isinstance(t, dict):
-        _fail("variants", f"must be a table of name = {{overrides}}, got {t!r}")
+        fail("variants", f"must be a table of name = {{overrides}}, got {t!r}")
     out = {}
     for name, overrides in t.items():
         if not isinstance(overrides, dict):
-            _fail(f"variants.{name}", f"must be a table of planner overrides, got {overrides!r}")
+            fail(f"variants.{name}", f"must be a table of planner overrides, got {overrides!r}")
         try:
-            out[name] = scenarios._planner(overrides)  # noqa: SLF001
+            out[name] = tomlcheck.planner_table(overrides)
         except ScenarioError as e:
-            _fail(f"variants.{name}.{e.key.removeprefix('planner.')}", e.problem)
+            fail(f"variants.{name}.{e.key.removeprefix('planner.')}", e.problem)
     return out
 
 
 def _random(t: dict) -> dict[str, Any]:
     allowed = (*RANDOM_KEYS, "dynamic_motion", "static_radius", "dynamic_radius")
-    scenarios._table(t, "random", allowed)  # noqa: SLF001
+    tomlcheck.table(t, "random", allowed)
     out = dict(RANDOM_DEFAULTS)
     for k in ("static_density", "dynamic_speed"):
         if k in t:
-            out[k] = scenarios._number(t[k], f"random.{k}", nonneg=True)  # noqa: SLF001
+            out[k] = tomlcheck.number(t[k], f"random.{k}", nonneg=True)
     if "dynamic_count" in t:
-        out["dynamic_count"] = scenarios._integer(t["dynamic_count"], "random.dynamic_count", 0)  # noqa: SLF001
+        out["dynamic_count"] = tomlcheck.integer(
+            t["dynamic_count"], "random.dynamic_count", 0, tomlcheck.MAX_OBSTACLES
+        )
     if "dynamic_motion" in t:
         from mmpt_jax import world
 
-        if t["dynamic_motion"] not in world.MOTIONS:
-            _fail("random.dynamic_motion", f"must be one of {', '.join(world.MOTIONS)}")
-        out["dynamic_motion"] = t["dynamic_motion"]
+        out["dynamic_motion"] = tomlcheck.choice(
+            t["dynamic_motion"], "random.dynamic_motion", tuple(world.MOTIONS)
+        )
     for k in ("static_radius", "dynamic_radius"):
         if k in t:
-            lo, hi = scenarios._vector(t[k], f"random.{k}", 2, positive=True)  # noqa: SLF001
+            lo, hi = tomlcheck.vector(t[k], f"random.{k}", 2, positive=True)
             if lo > hi:
-                _fail(f"random.{k}", f"must be [low, high] with low <= high, got {t[k]}")
+                fail(f"random.{k}", f"must be [low, high] with low <= high, got {t[k]}")
             out[k] = [lo, hi]
     return out
 
@@ -248,19 +255,17 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
         "name base environments steps seed payload_length_per_column "
         "random grid planner timing variants".split()
     )
-    scenarios._table(data, "", top, ("base", "environments", "steps", "grid"))  # noqa: SLF001
-    name = data.get("name", Path(source).stem)
-    if not isinstance(name, str) or not name or "/" in name:
-        _fail("name", f"must be a non-empty string without '/', got {name!r}")
+    tomlcheck.table(data, "", top, ("base", "environments", "steps", "grid"))
+    name = tomlcheck.name(data.get("name", Path(source).stem))
     base_ref = data["base"]
     if not isinstance(base_ref, str):
-        _fail("base", f"must be a built-in scenario name or a file path, got {base_ref!r}")
+        fail("base", f"must be a built-in scenario name or a file path, got {base_ref!r}")
     if base_ref in scenarios.BUILTIN:
         base = scenarios.BUILTIN[base_ref]()
     else:
         path = Path(source).parent / base_ref
         if not path.exists():
-            _fail(
+            fail(
                 "base",
                 f"not a built-in scenario ({', '.join(scenarios.BUILTIN)}) "
                 f"and no such file: {path}",
@@ -270,24 +275,27 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
         from mmpt_jax import paramfile
 
         base = paramfile.apply(base, paramfile.load(params_file), params_file)
-    envs = scenarios._integer(data["environments"], "environments", minimum=1)  # noqa: SLF001
-    steps = scenarios._integer(data["steps"], "steps", minimum=1)  # noqa: SLF001
-    seed = scenarios._integer(data.get("seed", 0), "seed", minimum=0)  # noqa: SLF001
+    envs = tomlcheck.integer(
+        data["environments"], "environments", minimum=1, maximum=tomlcheck.MAX_ENVIRONMENTS
+    )
+    steps = tomlcheck.integer(data["steps"], "steps", minimum=1, maximum=tomlcheck.MAX_STEPS)
+    # environment e of the sweep has seed seed * SEED_STRIDE + e (environment_seed)
+    seed = tomlcheck.seed(data.get("seed", 0), "seed")
     per_col = data.get("payload_length_per_column")
     if per_col is not None:
-        per_col = scenarios._number(per_col, "payload_length_per_column", positive=True)  # noqa: SLF001
-    grid = scenarios._table(data["grid"], "grid", (*AXES, *Params.names()))  # noqa: SLF001
+        per_col = tomlcheck.number(per_col, "payload_length_per_column", positive=True)
+    grid = tomlcheck.table(data["grid"], "grid", (*AXES, *Params.names()))
     if not grid:
-        _fail("grid", "needs at least one axis")
+        fail("grid", "needs at least one axis")
     variants = _variants(data.get("variants", {}))
     axes = {k: _axis_values(k, v, variants) for k, v in grid.items()}
-    planner = scenarios._planner(data.get("planner", {}))  # noqa: SLF001
+    planner = tomlcheck.planner_table(data.get("planner", {}))
     if variants and VARIANT not in axes:
-        _fail("variants", f"given, but [grid] has no '{VARIANT}' axis")
+        fail("variants", f"given, but [grid] has no '{VARIANT}' axis")
     for k in axes:
         if k in planner:
-            _fail(f"planner.{k}", "is also a grid axis")
-    timing = scenarios._table(  # noqa: SLF001
+            fail(f"planner.{k}", "is also a grid axis")
+    timing = tomlcheck.table(
         data.get("timing", {}), "timing", ("latency_samples", "throughput_repeats")
     )
     sw = Sweep(
@@ -301,11 +309,11 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
         random=_random(data.get("random", {})),
         axes=axes,
         planner=planner,
-        latency_samples=scenarios._integer(  # noqa: SLF001
-            timing.get("latency_samples", 200), "timing.latency_samples", minimum=1
+        latency_samples=tomlcheck.integer(
+            timing.get("latency_samples", 200), "timing.latency_samples", 1, tomlcheck.MAX_STEPS
         ),
-        throughput_repeats=scenarios._integer(  # noqa: SLF001
-            timing.get("throughput_repeats", 3), "timing.throughput_repeats", minimum=1
+        throughput_repeats=tomlcheck.integer(
+            timing.get("throughput_repeats", 3), "timing.throughput_repeats", 1, 100
         ),
         variants=variants,
     )
@@ -321,7 +329,7 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
 def load(path: str | Path, params_file: str | None = None) -> Sweep:
     """Read and validate a sweep file; ScenarioError names the file and key."""
     path = Path(path)
-    data = scenarios.read_toml(path, "sweep file")
+    data = tomlcheck.read_toml(path, "sweep file")
     try:
         return parse(data, str(path), params_file)
     except ScenarioError as e:
@@ -347,7 +355,7 @@ def cell_base(sw: Sweep, values: dict[str, Any]) -> Scenario:
     try:
         Dims(**{k: int(planner.get(k, getattr(Dims(), k))) for k in DIMS_KEYS})
     except ValueError as e:
-        _fail("grid", str(e))
+        fail("grid", str(e))
     return sw.base.replace(
         robots=robots, payload_size=(L, W, T), planner=planner, phi_max_effective=None
     )
@@ -585,15 +593,13 @@ def measure_timing(sw: Sweep, scs: list[Scenario]) -> dict[str, Any]:
 def _write_table(path: Path, cols: dict[str, np.ndarray]) -> None:
     import pandas as pd
 
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    pd.DataFrame(cols).to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pd.DataFrame(cols).to_csv(tmp, index=False)
 
 
 def _write_npz(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, **arrays)
 
 
 def cell_files(out: Path, cid: str) -> tuple[Path, Path, Path]:
@@ -645,7 +651,7 @@ def run_cell(sw, cell, scs, padding, runner, out: Path, progress=None, timing=Tr
     }
     if timing:
         meta |= measure_timing(sw, scs)
-    write_atomic(meta_path, json.dumps(meta, indent=2))
+    write_text_atomic(meta_path, json.dumps(meta, indent=2))
     return meta | {"success_rate": float(np.mean(cols["success"]))}
 
 
@@ -660,22 +666,47 @@ def sweep_json(sw: Sweep, padding: dict[str, int]) -> dict:
     }
 
 
-def prepare_out(out: Path, sw: Sweep, resume: bool) -> None:
-    """Check the folder holds nothing but this sweep; write sweep.json."""
+def check_out(out: Path, sw: Sweep, resume: bool) -> None:
+    """Refuse (SweepError, one line) an ``out`` that is not new, empty or
+    holding this sweep; writes nothing."""
+    problem = outdir.not_a_folder(out)
+    if problem:
+        raise SweepError(problem)
     path = out / "sweep.json"
     if path.exists():
         try:
             old = json.loads(path.read_text()).get("hash")
-        except (OSError, ValueError):
+        except (OSError, ValueError, AttributeError):
             raise SweepError(f"{path}: unreadable; remove it or choose another --out") from None
         if old != sw.digest():
             raise SweepError(
                 f"{out} holds a different sweep (hash {old}, this one {sw.digest()}); "
                 "choose another --out or remove it"
             )
-    elif resume and out.exists() and any(out.iterdir()):
-        raise SweepError(f"{out}: --resume given but there is no sweep.json in it")
+    elif not outdir.is_empty(out):
+        if resume:
+            raise SweepError(f"{out}: --resume given but there is no sweep.json in it")
+        raise SweepError(
+            f"--out {out}: not empty and holds no sweep (no sweep.json); "
+            "choose an empty or new folder"
+        )
+
+
+def prepare_out(out: Path, sw: Sweep, resume: bool) -> None:
+    """Check the folder (:func:`check_out`), then create it."""
+    check_out(out, sw, resume)
     out.mkdir(parents=True, exist_ok=True)
+
+
+def remove_leftovers(out: Path) -> list[Path]:
+    """Remove the temporary files a killed run left in ``out`` and ``out/cells``."""
+    gone = []
+    for d in (out, out / "cells"):
+        for p in sorted(d.iterdir()) if d.is_dir() else []:
+            if outdir.own_temp(p.name) and p.is_file():
+                p.unlink(missing_ok=True)
+                gone.append(p)
+    return gone
 
 
 def enable_cache(path: str | None) -> None:
@@ -695,14 +726,15 @@ def run(sw: Sweep, out: Path, resume: bool = False, timing: bool = True, build_r
 
     from mmpt_jax import rollout
 
+    prepare_out(out, sw, resume)
     cells = sw.cells()
     all_scs = []
     for cell in cells:
         base = cell_base(sw, cell["values"])
         all_scs.append([environment(sw, cell["values"], e, base) for e in range(sw.environments)])
     padding = common_dims(all_scs)
-    prepare_out(out, sw, resume)
-    write_atomic(out / "sweep.json", json.dumps(sweep_json(sw, padding), indent=2))
+    remove_leftovers(out)
+    write_text_atomic(out / "sweep.json", json.dumps(sweep_json(sw, padding), indent=2))
     digest = sw.digest()
     todo = [i for i, c in enumerate(cells) if not (resume and is_finished(out, c["id"], digest))]
     skipped = len(cells) - len(todo)
@@ -748,7 +780,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--params", help="a planner-parameter file (mmpt tune's output)")
     ap.add_argument(
         "--devices",
-        type=int,
+        type=tomlcheck.int_argument(1, 1024),
         default=2,
         help="host (CPU) devices to shard each batch over (default 2; ignored on GPU)",
     )
@@ -764,13 +796,11 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    if args.devices < 1:
-        print("mmpt sweep: error: --devices must be at least 1", file=sys.stderr)
-        return 2
     use_host_devices(args.devices)
     try:
         sw = load(args.sweep, args.params)
         out = args.out or Path("results") / "sweeps" / sw.name
+        check_out(out, sw, args.resume)  # before any work
         enable_cache(args.cache_dir)
         t0 = time.perf_counter()
         metas, written = run(sw, out, args.resume, not args.no_timing, not args.no_report)

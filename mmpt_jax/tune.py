@@ -43,7 +43,8 @@ Training, validation and test scenarios are ``scenarios.random_scenario``
 variants of the base with disjoint seeds ``seed·10⁶ + {0, 10⁵, 2·10⁵} + i``;
 each rollout's world key is ``jax.random.key(scenario.seed)``, so the before
 and after runs of a test scenario see the same world. Outputs, in ``--out``
-(default ``results/tune/<name>/``), each written atomically: ``params.toml``
+(default ``results/tune/<name>/``; an existing file there is refused before
+any work), each written atomically: ``params.toml``
 (the tuned values, a parameter file for ``--params``), ``loss_curve.csv`` /
 ``.png``, ``report.md`` and ``report.json`` (the before/after table).
 """
@@ -62,9 +63,10 @@ from typing import Any
 
 import numpy as np
 
-from mmpt_jax import paramfile, scenarios
-from mmpt_jax.benchtools import use_host_devices, write_atomic
-from mmpt_jax.scenarios import ScenarioError, _fail, _integer, _number, _table  # noqa: PLC2701
+from mmpt_jax import outdir, paramfile, scenarios, tomlcheck
+from mmpt_jax.atomic import write_text_atomic
+from mmpt_jax.benchtools import use_host_devices
+from mmpt_jax.tomlcheck import ScenarioError, choice, fail, integer, number, table
 
 SEED_STRIDE, SPLIT_STRIDE = 1_000_000, 100_000
 SPLITS = ("train", "validation", "test")
@@ -100,11 +102,11 @@ class Config:
 
 def _base(name: Any, planner: dict) -> scenarios.Scenario:
     if not isinstance(name, str):
-        _fail("scenarios.base", f"must be a string, got {name!r}")
+        fail("scenarios.base", f"must be a string, got {name!r}")
     try:
         sc = scenarios.get_scenario(name)
     except ScenarioError as e:
-        _fail("scenarios.base", str(e))
+        fail("scenarios.base", str(e))
     return scenarios.validate(sc.replace(planner=dict(sc.planner) | planner))
 
 
@@ -113,17 +115,15 @@ def _parameters(v: Any, base: scenarios.Scenario) -> tuple[str, ...]:
 
     key = "tune.parameters"
     if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
-        _fail(key, "must be a non-empty list of parameter names")
+        fail(key, "must be a non-empty list of parameter names")
     if len(set(v)) != len(v):
-        _fail(key, f"lists a parameter twice: {v!r}")
+        fail(key, f"lists a parameter twice: {v!r}")
     p = scenarios.scenario_params(base)
     for n in v:
         if n not in TUNABLE:
-            _fail(f"{key}: {n!r}", f"not tunable ({scenarios._suggest(n, TUNABLE)})")  # noqa: SLF001
+            fail(f"{key}: {n!r}", f"not tunable ({tomlcheck.suggest(n, TUNABLE)})")
         if getattr(p, n) <= 0:
-            _fail(
-                f"{key}: {n!r}", f"starts at {getattr(p, n)!r}; a tuned value must start positive"
-            )
+            fail(f"{key}: {n!r}", f"starts at {getattr(p, n)!r}; a tuned value must start positive")
     return tuple(v)
 
 
@@ -131,23 +131,21 @@ def _loss(v: Any) -> dict[str, float]:
     from mmpt_jax.tune_grad import LossWeights
 
     names = list(LossWeights.__dataclass_fields__)
-    t = _table(v, "loss", names)
-    out = {k: _number(x, f"loss.{k}", nonneg=True) for k, x in t.items()}
+    t = table(v, "loss", names)
+    out = {k: number(x, f"loss.{k}", nonneg=True) for k, x in t.items()}
     for k in ("margin", "softness"):
         if k in out:
-            _number(out[k], f"loss.{k}", positive=True)
+            number(out[k], f"loss.{k}", positive=True)
     from mmpt_jax.metrics import LOST_MARGIN
 
     if out.get("lost_slack", 0.0) > LOST_MARGIN:
-        _fail("loss.lost_slack", f"must be at most {LOST_MARGIN:g} (metrics.LOST_MARGIN)")
+        fail("loss.lost_slack", f"must be at most {LOST_MARGIN:g} (metrics.LOST_MARGIN)")
     return out
 
 
 def parse_config(data: dict, name: str) -> Config:
     """A :class:`Config` from a parsed TOML document (ScenarioError if bad)."""
-    _table(
-        data, "", ("name", "seed", "scenarios", "tune", "loss", "planner"), ("scenarios", "tune")
-    )
+    table(data, "", ("name", "seed", "scenarios", "tune", "loss", "planner"), ("scenarios", "tune"))
     s_keys = (
         "base",
         "robots",
@@ -161,8 +159,8 @@ def parse_config(data: dict, name: str) -> Config:
         "steps",
         "test_steps",
     )
-    sc = _table(data["scenarios"], "scenarios", s_keys, ("base",))
-    tu = _table(
+    sc = table(data["scenarios"], "scenarios", s_keys, ("base",))
+    tu = table(
         data["tune"],
         "tune",
         (
@@ -176,39 +174,42 @@ def parse_config(data: dict, name: str) -> Config:
         ),
         ("parameters",),
     )
-    if not isinstance(data.get("name", name), str):
-        _fail("name", f"must be a string, got {data['name']!r}")
-    base = _base(sc["base"], scenarios._planner(data.get("planner", {})))  # noqa: SLF001
-    motion = sc.get("dynamic_motion", "random_walk")
-    if motion not in ("constant", "random_walk", "adversarial"):
-        _fail(
-            "scenarios.dynamic_motion",
-            f"must be constant, random_walk or adversarial, got {motion!r}",
-        )
+    base = _base(sc["base"], tomlcheck.planner_table(data.get("planner", {})))
+    motion = choice(
+        sc.get("dynamic_motion", "random_walk"),
+        "scenarios.dynamic_motion",
+        ("constant", "random_walk", "adversarial"),
+    )
     robots = sc.get("robots")
     return Config(
-        name=data.get("name", name),
-        seed=_integer(data.get("seed", 0), "seed", minimum=0),
+        name=tomlcheck.name(data.get("name", name)),
+        seed=tomlcheck.seed(data.get("seed", 0), "seed"),
         base=base,
-        robots=None if robots is None else _integer(robots, "scenarios.robots", minimum=2),
-        static_density=_number(
+        robots=None
+        if robots is None
+        else integer(robots, "scenarios.robots", 2, tomlcheck.MAX_ROBOTS),
+        static_density=number(
             sc.get("static_density", 1.0), "scenarios.static_density", nonneg=True
         ),
-        dynamic_count=_integer(sc.get("dynamic_count", 3), "scenarios.dynamic_count", minimum=0),
-        dynamic_speed=_number(sc.get("dynamic_speed", 0.4), "scenarios.dynamic_speed", nonneg=True),
+        dynamic_count=integer(
+            sc.get("dynamic_count", 3), "scenarios.dynamic_count", 0, tomlcheck.MAX_OBSTACLES
+        ),
+        dynamic_speed=number(sc.get("dynamic_speed", 0.4), "scenarios.dynamic_speed", nonneg=True),
         dynamic_motion=motion,
         counts={
-            k: _integer(sc.get(k, d), f"scenarios.{k}", minimum=1)
+            k: integer(sc.get(k, d), f"scenarios.{k}", 1, tomlcheck.MAX_ENVIRONMENTS)
             for k, d in zip(SPLITS, (16, 16, 64), strict=True)
         },
-        steps=_integer(sc.get("steps", 200), "scenarios.steps", minimum=1),
-        test_steps=_integer(sc.get("test_steps", 300), "scenarios.test_steps", minimum=1),
+        steps=integer(sc.get("steps", 200), "scenarios.steps", 1, tomlcheck.MAX_STEPS),
+        test_steps=integer(
+            sc.get("test_steps", 300), "scenarios.test_steps", 1, tomlcheck.MAX_STEPS
+        ),
         parameters=_parameters(tu["parameters"], base),
-        iterations=_integer(tu.get("iterations", 60), "tune.iterations", minimum=0),
-        learning_rate=_number(tu.get("learning_rate", 0.05), "tune.learning_rate", positive=True),
-        clip_norm=_number(tu.get("clip_norm", 1.0), "tune.clip_norm", positive=True),
-        validate_every=_integer(tu.get("validate_every", 5), "tune.validate_every", minimum=1),
-        patience=_integer(tu.get("patience", 3), "tune.patience", minimum=1),
+        iterations=integer(tu.get("iterations", 60), "tune.iterations", 0, 100_000),
+        learning_rate=number(tu.get("learning_rate", 0.05), "tune.learning_rate", positive=True),
+        clip_norm=number(tu.get("clip_norm", 1.0), "tune.clip_norm", positive=True),
+        validate_every=integer(tu.get("validate_every", 5), "tune.validate_every", minimum=1),
+        patience=integer(tu.get("patience", 3), "tune.patience", minimum=1),
         loss=_loss(data.get("loss", {})),
         safe_selection=_boolean(tu.get("safe_selection", True), "tune.safe_selection"),
     )
@@ -216,14 +217,14 @@ def parse_config(data: dict, name: str) -> Config:
 
 def _boolean(v: Any, key: str) -> bool:
     if not isinstance(v, bool):
-        _fail(key, f"must be true or false, got {v!r}")
+        fail(key, f"must be true or false, got {v!r}")
     return v
 
 
 def load_config(path: str | Path) -> Config:
     """Read and validate a tuning config; ScenarioError (one line) if bad."""
     path = Path(path)
-    data = scenarios.read_toml(path, "config file")
+    data = tomlcheck.read_toml(path, "config file")
     try:
         return parse_config(data, path.stem)
     except ScenarioError as e:
@@ -461,8 +462,8 @@ def write_outputs(
         "best_iteration": result["best"]["iteration"],
         "validation_loss": result["best"]["val_loss"],
     }
-    write_atomic(out / "params.toml", paramfile.dumps(tuned, meta))
-    write_atomic(out / "loss_curve.csv", _csv(result["history"]))
+    write_text_atomic(out / "params.toml", paramfile.dumps(tuned, meta))
+    write_text_atomic(out / "loss_curve.csv", _csv(result["history"]))
     tune_report.plot_curve(result["history"], out / "loss_curve.png")
     per_env = {
         "before": {k: v.tolist() for k, v in before.items()},
@@ -481,8 +482,8 @@ def write_outputs(
         "test_per_environment": per_env,
         **extra,
     }
-    write_atomic(out / "report.json", json.dumps(report, indent=2))
-    write_atomic(out / "report.md", _markdown(cfg, result, defaults, tuned, cmp))
+    write_text_atomic(out / "report.json", json.dumps(report, indent=2))
+    write_text_atomic(out / "report.md", _markdown(cfg, result, defaults, tuned, cmp))
     return [
         out / f
         for f in ("params.toml", "loss_curve.csv", "loss_curve.png", "report.json", "report.md")
@@ -542,6 +543,13 @@ def gradient_only(prob: Problem) -> dict:
 def run(args: argparse.Namespace) -> dict:
     try:
         cfg = load_config(args.config)
+    except ScenarioError as e:
+        raise TuneError(str(e)) from None
+    out = args.out or Path("results") / "tune" / cfg.name
+    problem = None if args.gradient_only else outdir.not_a_folder(out)
+    if problem:  # refused before any work
+        raise TuneError(problem)
+    try:
         prob = build(cfg)
     except ScenarioError as e:
         raise TuneError(str(e)) from None
@@ -549,11 +557,10 @@ def run(args: argparse.Namespace) -> dict:
         return gradient_only(prob)
     t0 = time.perf_counter()
     result = train(prob, progress=not args.no_progress)
-    out = args.out or Path("results") / "tune" / cfg.name
     defaults = {k: float(getattr(scenarios.scenario_params(cfg.base), k)) for k in cfg.parameters}
     # float32 carries 7 significant digits; write no more (the defaults stay exact)
     tuned = {k: float(f"{v:.7g}") for k, v in values(prob, result["best"]["theta"]).items()}
-    write_atomic(out / "params.toml", paramfile.dumps(tuned))
+    write_text_atomic(out / "params.toml", paramfile.dumps(tuned))
     tuned = paramfile.load(out / "params.toml")  # the file's values, as --params reads them
     try:  # --params FILE must accept the file on the base scenario
         paramfile.apply(cfg.base, tuned, str(out / "params.toml"))

@@ -29,7 +29,7 @@ def test_round_trip_and_apply(tmp_path):
     [
         ("[planner]\nk_q = 1.0\n", "planner.k_q: unknown key (did you mean 'k_s'"),
         ("[planner]\nhorizon = 8\n", "planner.horizon: a static dimension"),
-        ("[planner]\nk_s = -1.0\n", "planner.k_s: must not be negative"),
+        ("[planner]\nk_s = -1.0\n", "planner.k_s: must be in [0, 10], got -1.0"),
         ("[planner]\nk_s = 'big'\n", "planner.k_s: must be a number"),
         ("[weights]\nk_s = 1.0\n", "weights: unknown key"),
         ("k_s = ", "not valid TOML"),

@@ -110,7 +110,7 @@ def test_bad_files_refused_with_one_line_naming_the_key(path):
 
 
 def test_missing_file_is_a_scenario_error(tmp_path):
-    with pytest.raises(S.ScenarioError, match="cannot read"):
+    with pytest.raises(S.ScenarioError, match="scenario file not found"):
         S.load_scenario(tmp_path / "nope.toml")
 
 
@@ -147,7 +147,7 @@ BAD_DOCS = [
         "target.waypoints[0]: the target",
     ),
     (_with(steps=0), "steps: must be at least 1"),
-    (_with(dt=0.0), "dt: must be positive"),
+    (_with(dt=0.0), "dt: must be in (0.001, 1], got 0.0"),
     (_with(seed=-1), "seed: must be at least 0"),
     (_with(name=3), "name: must be a string"),
     (_with(extra=1), "extra: unknown key"),
@@ -155,7 +155,7 @@ BAD_DOCS = [
     (_with(system__color="red"), "system.color: unknown key"),
     (_with(planner__kappa=1.5), "planner.kappa: must be in (0, 1)"),
     (_with(planner__k_e=0.1), "planner.k_s: must exceed k_e"),
-    (_with(planner__F_max=-1.0), "planner.F_max: must be positive"),
+    (_with(planner__F_max=-1.0), "planner.F_max: must be in (0, 100], got -1.0"),
     (_with(planner__F_max="big"), "planner.F_max: must be a number"),
     (_with(planner__horizon=0), "planner.horizon: must be at least 1"),
     (_with(planner__horizon=4), "planner: payload_horizon must not exceed horizon"),
@@ -183,6 +183,37 @@ BAD_DOCS = [
         _with(dynamic_obstacles=[_do(motion="random_walk", heading_noise=-0.1)]),
         "dynamic_obstacles[0].heading_noise: must not",
     ),
+    # numbers that overflow float or float32, or underflow it
+    (
+        _with(static_obstacles=[_so([10.0, 2.0], radius=10**400)]),
+        "static_obstacles[0].radius: must be at most 1e+09 in magnitude",
+    ),
+    (_with(system__robots=10**400), "system.robots: must be at most 64"),
+    (_with(planner__l2=1e200), "planner.l2: must be at most 1e+09 in magnitude"),
+    (_with(planner__F_max=1e39), "planner.F_max: must be at most 1e+09 in magnitude"),
+    (_with(planner__F_max=1e5), "planner.F_max: must be in (0, 100], got 100000.0"),
+    (_with(dt=1e-300), "dt: must be in (0.001, 1], got 1e-300"),
+    # wrong TOML types in nested places
+    (
+        _with(dynamic_obstacles=[_do(motion=["random_walk"])]),
+        "dynamic_obstacles[0].motion: must be one of constant, random_walk, adversarial",
+    ),
+    (
+        _with(dynamic_obstacles=[_do(motion={"kind": "constant"})]),
+        "dynamic_obstacles[0].motion: must be one of",
+    ),
+    (_with(name=["a"]), "name: must be a string"),
+    # sizes no machine can run
+    (_with(system__robots=5000), "system.robots: must be at most 64, got 5000"),
+    (_with(planner__horizon=100000), "planner.horizon: must be at most 100, got 100000"),
+    (_with(steps=10**12), "steps: must be at most 100000"),
+    (_with(static_obstacles=[_so([10.0 + i, 9.0]) for i in range(65)]), "static_obstacles: at most 64"),
+    # seeds
+    (_with(seed=2**63), "seed: must be at most 4294967295"),
+    # names that would escape the output folder
+    (_with(name=".."), "name: must be a plain folder name"),
+    (_with(name="a/b"), "name: must be a plain folder name"),
+    (_with(name="a\\b"), "name: must be a plain folder name"),
 ]
 
 

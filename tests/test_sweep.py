@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mmpt_jax import cli, sweep
+from mmpt_jax import atomic, cli, sweep
 
 # Every cell is padded to 6 robots, 4 static obstacles (density 0.5 on the
 # paper's area) and 5 dynamic ones, with short horizons, few solver iterations
@@ -61,7 +61,7 @@ BAD = {
     "repeated": ("[grid]\nrobots = [2, 2]\n", "grid.robots: values must be distinct"),
     "negative_density": ("[grid]\nstatic_density = [-1.0]\n", "must not be negative"),
     "inner_horizon": ("[grid]\nhorizon = [3, 6]\n", "payload_horizon must not exceed horizon"),
-    "param_axis": ("[grid]\nk_s = [0.05, -0.1]\n", "grid.k_s[1]: must not be negative"),
+    "param_axis": ("[grid]\nk_s = [0.05, -0.1]\n", "grid.k_s[1]: must be in [0, 10], got -0.1"),
     "bad_motion": (
         '[random]\ndynamic_motion = "teleport"\n[grid]\nrobots = [2]\n',
         "random.dynamic_motion: must be one of",
@@ -74,7 +74,7 @@ BAD = {
     ),
     "variant_bad_value": (
         '[variants]\na = {k_s = -1.0}\n[grid]\nvariant = ["a"]\n',
-        "variants.a.k_s: must not be negative",
+        "variants.a.k_s: must be in [0, 10]",
     ),
     "variants_without_axis": ("[variants]\na = {}\n[grid]\nrobots = [2]\n", "no 'variant' axis"),
 }
@@ -277,8 +277,11 @@ def _sweep_runs(tmp: Path) -> dict:
     * ``full``: uninterrupted on two host devices (compilation cache ``cache``),
       side by side with ``one``: uninterrupted on one device;
     * ``killed``: the same sweep as ``full`` killed with SIGKILL as soon as its
-      first cell is written (``first_done``, ``finished_at_kill``), then run
-      again with ``--resume``.
+      first cell is written (``first_done``, ``finished_at_kill``: between two
+      cells), then run with ``--resume`` and killed again in the middle of a cell,
+      as soon as its progress bar names the cell it has started (``mid_started``,
+      ``finished_at_mid_kill``), then, with the temporary file of a write killed
+      half-way planted in ``cells/``, run with ``--resume`` to the end.
 
     An AHEAD setup: tests/conftest.py starts it in a process of its own while earlier
     modules' tests run."""
@@ -305,6 +308,21 @@ def _sweep_runs(tmp: Path) -> dict:
     r["finished_at_kill"] = [
         c for c in ("c000", "c001", "c002") if (out / "cells" / f"{c}.json").exists()
     ]
+    mid = _start(_cmd(path, out, r["cache"], "--resume"), tmp / "mid.log")
+    marker = f" cell 1/{3 - len(r['finished_at_kill'])} "  # its first cell has started
+    deadline = time.monotonic() + 300
+    while mid.poll() is None and time.monotonic() < deadline:
+        if marker in (tmp / "mid.log").read_text(errors="replace"):
+            break
+        time.sleep(0.01)
+    os.kill(mid.pid, signal.SIGKILL)
+    mid.wait()
+    r["mid_started"] = marker in (tmp / "mid.log").read_text(errors="replace")
+    r["finished_at_mid_kill"] = [
+        c for c in ("c000", "c001", "c002") if (out / "cells" / f"{c}.json").exists()
+    ]
+    half = atomic.temp_name(out / "cells" / "c002.csv")  # a write killed half-way
+    half.write_text("env,seed\n0,")
     resume = _start(_cmd(path, out, r["cache"], "--resume"), tmp / "resume.log")
     r["resume_rc"], r["resume_log"] = _finish(resume, tmp / "resume.log")
     return r
@@ -326,8 +344,11 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, ahead):
     r = ahead(_sweep_runs)
     assert r["first_done"], "the sweep never finished its first cell"
     assert len(r["finished_at_kill"]) < 3, "killed too late: every cell had finished"
+    assert r["mid_started"], "the resumed run never started a cell"
+    assert r["finished_at_mid_kill"] == r["finished_at_kill"], "killed too late: the cell finished"
     assert r["resume_rc"] == 0, r["resume_log"]
     out = r["killed"]
+    assert not [p for p in out.rglob("*") if atomic.temp_target(p.name)], "temporary files left"
     assert _cells(out) == _cells(full)
     for c in ("c000", "c001", "c002"):
         a = np.load(out / "cells" / f"{c}.worst.npz")
@@ -384,5 +405,5 @@ def test_params_file_reaches_every_cell_and_the_hash(tmp_path):
     for cell in tuned.cells():
         assert sweep.environment(tuned, cell["values"], 0).planner["k_s"] == 0.07
     bad = write(tmp_path, "[planner]\nk_s = -1.0\n", "bad.toml")
-    with pytest.raises(sweep.ScenarioError, match="planner.k_s: must not be negative"):
+    with pytest.raises(sweep.ScenarioError, match="planner.k_s: must be in \\[0, 10\\]"):
         sweep.load(path, str(bad))
