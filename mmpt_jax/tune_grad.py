@@ -85,13 +85,16 @@ class Space:
         return jnp.asarray(out, jnp.float32)
 
     def values(self, theta: Array, p: Params) -> dict[str, Array]:
-        """The tuned parameters for ``theta`` (constraints hold by construction)."""
+        """The tuned parameters for ``theta`` (constraints hold by construction;
+        a value is capped at the top of its valid range, ``Params.valid_range``)."""
         t = dict(zip(self.names, theta, strict=True))
-        out = {n: jnp.exp(t[n]) for n in self.names if n in POSITIVE}
+        top = lambda n: Params.valid_range(n)[1]
+        out = {n: jnp.minimum(jnp.exp(t[n]), top(n)) for n in self.names if n in POSITIVE}
         if "kappa" in t:
             out["kappa"] = jax.nn.sigmoid(t["kappa"])
         if "k_s" in t:
-            out["k_s"] = jnp.exp(t["k_s"]) + (0.0 if "k_e" in t else p.k_e)
+            k_s = jnp.exp(t["k_s"]) + (0.0 if "k_e" in t else p.k_e)
+            out["k_s"] = jnp.minimum(k_s, top("k_s"))
         if "k_e" in t:
             out["k_e"] = out.get("k_s", p.k_s) * jax.nn.sigmoid(t["k_e"])
         return out
