@@ -13,13 +13,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax.benchtools import machine, write_atomic
+from mmpt_jax import outdir
+from mmpt_jax.atomic import write_text_atomic
+from mmpt_jax.benchtools import machine
 
 DVB = dict(n_steps=13, dt=0.1, w_u=0.5, w_x=1.0, u_max=2.0, x_max=30.0, f_max=2.5)
 FORMATION = dict(n_steps=6, dt=0.1, w_u=0.1, w_x=5.0, u_max=4.0, x_max=30.0)
@@ -753,6 +756,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small sizes, a smoke run")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     args = parser.parse_args(argv)
+    problem = outdir.not_a_folder(Path(args.out))
+    if problem:  # refused before any work
+        print(f"mmpt bench qp: error: {problem}", file=sys.stderr)
+        return 2
     flags = os.environ.get("XLA_FLAGS")
     if "device_count" not in (flags or "") and not args.quick:
         # Two host devices beat one device with two threads (takes effect only
@@ -768,8 +775,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     text = _markdown(report)
-    write_atomic(out / "bench_qp.json", json.dumps(report, indent=2))
-    write_atomic(out / "bench_qp.md", text)
+    write_text_atomic(out / "bench_qp.json", json.dumps(report, indent=2))
+    write_text_atomic(out / "bench_qp.md", text)
     print(text)
     return 0
 

@@ -1,5 +1,5 @@
-"""Small shared pieces of the benchmarks: random planner inputs, timing,
-atomic writes and the host-device setting.
+"""Small shared pieces of the benchmarks: random planner inputs, timing and
+the host-device setting (atomic writes: :mod:`mmpt_jax.atomic`).
 
 ``random_envs`` builds padded environments around a DVB at the origin (a
 target within 8 m, up to ``Dims.n_static`` static and ``Dims.n_dynamic``
@@ -94,20 +94,6 @@ def time_call(fn, *args, repeats: int = 5, block=None) -> float:
         jax.block_until_ready(fn(*args))
         best = min(best, time.perf_counter() - t0)
     return best
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` via a temporary file and a rename;
-    the temporary file is removed if either fails."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def markdown_table(rows: list[dict], columns: list[tuple[str, str]]) -> str:

@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mmpt_jax.benchtools import write_atomic
+from mmpt_jax.atomic import write_text_atomic
 from mmpt_jax.metrics import CLEARANCE_KEYS
 
 # --- what the paper says (Sec. V; Matlab on an i7-7700HQ) --------------------------------
@@ -960,7 +960,7 @@ def run_command(args: argparse.Namespace) -> Path:
     run = load_run(args.run_dir, args.scenario)
     text = render(run, args.out)
     try:
-        write_atomic(args.out, text)
+        write_text_atomic(args.out, text)
     except OSError as e:
         raise FidelityError(f"cannot write {args.out}: {e.strerror or e}") from None
     return args.out

@@ -30,10 +30,7 @@ third static obstacle), and the top view always has a snapshot in the gate.
 
 from __future__ import annotations
 
-import contextlib
-import os
 import shutil
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +48,7 @@ from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from mmpt_jax import fidelity, metrics
+from mmpt_jax.atomic import atomic_path
 
 Array = Any
 
@@ -414,20 +412,6 @@ def _gate_step(sc: Scene) -> int | None:
 
 
 # --- files ---------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike):
-    """Yield a temporary name beside ``path`` (same suffix); move it into place
-    with ``os.replace`` on success, delete it on failure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _new_figure(figsize) -> Figure:

@@ -24,6 +24,7 @@ per-cell table, :mod:`mmpt_jax.report_md` writes the text,
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -31,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from mmpt_jax import report_plots
-from mmpt_jax.benchtools import write_atomic
+from mmpt_jax.atomic import write_text_atomic
 from mmpt_jax.report_data import (
     ReportError,
     Sweep,
@@ -52,7 +53,7 @@ __all__ = ["ReportError", "build", "load", "main", "rank_worst"]
 
 def worst_cases(sweep: Sweep, worst: pd.DataFrame, gallery_dir: Path) -> list[WorstCase]:
     """Draw the ``worst`` environments from their cells' worst.npz into
-    ``gallery_dir/worst_<rank>.png`` (stale higher ranks are removed)."""
+    ``gallery_dir/worst_<rank>.png`` (stale higher ranks are removed; no other file)."""
     labels = {c["id"]: cell_label(c) for c in sweep.cells}
     dt = number(sweep.meta, "dt")
     cases, stored = [], {}
@@ -72,7 +73,7 @@ def worst_cases(sweep: Sweep, worst: pd.DataFrame, gallery_dir: Path) -> list[Wo
         cases.append(WorstCase(rank, cell, labels[cell], env, int(row["seed"]), row, path))
     keep = {c.path.name for c in cases if c.path is not None}
     for stale in sorted(gallery_dir.glob("worst_*.png")) if gallery_dir.is_dir() else []:
-        if stale.name not in keep:
+        if re.fullmatch(r"worst_[0-9]+\.png", stale.name) and stale.name not in keep:
             stale.unlink(missing_ok=True)
     return cases
 
@@ -85,13 +86,14 @@ def build(out_dir: Path) -> list[Path]:
     ``out_dir`` from its stored files alone; returns the paths written
     (report.md first). Raises :class:`ReportError` for a directory that is
     not a readable sweep. A sweep with no finished cell still gets a report
-    (header, findings, the missing cells)."""
+    (header, findings, the missing cells). Nothing is written or removed
+    before the folder has passed :func:`load` (a sweep's own ``sweep.json``)."""
     out_dir = Path(out_dir)
     sweep = load(out_dir)
     table = cell_table(sweep)
     cases = worst_cases(sweep, overall_worst(sweep), out_dir / "gallery")
     figures = report_plots.axis_plots(table, sweep.axes, out_dir / "plots") if len(table) else []
-    write_atomic(out_dir / "report.md", markdown(sweep, table, cases, figures))
+    write_text_atomic(out_dir / "report.md", markdown(sweep, table, cases, figures))
     return [out_dir / "report.md", *figures, *(c.path for c in cases if c.path is not None)]
 
 

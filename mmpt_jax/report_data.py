@@ -7,7 +7,9 @@ environment: collisions and minimum clearance per type of
 :data:`mmpt_jax.metrics.CLEARANCE_KEYS`, ``success``, tracking, DVB scale
 ``r_B`` and roll ``phi`` usage, IK, solver health), ``cells/<id>.json``
 (timing) and ``cells/<id>.worst.npz`` (trajectories of the cell's worst
-environments). A cell counts as finished only when all three exist.
+environments). A cell counts as finished only when all three exist. A
+folder whose ``sweep.json`` is not a sweep's (``format`` ``mmpt-sweep/1``) is
+refused, so ``mmpt report`` never writes into or removes from another folder.
 
 :func:`load` reads them (and nothing else) into a :class:`Sweep`, refusing a
 missing, foreign or corrupt directory with a one-line :class:`ReportError`;
@@ -31,7 +33,7 @@ import pandas as pd
 from mmpt_jax import stats
 from mmpt_jax.metrics import CLEARANCE_KEYS
 from mmpt_jax.report_plots import value_text
-from mmpt_jax.sweep import cell_files
+from mmpt_jax.sweep import FORMAT, cell_files
 
 CONFIDENCE = 0.95
 RESAMPLES = 2000  # bootstrap resamples per statistic
@@ -177,6 +179,11 @@ def load(out_dir: Path) -> Sweep:
         raise ReportError(f"{out_dir}: not a sweep directory (no sweep.json)")
     meta = _read_json(meta_path)
     axes, cells = _check_meta(meta, meta_path)
+    if meta.get("format") != FORMAT:
+        raise ReportError(
+            f"{meta_path}: not written by mmpt sweep (format {meta.get('format')!r}, "
+            f"expected {FORMAT!r})"
+        )
     frames, timing = {}, {}
     for c in cells:
         csv, npz, meta_path_c = cell_files(out_dir, c["id"])

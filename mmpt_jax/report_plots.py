@@ -35,6 +35,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Polygon
 
+from mmpt_jax.atomic import atomic_path
 from mmpt_jax.metrics import CLEARANCE_KEYS
 from mmpt_jax.plots import (
     C_DVB,
@@ -45,7 +46,6 @@ from mmpt_jax.plots import (
     C_TRACK,
     DPI,
     STYLE,
-    atomic_path,
     convex_hull_2d,
     robot_colours,
 )

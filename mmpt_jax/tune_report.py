@@ -16,8 +16,6 @@ loss of :mod:`mmpt_jax.tune_grad` on the same run.
 
 from __future__ import annotations
 
-import io
-import os
 from pathlib import Path
 
 import jax
@@ -25,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmpt_jax import metrics, scenarios
+from mmpt_jax.atomic import atomic_path
 from mmpt_jax.benchtools import markdown_table
 from mmpt_jax.system import make_system
 from mmpt_jax.tune_grad import TERMS, LossWeights, step_terms
@@ -125,15 +124,6 @@ def table(cmp: dict) -> str:
     return markdown_table(rows, cols)
 
 
-def write_png_atomic(fig, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
-
-
 def plot_curve(history: list[dict], path: Path) -> None:
     """Training loss per iteration and validation loss where evaluated (left);
     the validation loss's weighted terms (right)."""
@@ -163,4 +153,5 @@ def plot_curve(history: list[dict], path: Path) -> None:
     ax2.grid(alpha=0.3)
     ax2.legend(fontsize="small")
     fig.tight_layout()
-    write_png_atomic(fig, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)

@@ -60,6 +60,12 @@ def test_console_entry_point_runs():
 
 def test_short_simulation_writes_summary_and_trajectory(tmp_path, capsys):
     out = tmp_path / "run"
+    # an earlier run with pictures left these: this one (--no-pictures) removes them,
+    # and a temporary file of a killed write, so that the folder describes one run
+    out.mkdir()
+    for name in ("summary.json", "top_view.png", "animation.gif", "animation.mp4"):
+        (out / name).write_bytes(b"earlier run")
+    (out / ".trajectory.npz.123-abcdef01.part.npz").write_bytes(b"killed write")
     # tests/cli_run.toml: the static sizes of tests/test_plots.py's run, and as
     # many steps, so the two share one compiled closed-loop program
     scenario = str(HERE / "cli_run.toml")
@@ -74,5 +80,5 @@ def test_short_simulation_writes_summary_and_trajectory(tmp_path, capsys):
     traj = np.load(out / "trajectory.npz")
     assert traj["state.x_B"].shape == (40, 2)
     assert np.all(np.isfinite(traj["state.x_k"]))
-    assert not list(out.glob(".*tmp*"))  # nothing left at a temporary name
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json", "trajectory.npz"]
     assert "K=6" in capsys.readouterr().out

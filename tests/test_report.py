@@ -154,6 +154,7 @@ def write_sweep(root, axes=AXES, missing=(MISSING,), seed=0, stored=5):
         }  # fmt: skip
         (root / "cells" / f"{cid}.json").write_text(json.dumps(meta))
     sweep = {
+        "format": "mmpt-sweep/1",
         "name": "synthetic", "source": "sweeps/synthetic.toml", "hash": "ab" * 16,
         "base": "paper", "environments": ENVS, "steps": T, "seed": 1, "dt": 0.1,
         "axes": axes, "random": {"static_density": 1.0, "dynamic_count": 2},
@@ -284,7 +285,7 @@ def test_plots_exist_and_are_linked(built):
         for kind in ("rates", "clearance", "tracking", "timing"):
             _check_png(out / "plots" / f"{kind}_{axis}.png")
             assert f"(plots/{kind}_{axis}.png)" in md
-    assert not list(out.rglob("*.tmp*")), "temporary files left behind"
+    assert not list(out.rglob(".*.part*")), "temporary files left behind"
 
 
 def test_single_axis_sweep_and_byte_identical_rebuild(tmp_path):
