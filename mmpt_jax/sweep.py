@@ -854,12 +854,17 @@ def load_folder(folder: str | Path) -> tuple[Sweep, dict]:
 
 def replay_setup(folder: str | Path, cell: str, env: str):
     """(scenario, seed, dims, stored row) of environment ``env`` of ``cell``
-    (an id like c003, an index or a label) in the sweep folder."""
+    (an id like c003, an index or a label) in the sweep folder; SweepError
+    (one line naming the file) for a damaged folder."""
     sw, d = load_folder(folder)
-    cells = d["cells"]
-    match = [c for c in cells if cell in (c["id"], c["label"], str(cells.index(c)))]
+    cells = d.get("cells")
+    if not isinstance(cells, list) or not all(
+        isinstance(c, dict) and {"id", "label", "values"} <= set(c) for c in cells
+    ):
+        raise SweepError(f"{Path(folder) / 'sweep.json'}: damaged (no valid 'cells' list)")
+    match = [c for i, c in enumerate(cells) if cell in (c["id"], c["label"], str(i))]
     if not match:
-        ids = ", ".join(c["id"] for c in cells[:6]) + (", ..." if len(cells) > 6 else "")
+        ids = ", ".join(str(c["id"]) for c in cells[:6]) + (", ..." if len(cells) > 6 else "")
         raise SweepError(f"{folder}: no cell {cell!r} (cells: {ids})")
     c = match[0]
     try:
@@ -868,18 +873,27 @@ def replay_setup(folder: str | Path, cell: str, env: str):
         raise SweepError(f"ENV must be an environment index, got {env!r}") from None
     if not 0 <= e < sw.environments:
         raise SweepError(f"ENV must be in 0..{sw.environments - 1}, got {e}")
-    sc = environment(sw, c["values"], e)
-    meta_path = cell_files(Path(folder), c["id"])[2]
-    if meta_path.exists():
-        dims = Dims(**json.loads(meta_path.read_text())["dims"])
-    else:
-        dims = cell_dims([sc], d["padding"])
+    try:
+        sc = environment(sw, c["values"], e)
+    except (ScenarioError, KeyError, TypeError, AttributeError) as err:
+        raise SweepError(f"{folder}: cell {c['id']} does not make a scenario ({err})") from None
+    csv, _, meta_path = cell_files(Path(folder), c["id"])
+    try:
+        if meta_path.exists():
+            dims = Dims(**json.loads(meta_path.read_text())["dims"])
+        else:
+            dims = cell_dims([sc], d["padding"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        bad = meta_path if meta_path.exists() else Path(folder) / "sweep.json"
+        raise SweepError(f"{bad}: damaged ({type(err).__name__}: {err})") from None
     row = None
-    csv = cell_files(Path(folder), c["id"])[0]
     if csv.exists():
         import pandas as pd
 
-        table = pd.read_csv(csv)
-        hit = table[table["env"] == e]
+        try:
+            table = pd.read_csv(csv)
+            hit = table[table["env"] == e]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise SweepError(f"{csv}: damaged ({type(err).__name__}: {err})") from None
         row = hit.iloc[0].to_dict() if len(hit) else None
     return sc.replace(name=f"{sw.name}-{c['id']}-env{e}"), env_seed(sw, e), dims, row

@@ -35,7 +35,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 from pathlib import Path
 
 # Single-threaded Eigen, as the README's test command and .ci/run set it in

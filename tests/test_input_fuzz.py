@@ -44,6 +44,7 @@ SWEEP = {
 TUNE = tomllib.loads((HERE / "tune_small.toml").read_text())
 PARAMS = {"planner": {"dvb_w_u": 0.4, "k_s": 0.06}, "meta": {"written_by": "fuzz"}}
 
+
 def _keys(d) -> set[str]:
     out = set()
     if isinstance(d, dict):
@@ -117,7 +118,9 @@ def mutated(draw, base: dict):
         last = path[-1]
         if op == "remove" and isinstance(parent, dict):
             del parent[last]
-        elif op == "add" and isinstance(parent.get(last) if isinstance(parent, dict) else None, dict):
+        elif op == "add" and isinstance(
+            parent.get(last) if isinstance(parent, dict) else None, dict
+        ):
             parent[last][draw(st.sampled_from(KEYS))] = draw(VALUES)
         else:
             parent[last] = draw(VALUES)

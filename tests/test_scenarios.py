@@ -207,7 +207,10 @@ BAD_DOCS = [
     (_with(system__robots=5000), "system.robots: must be at most 64, got 5000"),
     (_with(planner__horizon=100000), "planner.horizon: must be at most 100, got 100000"),
     (_with(steps=10**12), "steps: must be at most 100000"),
-    (_with(static_obstacles=[_so([10.0 + i, 9.0]) for i in range(65)]), "static_obstacles: at most 64"),
+    (
+        _with(static_obstacles=[_so([10.0 + i, 9.0]) for i in range(65)]),
+        "static_obstacles: at most 64",
+    ),
     # seeds
     (_with(seed=2**63), "seed: must be at most 4294967295"),
     # names that would escape the output folder

@@ -397,6 +397,46 @@ def test_replay_reproduces_the_stored_environment(tiny, tmp_path, capsys):
     assert cli.main(["simulate", "--replay", str(tmp_path), "c000", "0"]) == 2
 
 
+DAMAGES = {
+    "cell_json": lambda d: (d / "cells" / "c001.json").write_text("{not json"),
+    "cell_json_dims": lambda d: (d / "cells" / "c001.json").write_text('{"dims": {"k_max": -3}}'),
+    "cell_csv": lambda d: (d / "cells" / "c001.csv").write_bytes(b"\xff\x00garbage\n\x01,\x02"),
+    "csv_no_env": lambda d: (d / "cells" / "c001.csv").write_text("a,b\n1,2\n"),
+    "sweep_json_garbage": lambda d: (d / "sweep.json").write_text("[1, 2"),
+    "sweep_json_no_cells": lambda d: _edit_json(d / "sweep.json", lambda j: j.pop("cells")),
+    "sweep_json_no_axes": lambda d: _edit_json(d / "sweep.json", lambda j: j.pop("axes")),
+    "sweep_json_bad_envs": lambda d: _edit_json(
+        d / "sweep.json", lambda j: j.update(environments="x")
+    ),
+    "sweep_json_bad_cells": lambda d: _edit_json(d / "sweep.json", lambda j: j.update(cells=[3])),
+}
+
+
+def _edit_json(path: Path, change) -> None:
+    d = json.loads(path.read_text())
+    change(d)
+    path.write_text(json.dumps(d))
+
+
+@pytest.mark.parametrize("damage", list(DAMAGES))
+def test_replay_of_a_damaged_folder_is_one_line(tiny, tmp_path, capsys, damage):
+    """A corrupt cell file or CSV, or a sweep.json missing keys: one line naming
+    the file, exit status 2, nothing written (the check runs before any work)."""
+    import shutil
+
+    _, full, _ = tiny
+    folder = tmp_path / "damaged"
+    shutil.copytree(full, folder)
+    DAMAGES[damage](folder)
+    out = tmp_path / "replay"
+    code = cli.main(["simulate", "--replay", str(folder), "c001", "0", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert str(folder) in err or "damaged" in err, err
+    assert not out.exists()
+
+
 def test_params_file_reaches_every_cell_and_the_hash(tmp_path):
     path = write(tmp_path, TINY)
     params = write(tmp_path, "[planner]\nk_s = 0.07\n", "p.toml")
