@@ -38,7 +38,7 @@ BAD = {
     "empty": (GOOD.replace('"dvb_w_u", "k_s"', ""), "non-empty list"),
     "lr": (GOOD + "learning_rate = -0.1\n", "tune.learning_rate: must be positive"),
     "iterations": (GOOD + "iterations = 1.5\n", "tune.iterations: must be an integer"),
-    "base": (GOOD.replace('"paper"', '"nowhere.toml"'), "nowhere.toml: cannot read"),
+    "base": (GOOD.replace('"paper"', '"nowhere.toml"'), "nowhere.toml: scenario file not found"),
     "count": (GOOD.replace('base = "paper"', 'base = "paper"\ntrain = 0'), "at least 1"),
     "loss_key": (GOOD + "[loss]\ntracking_error = 1.0\n", "loss.tracking_error: unknown key"),
     "loss_neg": (GOOD + "[loss]\nclearance = -1\n", "loss.clearance: must not be negative"),
@@ -187,3 +187,80 @@ def test_tiny_end_to_end_run_writes_a_parameter_file(small, tmp_path, capsys):
     for name in ("loss_curve.csv", "loss_curve.png", "report.md"):
         assert (out / name).stat().st_size > 0
     assert "paired diff" in (out / "report.md").read_text()
+
+
+# --- non-finite values (docs/tuning.md, "Non-finite loss") ----------------------------
+
+
+def test_nan_clearance_surfaces_in_the_loss():
+    """+inf (nothing near) costs nothing and has gradient 0; a NaN clearance is
+    not replaced by a far distance: the loss is NaN."""
+    w, d_des = tune_grad.LossWeights(), 3.0
+    far = tune_grad.step_loss(_metrics(payload_dynamic=jnp.float32(jnp.inf)), w, d_des)
+    near = tune_grad.step_loss(_metrics(), w, d_des)
+    assert float(far) == float(near)
+    g = jax.grad(lambda c: tune_grad.step_loss(_metrics(payload_dynamic=c), w, d_des))
+    assert float(g(jnp.float32(jnp.inf))) == 0.0
+    nan = _metrics(arm_arm=jnp.float32(jnp.nan))
+    assert np.isnan(float(tune_grad.step_terms(nan, w, d_des)["clearance"]))
+    assert np.isnan(float(tune_grad.step_loss(nan, w, d_des)))
+
+
+def test_held_out_success_counts_non_finite_steps():
+    from mmpt_jax import tune_report
+
+    steps = [_metrics(tracking_error=jnp.float32(0.1)) for _ in range(3)]
+    env = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *steps)
+    bad = dataclasses.replace(env, finite=jnp.asarray(env.finite, bool).at[1].set(False))
+    good = dataclasses.replace(env, finite=jnp.ones(3, bool))
+    m = jax.tree_util.tree_map(lambda *a: jnp.stack(a), good, bad)
+    out = tune_report.per_environment(m, tune_grad.LossWeights(), np.array([3.0, 3.0]))
+    assert out["success"].tolist() == [1.0, 0.0]
+
+
+def _fake_problem():
+    cfg = tune.load_config(SMALL)
+    params = scenarios.scenario_params(cfg.base).as_arrays()
+    space = tune_grad.Space(cfg.parameters)
+    return tune.Problem(cfg, None, params, space, tune_grad.LossWeights(), None, None, None)
+
+
+def _fake_runs(monkeypatch, train_loss=0.5, val_loss=0.5, grad=0.0):
+    def loss_and_grad(theta, *args, **kw):
+        return jnp.float32(train_loss), jnp.full_like(jnp.asarray(theta), grad)
+
+    def evaluate(prob, split, overrides, steps):
+        out = {"loss": np.full(2, val_loss), "collisions": np.zeros(2)}
+        return out | {f"term.{k}": np.zeros(2) for k in tune_grad.TERMS}
+
+    monkeypatch.setattr(tune_grad, "loss_and_grad", loss_and_grad)
+    monkeypatch.setattr(tune, "evaluate", evaluate)
+
+
+def test_training_stops_at_a_non_finite_loss_or_gradient(monkeypatch):
+    """The training batch and keys are fixed: the same theta would give the
+    same NaN again, so the run stops at once (no skipped step, no NaN update)."""
+    prob = _fake_problem()
+    _fake_runs(monkeypatch)
+    result = tune.train(prob, progress=False)  # finite: the loop runs to its end
+    assert len(result["history"]) == prob.cfg.iterations + 1
+    assert result["nonfinite_steps"] == 0
+    _fake_runs(monkeypatch, train_loss=float("nan"))
+    with pytest.raises(tune.NonFiniteLoss, match="training loss is nan at iteration 1"):
+        tune.train(prob, progress=False)
+    _fake_runs(monkeypatch, grad=float("inf"))
+    with pytest.raises(tune.NonFiniteLoss, match=r"7 of 7 gradient entries not finite"):
+        tune.train(prob, progress=False)
+    _fake_runs(monkeypatch, val_loss=float("nan"))
+    with pytest.raises(tune.NonFiniteLoss, match="validation loss is nan at iteration 0"):
+        tune.train(prob, progress=False)
+
+
+def test_non_finite_loss_is_one_line_and_exit_2(monkeypatch, tmp_path, capsys):
+    _fake_runs(monkeypatch, train_loss=float("nan"))
+    monkeypatch.setattr(tune, "build", lambda cfg: _fake_problem())
+    out = tmp_path / "tuned"
+    assert tune.main([str(SMALL), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mmpt tune: error: the training loss is nan")
+    assert not out.exists() or not any(out.iterdir())  # nothing written
