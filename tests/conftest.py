@@ -74,14 +74,18 @@ _FUTURES: dict = {}
 _WORKER = Path(__file__).with_name("_ahead.py")
 
 
+_RUNNING: list[subprocess.Popen] = []
+
+
 def _run_ahead(module_file: str, name: str, tmp: Path) -> Path:
     """One setup in its own process (tests/_ahead.py); its folder, for the result."""
-    subprocess.run(
+    proc = subprocess.Popen(
         [sys.executable, str(_WORKER), module_file, name, str(tmp)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        check=False,
     )
+    _RUNNING.append(proc)
+    proc.wait()
     return tmp
 
 
@@ -122,8 +126,11 @@ def ahead(tmp_path_factory):
 
 
 def pytest_sessionfinish(session):
-    """Wait for setups still running (e.g. after ``-x``), then remove the temporary files."""
+    """Stop setups still running (their tests did not run, e.g. after ``-x`` or
+    ``-k``), then remove the temporary files."""
     for future in _FUTURES.values():
         future.cancel()
+    for proc in _RUNNING:
+        proc.kill()
     _POOL.shutdown(wait=True)
     shutil.rmtree(_ROOT, ignore_errors=True)

@@ -196,11 +196,16 @@ def _float64(fam):
     return replace(fam, P=cast(fam.P), q=cast(fam.q), A=cast(fam.A), l=cast(fam.l), u=cast(fam.u))
 
 
+# Two ρ stages: the transformations and the stage hand-over, at a fraction of
+# the default ladder's compile time.
+TWO_STAGES = Q.Settings(iters=100, rho_schedule=(1.0, 3.0))
+
+
 def test_vmap_equals_loop(x64, dvb, formation):
     for fam, _ in (dvb, formation):
         small = _float64(fam.take(8))
-        batched = bq.batched_solver(small, Q.Settings())(bq.as_qp(small))
-        one = jax.jit(lambda qp: Q.solve(qp, Q.Settings()))
+        batched = bq.batched_solver(small, TWO_STAGES)(bq.as_qp(small))
+        one = jax.jit(lambda qp: Q.solve(qp, TWO_STAGES))
         for i in range(8):
             sol = one(Q.QP(*map(jnp.asarray, small.instance(i))))
             np.testing.assert_allclose(batched.x[i], sol.x, atol=1e-9)
@@ -365,7 +370,7 @@ def test_blocks_nested_vmap_tiles_equal_the_plain_solve(x64, dvb):
     fam, _ = dvb
     small = _float64(fam.take(64))
     plain = replace(small, blocks=1)
-    s = Q.Settings(iters=60, polish=False)
+    s = replace(TWO_STAGES, iters=60, polish=False)
     ref = bq.batched_solver(plain, s)(bq.as_qp(plain))
     split = bq.batched_solver(small, replace(s, batch_tile=32))(bq.as_qp(small))
     np.testing.assert_allclose(split.x, ref.x, atol=1e-9)
