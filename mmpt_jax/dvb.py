@@ -50,6 +50,7 @@ class DVBPlan:
     | psi     | (H+2,)   | predicted yaw psi_B(0..H+1)                    |
     | box_lo, box_hi | (H+1, 2) | the state bounds of x_B(1..H+1) (safe boxes) |
     | info    | qp.Info  | the DVB QP's solver info                       |
+    | fallback | () int32 | FALLBACK_NONE / _LEAST_VIOLATION / _ZERO: what u is |
     """
 
     x_Bd: Array
@@ -68,6 +69,42 @@ class DVBPlan:
     box_lo: Array
     box_hi: Array
     info: Any
+    fallback: Array
+
+
+# What a layer executes after its QP's status (docs/model.md, "Infeasible QPs"):
+FALLBACK_NONE = 0  # the answer, clipped to the control box; the next solve warm starts from it
+FALLBACK_LEAST_VIOLATION = 1  # infeasible or non-convex: the clipped last iterate, cold start next
+FALLBACK_ZERO = 2  # not finite: the point of the control box nearest 0, cold start next
+# statuses after which the iterate is no warm start (the duals of an infeasible
+# QP diverge; a non-convex or non-finite solve has no meaningful iterate)
+RESET_STATUSES = (qp.PRIMAL_INFEASIBLE, qp.DUAL_INFEASIBLE, qp.NON_CVX, qp.UNSOLVED)
+
+
+def executed_controls(sol: qp.Solution, shape, lo, hi):
+    """The controls a layer executes from its QP's ``sol``, the fallback code,
+    and the warm start of its next solve (docs/model.md, "Infeasible QPs").
+
+    ``sol.x`` reshaped to ``shape`` and clipped to the control box [lo, hi];
+    where ``sol.x`` is not finite (or the status is UNSOLVED) the control is
+    ``clip(0, lo, hi)`` instead: no tracking, only what the box forces (the
+    DVB then moves with its repulsive field, capped by ``dvb_v_max``). After a
+    status in ``RESET_STATUSES`` or a non-finite ``x`` the warm start is the
+    cold start (zeros). Elementwise: a few selects per step.
+    """
+    status = sol.info.status
+    nonfinite = (status == qp.UNSOLVED) | ~jnp.all(jnp.isfinite(sol.x))
+    reset = nonfinite
+    for s in RESET_STATUSES:
+        reset = reset | (status == s)
+    u = jnp.clip(sol.x.reshape(shape), lo, hi)
+    # selected after the clip: the finite path compiles as before (bit for bit)
+    u = jnp.where(nonfinite, jnp.clip(jnp.zeros_like(u), lo, hi), u)
+    code = jnp.where(
+        nonfinite, FALLBACK_ZERO, jnp.where(reset, FALLBACK_LEAST_VIOLATION, FALLBACK_NONE)
+    ).astype(jnp.int32)
+    cold = lambda a: jnp.where(reset, jnp.zeros_like(a), a)
+    return u, code, QPWarm(cold(sol.x), cold(sol.z), cold(sol.y))
 
 
 def target_point(x_B, x_T, d_des):
@@ -288,12 +325,17 @@ def control_bounds(params: Params, f):
     The second keeps the executed DVB velocity within what the bases can
     follow (their control range is halved while the elbow field acts), so a
     strong field deflects the DVB rather than flinging it ahead of its team.
-    The bounds never cross: where the field alone exceeds the velocity limit
-    by more than the control can take back, the control saturates against it.
+    Both ends are clamped into the SPEC's box, so the bounds never cross and
+    never leave ±dvb_u_max: where the field alone exceeds the velocity limit
+    by more than the control can take back (``|f| > dvb_u_max + dvb_v_max``),
+    the control saturates at ±dvb_u_max against it (lo = hi) and the
+    executed velocity exceeds dvb_v_max by what is left of the field. Where
+    they do not cross, this is ``max(−u_max, −v_max − f)``, ``min(u_max,
+    v_max − f)`` exactly.
     """
-    lo = jnp.maximum(-params.dvb_u_max, -params.dvb_v_max - f)
-    hi = jnp.minimum(params.dvb_u_max, params.dvb_v_max - f)
-    return jnp.minimum(lo, hi), jnp.maximum(lo, hi)
+    lo = jnp.clip(-params.dvb_v_max - f, -params.dvb_u_max, params.dvb_u_max)
+    hi = jnp.clip(params.dvb_v_max - f, -params.dvb_u_max, params.dvb_u_max)
+    return lo, hi
 
 
 def solve_dvb(
@@ -307,15 +349,18 @@ def solve_dvb(
     margin=0.0,
     box=None,
 ):
-    """Solve the DVB QP; on infeasibility keep the clamped least-violation u."""
+    """Solve the DVB QP; returns u, the states it gives, the solution, the
+    fallback code and the next warm start (:func:`executed_controls`: on
+    infeasibility the clamped least-violation u, on a non-finite solve the
+    control nearest 0)."""
     H = dims.horizon
     problem = dvb_qp(params, H, x0, x_Bd, f, margin, box)
     sol = qp.solve(problem, settings, warm_start=_warm(warm))
     u_lo, u_hi = control_bounds(params, f)
-    u = jnp.clip(sol.x.reshape(H + 1, 2), u_lo, u_hi)
+    u, code, next_warm = executed_controls(sol, (H + 1, 2), u_lo, u_hi)
     m = mpc.condensed_mpc(H + 1, params.dt, params.dvb_w_u, params.dvb_w_x)
     x = mpc.mpc_states(m, x0, u, f)
-    return u, x, sol
+    return u, x, sol, code, next_warm
 
 
 def _warm(w: QPWarm):
@@ -333,7 +378,7 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     )
     box = plan_boxes(params, sys, env, x_plan, w, r_arm)
     x_ref = references(params, sys, x_Bd, env.target, x_plan)
-    u, x_next, sol = solve_dvb(
+    u, x_next, sol, code, next_warm = solve_dvb(
         params, dims, state.x_B, x_ref, f, state.dvb_warm, settings, sys.r_max, box
     )
     x = jnp.concatenate([state.x_B[None], x_next])
@@ -341,9 +386,25 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     r = half_diagonal(sys.l_B, w)
     box_lo, box_hi = (jnp.broadcast_to(b, (H + 1, 2)) for b in box)
     plan = DVBPlan(
-        x_Bd, x_ref, psi_TB, x, u, f, f_dyn, f_sta, f_ang, f_e, w, r, psi, box_lo, box_hi, sol.info
+        x_Bd,
+        x_ref,
+        psi_TB,
+        x,
+        u,
+        f,
+        f_dyn,
+        f_sta,
+        f_ang,
+        f_e,
+        w,
+        r,
+        psi,
+        box_lo,
+        box_hi,
+        sol.info,
+        code,
     )
-    return plan, QPWarm(sol.x, sol.z, sol.y)
+    return plan, next_warm
 
 
 def references(params: Params, sys: System, x_Bd, x_T, x_plan):

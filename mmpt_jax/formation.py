@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mmpt_jax import fields, mpc, qp, safe
+from mmpt_jax import dvb, fields, mpc, qp, safe
 from mmpt_jax.params import Params
 from mmpt_jax.system import System, cell_centre_local, rot2
 from mmpt_jax.types import QPWarm
@@ -178,11 +178,15 @@ def formation_qp(params: Params, n: int, x0, f, ref, lo, hi, u_max, active) -> q
 
 
 def solve_robot(params: Params, n: int, x0, f_k, bounds, psi_1, active, warm: QPWarm, settings):
-    """Solve robot k's formation QP; returns world-frame (u (n,2), x (n,2)).
+    """Solve robot k's formation QP; returns world-frame u (n,2), x (n,2), the
+    solution, the control limit, the fallback code and the next warm start.
 
     Controls are limited per axis of the base's own frame (its yaw is the
     DVB's, psi(1) after this step); the limit is halved while the elbow field
-    is non-zero (§2.8).
+    is non-zero (§2.8). An infeasible or non-finite solve falls back as the
+    DVB's does (``dvb.executed_controls``; docs/model.md, "Infeasible QPs"):
+    the clipped least-violation iterate, or no control (the base moves with
+    its elbow field alone) where the iterate is not finite.
     """
     ref, lo, hi = bounds
     R1 = rot2(psi_1)
@@ -190,7 +194,7 @@ def solve_robot(params: Params, n: int, x0, f_k, bounds, psi_1, active, warm: QP
     u_max = jnp.where(safe.norm(f_k) > ELBOW_FIELD_ACTIVE, 0.5, 1.0) * params.base_u_max
     problem = formation_qp(params, n, x0_b, f_b, ref, lo, hi, u_max, active)
     sol = qp.solve(problem, settings, warm_start=qp.Solution(warm.x, warm.z, warm.y, None))
-    u_b = jnp.clip(sol.x.reshape(n, 2), -u_max, u_max)
+    u_b, code, next_warm = dvb.executed_controls(sol, (n, 2), -u_max, u_max)
     m = mpc.condensed_mpc(n, params.dt, params.form_w_u, params.form_w_x)
     x_b = mpc.mpc_states(m, x0_b, u_b, jnp.broadcast_to(f_b, (n, 2)))
-    return u_b @ R1.T, x_b @ R1.T, sol, u_max
+    return u_b @ R1.T, x_b @ R1.T, sol, u_max, code, next_warm

@@ -17,6 +17,12 @@ grasp point), tracking error ``| ‖x_B − x_T‖ − d_des |`` (= ``‖x_B −
 SPEC §2.1), target lost (``‖x_B − x_T‖ > d_des + 1 m``), joint speeds
 ``|wrap(Δθ)|/dt`` and each layer's QP status. The geometry is written here
 again on purpose, independently of the planner's own modules.
+
+A non-finite value never passes a test: a NaN clearance is a collision, a
+NaN target distance is a lost target, a NaN grasp miss is unreachable, and a
+step whose executed state is not finite makes its environment fail
+(:func:`success`; docs/model.md, "Non-finite values"). The tests are written
+as ``~(v >= 0)`` rather than ``v < 0`` for that reason.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax import kinematics, safe
+from mmpt_jax import dvb, kinematics, safe
 
 Array = Any
 
@@ -260,6 +266,12 @@ class Metrics:
     | dvb_prim_res, form_prim_res | () | DVB and worst formation primal residual |
     | robot_mask         | (K,)  | which robots exist                               |
     | finite             | ()    | every executed state entry is finite             |
+    | dvb_fallback       | ()    | the DVB QP's dvb.FALLBACK_* code (-1: none)      |
+    | form_fallback      | (K,)  | each robot's formation fallback code (-1: absent)|
+    | reach_missed       | ()    | robots whose reach box missed their cell at n = 1|
+
+    The last three default to None (hand-built metrics, older traces): their
+    counts are then left out of :func:`per_environment`.
     """
 
     payload_static: Array
@@ -290,6 +302,9 @@ class Metrics:
     form_prim_res: Array
     robot_mask: Array
     finite: Array
+    dvb_fallback: Array = None
+    form_fallback: Array = None
+    reach_missed: Array = None
 
 
 def _info_field(info, name: str, shape=()):
@@ -306,6 +321,27 @@ def _roll_status(info):
     if feasible is None:
         return _info_field(info, "status").astype(jnp.int32)
     return jnp.where(feasible, 1, 3).astype(jnp.int32)
+
+
+def _fallback_codes(record, rm):
+    """The DVB's and each present robot's fallback code, -1 where the record
+    has none (a stand-in record of a test)."""
+    dvb = getattr(record.dvb, "fallback", None)
+    dvb = jnp.full((), -1, jnp.int32) if dvb is None else jnp.asarray(dvb, jnp.int32)
+    form = getattr(record, "form_fallback", None)
+    form = jnp.full(rm.shape, -1, jnp.int32) if form is None else jnp.asarray(form, jnp.int32)
+    return dvb, jnp.where(rm, form, -1)
+
+
+def _reach_missed(record, rm):
+    """Present robots whose region at the first formation step (the one the
+    executed control steers into) is the cell alone: their reach box missed
+    the cell (formation.region, ``Regions.ok``)."""
+    regions = getattr(record, "regions", None)
+    ok = getattr(regions, "ok", None)
+    if ok is None:
+        return jnp.zeros((), jnp.int32)
+    return jnp.sum(rm & ~jnp.asarray(ok)[:, 0]).astype(jnp.int32)
 
 
 def _target_clearance(params, pts, vm, x_k, rm, x_T):
@@ -339,16 +375,17 @@ def step_metrics(params, sys, env, state_prev, state_new, record) -> Metrics:
     form_info = record.form_info
     executed = (s.x_B, s.psi_B, s.w_B, s.phi, s.x_k, s.theta)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in executed]))
+    dvb_fallback, form_fallback = _fallback_codes(record, rm)
     return Metrics(
         **mins,
         target_clearance=_target_clearance(params, pts, sys.vertex_mask, s.x_k, rm, env.target),
         dvb_excess=dvb_excess(pts, sys.vertex_mask, s.x_B, s.psi_B, sys.l_B, s.w_B),
-        ik_unreachable=jnp.sum(rm & (miss > GRASP_TOL)).astype(jnp.int32),
+        ik_unreachable=jnp.sum(rm & ~(miss <= GRASP_TOL)).astype(jnp.int32),
         ik_flagged=jnp.sum(rm & ~record.reachable).astype(jnp.int32),
         grasp_error=jnp.max(miss),
         tracking_error=jnp.abs(dist - sys.d_des),
         target_distance=dist,
-        target_lost=dist > sys.d_des + LOST_MARGIN,
+        target_lost=~(dist <= sys.d_des + LOST_MARGIN),
         joint_speed=jnp.where(rm, speeds, 0.0),
         dvb_effort=safe.norm(record.dvb.u[0]),
         base_effort=jnp.max(jnp.where(rm, safe.norm(u_k, axis=-1), 0.0)),
@@ -362,6 +399,9 @@ def step_metrics(params, sys, env, state_prev, state_new, record) -> Metrics:
         form_prim_res=jnp.max(jnp.where(rm, _info_field(form_info, "prim_res", rm.shape), 0.0)),
         robot_mask=rm,
         finite=finite,
+        dvb_fallback=dvb_fallback,
+        form_fallback=form_fallback,
+        reach_missed=_reach_missed(record, rm),
     )
 
 
@@ -394,19 +434,40 @@ def per_environment(m: Metrics, dvb_tol: float = DVB_TOL) -> dict[str, np.ndarra
     out = {}
     for k in CLEARANCE_KEYS:
         v = g(k)
-        out[f"collisions.{k}"] = np.sum(v < 0.0, axis=1)
+        out[f"collisions.{k}"] = np.sum(~(v >= 0.0), axis=1)  # NaN: a collision
         out[f"min_clearance.{k}"] = np.min(v, axis=1)
     out["target_clearance_min"] = np.min(g("target_clearance"), axis=1)
     out["tracking_error_mean"] = np.mean(g("tracking_error"), axis=1)
     out["target_lost_fraction"] = np.mean(g("target_lost"), axis=1)
     out["ik_unreachable_steps"] = np.sum(g("ik_unreachable") > 0, axis=1)
-    out["payload_outside_dvb_steps"] = np.sum(g("dvb_excess") > dvb_tol, axis=1)
+    out["payload_outside_dvb_steps"] = np.sum(~(g("dvb_excess") <= dvb_tol), axis=1)
     out["max_joint_speed"] = np.max(g("joint_speed"), axis=(1, 2))
     out["r_B.min"] = np.min(g("r_B"), axis=1)
     out["r_B.max"] = np.max(g("r_B"), axis=1)
     out["phi_max"] = np.max(g("phi"), axis=1)
     out["nonfinite_steps"] = np.sum(~g("finite"), axis=1)
+    if m.reach_missed is not None:
+        out["reach_missed_steps"] = np.sum(g("reach_missed") > 0, axis=1)
+    for layer, name in (("dvb", "dvb_fallback"), ("formation", "form_fallback")):
+        codes = getattr(m, name)
+        if codes is None:
+            continue
+        codes = np.asarray(codes).reshape(np.shape(codes)[:2] + (-1,))
+        for kind, code in (
+            ("least_violation", dvb.FALLBACK_LEAST_VIOLATION),
+            ("zero_control", dvb.FALLBACK_ZERO),
+        ):
+            out[f"qp_fallback.{layer}_{kind}"] = np.sum(codes == code, axis=(1, 2))
     return out
+
+
+def success(per: dict[str, np.ndarray]) -> np.ndarray:
+    """Per environment, from :func:`per_environment`'s columns: no collision of
+    any type (a NaN clearance is one), the target never lost (a NaN distance
+    is lost) and every executed step finite."""
+    collided = sum(np.asarray(per[f"collisions.{k}"]) for k in CLEARANCE_KEYS) > 0
+    lost = np.asarray(per["target_lost_fraction"]) != 0
+    return ~collided & ~lost & (np.asarray(per["nonfinite_steps"]) == 0)
 
 
 def _qp_status(m: Metrics) -> dict[str, dict[str, int]]:

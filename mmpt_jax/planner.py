@@ -47,6 +47,7 @@ class Record:
     | x_k_plan     | (K, Hr+1, 2)     | base plan x_k(1..Hr+1)                     |
     | u_max_k      | (K,)             | the control limit used (halved or not)     |
     | form_info    | qp.Info (K,)     | formation QP infos                         |
+    | form_fallback | (K,) int32      | each robot's dvb.FALLBACK_* code           |
     | grasp        | (K, 3)           | grasp points at the executed pose          |
     | theta        | (K, 6)           | joint angles                               |
     | reachable    | (K,)             | IK reachability (True for absent robots)   |
@@ -65,6 +66,7 @@ class Record:
     x_k_plan: Array
     u_max_k: Array
     form_info: Any
+    form_fallback: Array
     grasp: Array
     theta: Array
     reachable: Array
@@ -146,10 +148,10 @@ def plan_formation(params: Params, sys: System, env: Env, state: State, plan, ph
     def robot(k, x0, fk, active, warm):
         reg = formation.regions(params, sys, k, x_B, psi, w, phi_n)
         bounds = formation.body_frame_bounds(x_B, psi, reg, psi[0])
-        u, x, sol, u_max = formation.solve_robot(
+        u, x, sol, u_max, code, next_warm = formation.solve_robot(
             params, n, x0, fk, bounds, psi[0], active, warm, settings
         )
-        return reg, u, x, sol, u_max
+        return reg, u, x, sol, u_max, code, next_warm
 
     k = jnp.arange(env.robot_mask.shape[0])
     return f_k, jax.vmap(robot)(k, state.x_k, f_k, env.robot_mask, state.form_warm)
@@ -195,7 +197,9 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
     with jax.named_scope("roll"):
         phi, omega, roll_info = plan_roll(params, sys, state.phi, plan.w[1:])
     with jax.named_scope("formation"):
-        f_k, (reg, u_k, x_plan, sol, u_max) = plan_formation(params, sys, env, state, plan, phi)
+        f_k, (reg, u_k, x_plan, sol, u_max, form_code, form_warm) = plan_formation(
+            params, sys, env, state, plan, phi
+        )
     # Execute: DVB by its P-controller, payload roll phi*(1), bases u_k*(0).
     x_B, psi_B, w_B = dvb.execute_dvb(params, state, plan)
     mask = env.robot_mask
@@ -217,7 +221,7 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
         theta=theta,
         elbows=elbows,
         dvb_warm=dvb_warm,
-        form_warm=QPWarm(sol.x, sol.z, sol.y),
+        form_warm=form_warm,
         step=state.step + 1,
     )
     record = Record(
@@ -231,6 +235,7 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
         x_plan,
         u_max,
         sol.info,
+        form_code,
         g,
         theta,
         reachable,

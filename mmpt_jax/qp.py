@@ -37,7 +37,7 @@ PRIMAL_INFEASIBLE = 3
 DUAL_INFEASIBLE = 5
 MAX_ITER_REACHED = 7
 NON_CVX = 9  # P is not positive semidefinite (OSQP refuses it at setup)
-UNSOLVED = 11  # the iterates are not finite: a numerical failure, never MAX_ITER_REACHED
+UNSOLVED = 11  # non-finite data or iterates: a numerical failure, never MAX_ITER_REACHED
 NON_CVX_TOL = 1e-6  # λ_min(P) below −this · max(1, max|P|) is non-convex
 
 RHO_LADDER = (0.1, 0.3, 1.0, 3.0, 10.0)  # ρ multipliers, √10 apart: docs/solver.md, "ρ"
@@ -446,7 +446,7 @@ def _box_bounds(A: Array, l: Array, u: Array, n: int):
     a = a.reshape(a.shape + (1,) * (l.ndim - 1))
     lo = jnp.where(a > 0, l / a, u / a)
     hi = jnp.where(a > 0, u / a, l / a)
-    shape = (n,) + l.shape[1:]
+    shape = (n,) + lo.shape[1:]  # l and u broadcast: one of them may be shared, (m, 1)
     neg = jnp.full(shape, -jnp.inf, l.dtype)
     single = single.reshape(a.shape)
     x_lo = neg.at[col].max(jnp.where(single, lo, -jnp.inf))
@@ -672,8 +672,24 @@ def _non_convex(P: Array) -> Array:
 def _with_convexity(sol: Solution, P: Array) -> Solution:
     """NON_CVX where P is not positive semidefinite (tested once per P, outside
     any loop over tiles)."""
-    status = jnp.where(_non_convex(P), NON_CVX, sol.info.status).astype(jnp.int32)
+    non_cvx = _non_convex(P) & jnp.all(jnp.isfinite(P))  # a non-finite P is UNSOLVED
+    status = jnp.where(non_cvx, NON_CVX, sol.info.status).astype(jnp.int32)
     return replace(sol, info=replace(sol.info, status=status))
+
+
+def _finite_data(qp: QP) -> Array:
+    """Whether the data is a QP at all (per instance, batch last): P, q, A
+    finite, no NaN bound, no ``l = +∞`` or ``u = −∞`` (``l = −∞`` and
+    ``u = +∞`` are inactive bounds). Otherwise the status is UNSOLVED
+    (docs/solver.md, "What it solves")."""
+    l, u = qp.l, qp.u
+    bounds = ~jnp.any(jnp.isnan(l) | jnp.isnan(u) | (l == jnp.inf) | (u == -jnp.inf), axis=0)
+    return (
+        jnp.all(jnp.isfinite(qp.q), axis=0)
+        & bounds
+        & jnp.all(jnp.isfinite(qp.P))
+        & jnp.all(jnp.isfinite(qp.A))
+    )
 
 
 def _finish(
@@ -716,7 +732,7 @@ def _finish(
         ),
     ).astype(jnp.int32)
     finite = jnp.all(jnp.isfinite(last.x), axis=0) & jnp.all(jnp.isfinite(last.y), axis=0)
-    status = jnp.where(finite, status, UNSOLVED)
+    status = jnp.where(finite & _finite_data(qp), status, UNSOLVED)
     prim, _, dual, _ = res
     x_lo, x_hi = x_box
     x = jnp.clip(sc.D * last.x, x_lo, x_hi)

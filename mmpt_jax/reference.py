@@ -21,7 +21,8 @@ purpose solvers instead of the planner's fixed-iteration ones:
   on the bases is kept (it is redundant when the DVB's holds). The DVB's
   controls are limited per axis by the SPEC's box and by the executed
   velocity ``|u_B(n) + f(n)| ≤ dvb_v_max`` (``dvb.control_bounds``; where
-  the two cross the bounds are swapped); a base's control range is halved
+  the two cross, the control saturates at ±dvb_u_max against the field);
+  a base's control range is halved
   when its elbow field exceeds ``ELBOW_FIELD_ACTIVE``;
 * the payload roll (§2.5) is ``scipy.optimize.minimize(method="SLSQP")`` on
   the exact vertex-containment constraints, from several starts, keeping the
@@ -335,15 +336,19 @@ def dvb_control_bounds(p: dict, f):
 
     |u_B| ≤ dvb_u_max (SPEC §2.4) and |u_B + f| ≤ dvb_v_max (the executed
     velocity). Where the field alone is too strong for both, the two
-    intervals are disjoint, and the control lies between their near ends.
+    intervals are disjoint, and the control saturates at the end of the box
+    that opposes the field (lo = hi = ±dvb_u_max).
     """
     f = np.asarray(f, float)
+    u_max, v_max = p["dvb_u_max"], p["dvb_v_max"]
     lo, hi = np.empty_like(f), np.empty_like(f)
     for n in range(f.shape[0]):
         for i in range(2):
-            a = max(-p["dvb_u_max"], -p["dvb_v_max"] - f[n, i])
-            b = min(p["dvb_u_max"], p["dvb_v_max"] - f[n, i])
-            lo[n, i], hi[n, i] = (a, b) if a <= b else (b, a)
+            a = max(-u_max, -v_max - f[n, i])
+            b = min(u_max, v_max - f[n, i])
+            if a > b:  # crossing: the field exceeds u_max + v_max along this axis
+                a = b = u_max if f[n, i] < 0 else -u_max
+            lo[n, i], hi[n, i] = a, b
     return lo, hi
 
 

@@ -6,6 +6,13 @@ divisions by zero. Each function returns a finite value *and* a finite
 gradient at the singular point (the "double ``where``" trick: the unsafe
 branch is evaluated on a harmless substitute input so that its derivative
 never becomes NaN).
+
+Only the singular point is guarded: every condition is written so that NaN
+fails the guard's test for "singular" (``~(sq <= eps)``, not ``sq > eps``)
+and goes through the computed branch, so a NaN input gives a NaN output
+(docs/model.md, "Non-finite values"). For finite inputs the two forms are
+the same test, so their values and gradients are bit for bit those of the
+plain ``>`` form.
 """
 
 from __future__ import annotations
@@ -21,8 +28,8 @@ _TINY = 1e-12
 def norm(v: jnp.ndarray, axis: int = -1, keepdims: bool = False, eps: float = _TINY):
     """Euclidean norm with gradient 0 (not NaN) at the zero vector."""
     sq = jnp.sum(v * v, axis=axis, keepdims=keepdims)
-    safe_sq = jnp.where(sq > eps, sq, 1.0)
-    return jnp.where(sq > eps, jnp.sqrt(safe_sq), 0.0)
+    ok = ~(sq <= eps)  # NaN: computed (NaN out)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def norm_xy(x: jnp.ndarray, y: jnp.ndarray, eps: float = _TINY):
@@ -33,14 +40,15 @@ def norm_xy(x: jnp.ndarray, y: jnp.ndarray, eps: float = _TINY):
     keeps its 2-vectors as pairs of scalars.
     """
     sq = x * x + y * y
-    safe_sq = jnp.where(sq > eps, sq, 1.0)
-    return jnp.where(sq > eps, jnp.sqrt(safe_sq), 0.0)
+    ok = ~(sq <= eps)  # NaN: computed (NaN out)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def normalize(v: jnp.ndarray, axis: int = -1, eps: float = 1e-9):
     """Unit vector along ``v``; the zero vector maps to zero."""
     n = norm(v, axis=axis, keepdims=True)
-    return jnp.where(n > eps, v / jnp.where(n > eps, n, 1.0), 0.0)
+    ok = ~(n <= eps)
+    return jnp.where(ok, v / jnp.where(ok, n, 1.0), 0.0)
 
 
 def atan2(y: jnp.ndarray, x: jnp.ndarray, eps: float = _TINY):
@@ -50,7 +58,7 @@ def atan2(y: jnp.ndarray, x: jnp.ndarray, eps: float = _TINY):
     in float32, with the exact derivative): XLA's ``atan2`` is a scalar
     library call on CPU, many times slower.
     """
-    ok = (x * x + y * y) > eps
+    ok = ~((x * x + y * y) <= eps)
     return jnp.where(ok, _atan2(jnp.where(ok, y, 0.0), jnp.where(ok, x, 1.0)), 0.0)
 
 
@@ -86,7 +94,7 @@ def _atan2_jvp(primals, tangents):
     y, x = primals
     dy, dx = tangents
     r2 = x * x + y * y
-    ok = r2 > 0.0
+    ok = ~(r2 <= 0.0)
     d = jnp.where(ok, (x * dy - y * dx) / jnp.where(ok, r2, 1.0), 0.0)
     return _atan2(y, x), d
 
@@ -94,7 +102,7 @@ def _atan2_jvp(primals, tangents):
 def normalize_xy(x: jnp.ndarray, y: jnp.ndarray, eps: float = 1e-9):
     """:func:`normalize` of the vector with components ``x``, ``y``; returns both."""
     n = norm_xy(x, y)
-    ok = n > eps
+    ok = ~(n <= eps)
     n_safe = jnp.where(ok, n, 1.0)
     return jnp.where(ok, x / n_safe, 0.0), jnp.where(ok, y / n_safe, 0.0)
 
@@ -141,7 +149,7 @@ def _asin(s: jnp.ndarray):
 def _asin_jvp(primals, tangents):
     (s,), (ds,) = primals, tangents
     c2 = 1.0 - s * s
-    ok = c2 > 0.0
+    ok = ~(c2 <= 0.0)
     return _asin(s), jnp.where(ok, ds / jnp.sqrt(jnp.where(ok, c2, 1.0)), 0.0)
 
 
@@ -177,9 +185,10 @@ def _cot_jvp(primals, tangents):
 
 
 def divide(a: jnp.ndarray, b: jnp.ndarray, eps: float = _TINY):
-    """``a / b`` with ``0`` where ``|b| <= eps`` (value and gradient finite)."""
-    ok = jnp.abs(b) > eps
-    return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
+    """``a / b`` with ``0`` where ``|b| <= eps`` (value and gradient finite);
+    NaN where ``a`` or ``b`` is NaN."""
+    ok = ~(jnp.abs(b) <= eps)
+    return jnp.where(ok, a / jnp.where(ok, b, 1.0), jnp.where(jnp.isnan(a), a, 0.0))
 
 
 def wrap(angle: jnp.ndarray):
@@ -206,4 +215,4 @@ def clamp_norm_xy(x: jnp.ndarray, y: jnp.ndarray, max_norm):
 
 
 def _clamp_scale(n, max_norm):
-    return jnp.where(n > max_norm, divide(max_norm, n), 1.0)
+    return jnp.where(~(n <= max_norm), divide(max_norm, n), 1.0)

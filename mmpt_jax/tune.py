@@ -314,7 +314,26 @@ def optimiser(cfg: Config):
     import optax
 
     inner = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(cfg.learning_rate))
+    # train stops at a non-finite loss or gradient before any update, so the
+    # guard never fires; kept so that the updates are computed as before
+    # (docs/tuning.md, "Non-finite loss")
     return optax.apply_if_finite(inner, max_consecutive_errors=5)
+
+
+def _stop_if_not_finite(prob: Problem, what: str, it: int, theta, loss: float, grad=None):
+    """Raise :class:`NonFiniteLoss` (one line, exit status 2) where ``loss`` or
+    ``grad`` is not finite. The training batch and its world keys are fixed,
+    so the same theta would give the same NaN again: skipping the step could
+    only repeat it (docs/tuning.md, "Non-finite loss")."""
+    bad = 0 if grad is None else int(np.sum(~np.isfinite(np.asarray(grad))))
+    if math.isfinite(loss) and not bad:
+        return
+    where = "" if grad is None else f", {bad} of {np.size(grad)} gradient entries not finite"
+    at = ", ".join(f"{k}={v:.6g}" for k, v in values(prob, theta).items())
+    raise NonFiniteLoss(
+        f"the {what} loss is {loss!r} at iteration {it}{where}, with {at}: the closed loop "
+        "produced a NaN or inf there; the run stops and writes nothing"
+    )
 
 
 def train(prob: Problem, progress: bool = True) -> dict:
@@ -323,7 +342,9 @@ def train(prob: Problem, progress: bool = True) -> dict:
     collision steps than the defaults when ``safe_selection``; the defaults if
     nothing beat them) and the
     history (row i: the training loss at the start of iteration i, the
-    parameters and, where evaluated, the validation loss after its step)."""
+    parameters and, where evaluated, the validation loss after its step).
+    A non-finite training loss or gradient, or validation loss, raises
+    :class:`NonFiniteLoss` (docs/tuning.md, "Non-finite loss")."""
     from tqdm import tqdm
 
     from mmpt_jax import tune_grad
@@ -333,12 +354,14 @@ def train(prob: Problem, progress: bool = True) -> dict:
     opt = optimiser(cfg)
     state = opt.init(theta)
 
-    def val(th) -> dict:  # validation loss and its weighted terms
+    def val(th, it: int) -> dict:  # validation loss and its weighted terms
         r = evaluate(prob, "validation", values(prob, th), cfg.steps)
         w = {k: float(getattr(prob.weights, k)) for k in tune_grad.TERMS}
         terms = {f"val.{k}": w[k] * float(np.mean(r[f"term.{k}"])) for k in tune_grad.TERMS}
+        loss = float(np.mean(r["loss"]))
+        _stop_if_not_finite(prob, "validation", it, th, loss)
         return {
-            "val_loss": float(np.mean(r["loss"])),
+            "val_loss": loss,
             "val_collisions": float(np.mean(r["collisions"])),
             **terms,
         }
@@ -348,7 +371,7 @@ def train(prob: Problem, progress: bool = True) -> dict:
         "val_collisions": None,
         **{f"val.{k}": None for k in tune_grad.TERMS},
     }
-    v0 = val(theta)
+    v0 = val(theta, 0)
 
     def acceptable(row) -> bool:  # safe selection: no more collisions than the defaults
         return not cfg.safe_selection or row["val_collisions"] <= v0["val_collisions"]
@@ -356,7 +379,7 @@ def train(prob: Problem, progress: bool = True) -> dict:
     best = {"theta": theta, "val_loss": v0["val_loss"], "iteration": 0}
     history = [{"iteration": 0, "train_loss": None, **v0, "grad_norm": None, **values(prob, theta)}]
     timing = {"compile_s": 0.0, "grad_s": []}
-    stale, nonfinite = 0, 0
+    stale = 0
     bar = tqdm(
         range(1, cfg.iterations + 1),
         desc=f"tune {cfg.name}",
@@ -374,8 +397,7 @@ def train(prob: Problem, progress: bool = True) -> dict:
             timing["compile_s"] = elapsed
         else:
             timing["grad_s"].append(elapsed)
-        finite = bool(np.all(np.isfinite(np.asarray(grad)))) and math.isfinite(loss)
-        nonfinite += not finite
+        _stop_if_not_finite(prob, "training", it, theta, loss, grad)
         updates, state = opt.update(grad, state, theta)
         theta = np.asarray(theta + updates)
         row = {
@@ -386,7 +408,7 @@ def train(prob: Problem, progress: bool = True) -> dict:
             **values(prob, theta),
         }
         if it % cfg.validate_every == 0 or it == cfg.iterations:
-            row.update(val(theta))
+            row.update(val(theta, it))
             if row["val_loss"] < best["val_loss"] and acceptable(row):
                 best, stale = {"theta": theta, "val_loss": row["val_loss"], "iteration": it}, 0
             else:
@@ -399,7 +421,7 @@ def train(prob: Problem, progress: bool = True) -> dict:
     return {
         "best": best,
         "history": history,
-        "nonfinite_steps": nonfinite,
+        "nonfinite_steps": 0,  # the report's field: a non-finite step stops the run
         "timing": timing,
         "stopped_early": stale >= cfg.patience,
     }
@@ -500,6 +522,11 @@ def peak_rss_gib() -> float:
 
 class TuneError(Exception):
     """Bad input: one line on stderr, exit status 2."""
+
+
+class NonFiniteLoss(TuneError):
+    """A training or validation loss (or gradient) that is not finite: the
+    run stops before writing anything, one line on stderr, exit status 2."""
 
 
 def parser() -> argparse.ArgumentParser:

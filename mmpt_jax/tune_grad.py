@@ -17,7 +17,9 @@ a weighted sum of ground-truth metrics (:mod:`mmpt_jax.metrics`):
 
 with ``c`` every minimum clearance (the seven of SPEC §3 and the target's;
 ``+inf`` where nothing real is near is replaced by a large finite value
-before the softplus, so its gradient is exactly 0). The last term penalises
+before the softplus, so its gradient is exactly 0; a NaN clearance is kept,
+so the loss is NaN and ``mmpt tune`` stops: docs/tuning.md, "Non-finite
+loss"). The last term penalises
 falling behind the target: ``metrics.target_lost`` counts a step as lost
 beyond ``d_des + LOST_MARGIN`` (1 m), a step function with no gradient; the
 softplus hinge starts ``slack`` (``lost_slack``) before that line, so the loss
@@ -135,7 +137,8 @@ def step_terms(m: metrics.Metrics, w: LossWeights, d_des: Array) -> dict[str, Ar
     leading axes; joint speeds on the last); ``d_des`` (m, SPEC §2.1, from
     :func:`mmpt_jax.system.make_system`) broadcasts against the leading axes."""
     clear = jnp.stack([getattr(m, k) for k in metrics.CLEARANCE_KEYS] + [m.target_clearance])
-    clear = jnp.where(jnp.isfinite(clear), clear, FAR)
+    # only +inf (nothing real near) is replaced: a NaN surfaces in the loss
+    clear = jnp.where(clear == jnp.inf, FAR, clear)
     below = w.softness * jax.nn.softplus((w.margin - clear) / w.softness)
     live = m.robot_mask.astype(m.joint_speed.dtype)
     return {

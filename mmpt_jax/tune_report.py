@@ -6,7 +6,8 @@ obstacles, same world PRNG keys) with the SPEC defaults and with the tuned
 parameters; every quantity is a per-environment value, and its change is the
 mean of the paired differences ``after − before`` with a 95 % percentile
 bootstrap interval over environments (``BOOTSTRAP`` resamples, fixed seed).
-*success*: no collision of any type (SPEC §3) and the target never lost;
+*success*: no collision of any type (SPEC §3), the target never lost and
+every step finite (``metrics.success``: a NaN counts as a failure);
 *collisions*: collision steps summed over the types; *clearance*: the
 smallest clearance of the run (m); *tracking*: mean ``‖x_B − x_Bd‖`` (m);
 *effort*: mean ``‖u_B(0)‖ + max_k ‖u_k(0) + f_k‖`` (m/s); *lost steps*:
@@ -72,7 +73,7 @@ def per_environment(m: metrics.Metrics, w: LossWeights, d_des) -> dict[str, np.n
     terms = jax.tree_util.tree_map(lambda x: np.asarray(x).mean(1), step_terms(mj, w, dd))
     out = {f"term.{k}": terms[k] for k in TERMS}
     out["loss"] = sum(float(getattr(w, k)) * terms[k] for k in TERMS)
-    out["success"] = ((coll == 0) & (pe["target_lost_fraction"] == 0)).astype(float)
+    out["success"] = metrics.success(pe).astype(float)  # a non-finite step fails
     out["collisions"] = coll.astype(float)
     out["lost"] = np.sum(np.asarray(m.target_lost), 1).astype(float)
     out["clearance"] = clear

@@ -77,6 +77,15 @@ def test_scenario_runs_safely(runs, name):
     c = s["collisions"]
     for key in metrics.CLEARANCE_KEYS:  # every kind, moving obstacles included
         assert c[key] == 0, (key, s["min_clearance"][key])
+    # ... and measured: with moving obstacles in the scenario their clearances
+    # are finite numbers (None in the summary: +inf, nothing real, or NaN), so
+    # a zero count is not one over nothing
+    kinds = [("static_obstacles", "payload_static"), ("static_obstacles", "base_static")]
+    kinds += [("dynamic_obstacles", "payload_dynamic"), ("dynamic_obstacles", "base_dynamic")]
+    for field, key in kinds:
+        if getattr(sc, field):
+            assert s["min_clearance"][key] is not None, key
+    assert s["min_clearance"]["base_base"] is not None  # every team has two robots
     # smooth: bases do not chatter, joints stay near the wrist's rate limit
     # (docs/model.md, "Where we depart from the paper's literal formulas")
     assert s["reversals"] <= 20, s["reversals"]

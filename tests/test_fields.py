@@ -581,3 +581,134 @@ def test_safe_asin_and_cot_polynomials():
     dz = np.asarray(jax.jit(jax.vmap(jax.grad(safe.cot)))(z), np.float64)
     np.testing.assert_allclose(dz, -1.0 / np.sin(z.astype(np.float64)) ** 2, rtol=1e-5)
     assert _all_finite(_jgrad(safe.cot)(0.0))
+
+
+# --- NaN is never hidden (mmpt_jax.safe; docs/model.md, "Non-finite values") ------
+
+
+def _old_guards():
+    """The guards as they were written before NaN went through (``sq > eps``):
+    for finite inputs the new ones must agree with these bit for bit."""
+    from mmpt_jax import safe
+
+    def norm(v):
+        sq = jnp.sum(v * v, axis=-1)
+        return jnp.where(sq > 1e-12, jnp.sqrt(jnp.where(sq > 1e-12, sq, 1.0)), 0.0)
+
+    def normalize(v):
+        n = norm(v)[..., None]
+        return jnp.where(n > 1e-9, v / jnp.where(n > 1e-9, n, 1.0), 0.0)
+
+    def norm_xy(x, y):
+        sq = x * x + y * y
+        return jnp.where(sq > 1e-12, jnp.sqrt(jnp.where(sq > 1e-12, sq, 1.0)), 0.0)
+
+    def normalize_xy(x, y):
+        n = norm_xy(x, y)
+        ok = n > 1e-9
+        n_safe = jnp.where(ok, n, 1.0)
+        return jnp.where(ok, x / n_safe, 0.0), jnp.where(ok, y / n_safe, 0.0)
+
+    def atan2(y, x):
+        ok = (x * x + y * y) > 1e-12
+        return jnp.where(ok, safe._atan2(jnp.where(ok, y, 0.0), jnp.where(ok, x, 1.0)), 0.0)
+
+    def divide(a, b):
+        ok = jnp.abs(b) > 1e-12
+        return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
+
+    def clamp_norm(v, m):
+        n = norm(v)[..., None]
+        return v * jnp.where(n > m, divide(m, n), 1.0)
+
+    def clamp_norm_xy(x, y, m):
+        n = norm_xy(x, y)
+        scale = jnp.where(n > m, divide(m, n), 1.0)
+        return x * scale, y * scale
+
+    return {"norm": norm, "normalize": normalize, "atan2": atan2, "divide": divide,
+            "clamp_norm": clamp_norm, "norm_xy": norm_xy, "normalize_xy": normalize_xy,
+            "clamp_norm_xy": clamp_norm_xy}  # fmt: skip
+
+
+def _safe_pairs():
+    """(name, new, old) for every guarded function, as functions of (a, b)."""
+    from mmpt_jax import safe
+
+    old = _old_guards()
+    vec = lambda a, b: jnp.stack([a, b], -1)
+    return [
+        ("norm", lambda a, b: safe.norm(vec(a, b)), lambda a, b: old["norm"](vec(a, b))),
+        ("norm_xy", safe.norm_xy, old["norm_xy"]),
+        ("normalize", lambda a, b: safe.normalize(vec(a, b)),
+         lambda a, b: old["normalize"](vec(a, b))),
+        ("normalize_xy", lambda a, b: jnp.stack(safe.normalize_xy(a, b), -1),
+         lambda a, b: jnp.stack(old["normalize_xy"](a, b), -1)),
+        ("atan2", safe.atan2, old["atan2"]),
+        ("divide", safe.divide, old["divide"]),
+        ("clamp_norm", lambda a, b: safe.clamp_norm(vec(a, b), 0.5),
+         lambda a, b: old["clamp_norm"](vec(a, b), 0.5)),
+        ("clamp_norm_xy", lambda a, b: jnp.stack(safe.clamp_norm_xy(a, b, 0.5), -1),
+         lambda a, b: jnp.stack(old["clamp_norm_xy"](a, b, 0.5), -1)),
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", _safe_pairs(), ids=lambda c: c[0])
+def test_safe_guards_let_nan_through(case):
+    """A NaN anywhere in the input gives NaN (it used to give 0 at the guards:
+    a NaN obstacle position then gave no field at all)."""
+    name, new, _ = case
+    f = jax.jit(new)
+    nan = jnp.float32(jnp.nan)
+    for a, b in ((nan, 1.0), (1.0, nan), (nan, nan), (nan, 0.0), (0.0, nan)):
+        out = np.asarray(f(jnp.float32(a), jnp.float32(b)))
+        assert np.all(np.isnan(out)), (name, a, b, out)
+
+
+@pytest.mark.parametrize("case", _safe_pairs(), ids=lambda c: c[0])
+def test_safe_guards_unchanged_for_finite_inputs(case):
+    """For finite inputs (around the singular point, at it and far from it)
+    the value and the gradient are bit for bit those of the ``>`` guards, and
+    at the singular point they are finite (the value 0)."""
+    name, new, old = case
+    rng = np.random.default_rng(11)
+    mag = np.concatenate([[0.0, 1e-13, 1e-9, 5e-7, 1e-6, 2e-6], 10.0 ** rng.uniform(-8, 3, 200)])
+    ang = rng.uniform(-np.pi, np.pi, mag.size)
+    a = jnp.asarray(mag * np.cos(ang), jnp.float32)
+    b = jnp.asarray(mag * np.sin(ang), jnp.float32)
+    b = b.at[0].set(0.0)
+    if name == "divide":  # its singular point is b = 0 (any a)
+        b = b.at[:6].set(jnp.asarray([0.0, 1e-13, -1e-13, 0.0, 1e-12, -1e-12], jnp.float32))
+    for f in (new, old):
+        assert jax.jit(jax.vmap(f))(a, b).shape[0] == a.shape[0]
+    np.testing.assert_array_equal(jax.jit(jax.vmap(new))(a, b), jax.jit(jax.vmap(old))(a, b))
+    scalar = lambda f: lambda x, y: jnp.sum(f(x, y))
+    grad = lambda f: jax.jit(jax.vmap(jax.grad(scalar(f), argnums=(0, 1))))
+    for g_new, g_old in zip(grad(new)(a, b), grad(old)(a, b), strict=True):
+        np.testing.assert_array_equal(g_new, g_old)
+    # the singular point (entry 0 above, so also unchanged): finite value, finite gradient
+    zero = jnp.float32(0.0)
+    assert _all_finite(jax.jit(new)(zero, zero))
+    assert _all_finite(jax.jit(jax.grad(scalar(new), argnums=(0, 1)))(zero, zero))
+    if name not in ("clamp_norm", "clamp_norm_xy"):  # theirs is no singular point: v there
+        assert np.all(np.asarray(jax.jit(new)(zero, zero)) == 0.0)
+
+
+def test_nan_obstacle_gives_a_nan_field_and_padding_stays_zero():
+    c = jnp.array([[jnp.nan, 1.0], [1e3, 1e3]])
+    r, x = jnp.array([0.5, 1.0]), jnp.array([0.0, 0.0])
+    f = obstacle_field(x, c, r, jnp.array([True, False]), 1.0, 1.0, F_MAX)
+    assert np.all(np.isnan(np.asarray(f)))
+    # a masked (padded) entry contributes exactly zero, whatever it holds
+    f = obstacle_field(x, c, r, jnp.array([False, False]), 1.0, 1.0, F_MAX)
+    np.testing.assert_array_equal(f, [0.0, 0.0])
+
+
+def test_safe_elementary_functions_pass_nan():
+    from mmpt_jax import safe
+
+    nan = jnp.float32(jnp.nan)
+    for fn in (safe.asin, safe.acos, safe.cot, safe.wrap):
+        assert np.isnan(float(jax.jit(fn)(nan))), fn.__name__
+    assert np.isnan(float(jax.jit(jax.grad(safe.atan2))(nan, 1.0)))
+    assert np.isnan(float(jax.jit(jax.grad(safe.asin))(nan)))

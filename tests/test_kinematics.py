@@ -256,9 +256,63 @@ def test_vmap_equals_loop():
         assert bool(ok[i]) == bool(ok_i)
 
 
-@pytest.mark.parametrize("K", range(1, 65))
-def test_grubler_is_six(K):
-    assert kinematics.grubler(K) == 6
+def _skew(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _rot(w, t):
+    """Rodrigues: rotation by angle t about the unit axis w."""
+    W = _skew(w)
+    return np.eye(3) + np.sin(t) * W + (1.0 - np.cos(t)) * W @ W
+
+
+def _arm_jacobian(rng, base):
+    """Spatial Jacobian (6, 6) of a random 6R arm mounted at ``base`` (on the
+    ground) in a random configuration: column i is joint i's twist
+    (−ω × p, ω), its axis ω through the point p, both moved by the joints
+    before it."""
+    R, p = np.eye(3), np.asarray(base, float)
+    cols = []
+    for _ in range(6):
+        w_loc = rng.normal(size=3)
+        w = R @ (w_loc / np.linalg.norm(w_loc))  # this joint's axis in the world
+        cols.append(np.concatenate([-np.cross(w, p), w]))
+        R = R @ _rot(R.T @ w, rng.uniform(-np.pi, np.pi))  # turn the joint
+        p = p + R @ rng.normal(0.0, 0.5, 3)  # the next link
+    return np.stack(cols, 1)
+
+
+def _mobility(K, rng):
+    """Mobility of K 6R arms on the ground holding one rigid payload, from the
+    rank of the loop-closure constraints (not from Grübler's count): every
+    arm's flange moves with the payload, so its spatial twist J_k θ̇_k is the
+    same for all k; each arm's grasp is rigid (any flange–payload transform
+    closes the loop), so the velocities θ̇ ∈ R^{6K} of the mechanism are the
+    kernel of [J_k θ̇_k − J_1 θ̇_1 = 0, k = 2..K]."""
+    J = [_arm_jacobian(rng, rng.uniform(-3.0, 3.0, 3) * [1.0, 1.0, 0.0]) for _ in range(K)]
+    rows = [np.hstack([-J[0] if j == 0 else (J[k] if j == k else np.zeros((6, 6)))
+                       for j in range(K)]) for k in range(1, K)]  # fmt: skip
+    C = np.vstack(rows) if rows else np.zeros((0, 6 * K))
+    return 6 * K - np.linalg.matrix_rank(C)
+
+
+@pytest.mark.parametrize("K", [1, 2, 3, 4, 6, 8, 16, 64])
+def test_grubler_is_the_mechanisms_mobility(K):
+    """Paper Remark 1 (Grübler): 6 dof for any K, against the mobility computed
+    independently from the loop-closure constraints at random configurations."""
+    rng = np.random.default_rng(K)
+    assert _mobility(K, rng) == 6
+    assert kinematics.grubler(K) == _mobility(K, rng)
+
+
+def test_mobility_check_can_fail():
+    """The constraint rank sees a degenerate team: two arms with a joint
+    locked (five joints each) hold the payload with 10 − 6 = 4 dof (Grübler:
+    6 (10 bodies − 1 − 10 joints) + 10 = 4), not 6."""
+    rng = np.random.default_rng(0)
+    J = [_arm_jacobian(rng, [0.0, 0.0, 0.0])[:, :5], _arm_jacobian(rng, [2.0, 0.0, 0.0])[:, :5]]
+    C = np.hstack([-J[0], J[1]])
+    assert 10 - np.linalg.matrix_rank(C) == 4
 
 
 def test_arm_plane_keeps_its_side_when_the_grasp_passes_over_the_base():

@@ -297,7 +297,8 @@ def test_joint_speed_wraps_around():
 
 
 def test_payload_rotation_matches_system_module():
-    system = pytest.importorskip("mmpt_jax.system", exc_type=ImportError)
+    from mmpt_jax import system  # a core module: it imports or the test fails
+
     for psi, phi in [(0.3, 0.7), (-2.0, 1.2)]:
         np.testing.assert_allclose(
             metrics.payload_rotation(psi, phi), system.payload_rotation(psi, phi), atol=1e-6
@@ -489,3 +490,112 @@ def test_summarize_batch_distributions():
     assert s["min_clearance"]["base_base"]["min"] == pytest.approx(-0.5)
     assert s["min_clearance"]["payload_dynamic"]["finite"] == 1  # env b has none
     assert s["qp_status"]["dvb"] == {"solved": 8}
+
+
+# --- a NaN is never a pass (docs/model.md, "Non-finite values") --------------------
+
+
+def test_nan_clearance_is_a_collision_and_nan_distance_is_lost():
+    T = 4
+    m = _metrics_stack(
+        arm_arm=np.array([1.0, np.nan, 1.0, 1.0]),
+        base_static=np.array([np.inf, np.inf, 0.5, 0.5]),  # nothing near: no collision
+        dvb_excess=np.array([0.0, np.nan, 0.0, 0.0]),
+    )
+    per = metrics.per_environment(jax.tree_util.tree_map(lambda x: np.asarray(x)[None], m))
+    assert per["collisions.arm_arm"][0] == 1 and per["collisions.base_static"][0] == 0
+    assert np.isnan(per["min_clearance.arm_arm"][0])  # the NaN is reported, not hidden
+    assert per["payload_outside_dvb_steps"][0] == 1
+    assert not metrics.success(per)[0]
+    s = metrics.summarize(m, dt=0.1)
+    assert s["collisions"]["arm_arm"] == 1 and s["min_clearance"]["arm_arm"] is None
+    assert s["steps"] == T
+
+
+def test_step_metrics_nan_target_distance_is_lost_and_nan_miss_unreachable():
+    sys, new = _held_state()
+    env = make_env(Dims(k_max=3, n_static=1, n_dynamic=1), (5.0, 0.0), 2)
+    m = step_metrics(
+        PARAMS, sys, env.replace(target=jnp.array([jnp.nan, 0.0])), new, new, _record()
+    )
+    assert np.isnan(float(m.target_distance)) and bool(m.target_lost)
+    broken = new._replace(theta=new.theta.at[0, 2].set(jnp.nan))  # robot 0's arm: NaN
+    m = step_metrics(PARAMS, sys, env, new, broken, _record())
+    assert int(m.ik_unreachable) >= 1  # a NaN grasp miss is a miss
+    assert not bool(m.finite)
+
+
+def test_a_non_finite_step_fails_its_environment():
+    ok = _metrics_stack()
+    bad = _metrics_stack(finite=np.array([True, True, False, True]))
+    batch = jax.tree_util.tree_map(lambda x, y: np.stack([x, y]), ok, bad)
+    per = metrics.per_environment(batch)
+    assert per["nonfinite_steps"].tolist() == [0, 1]
+    assert metrics.success(per).tolist() == [True, False]
+    lost = _metrics_stack(target_lost=np.array([False, True, False, False]))
+    per = metrics.per_environment(jax.tree_util.tree_map(lambda x: x[None], lost))
+    assert metrics.success(per).tolist() == [False]
+
+
+def test_fallbacks_and_missed_reach_boxes_are_counted():
+    """The QP fallbacks (dvb.FALLBACK_*) and the steps whose reach box missed a
+    cell reach summary.json; padded robots (-1) do not count."""
+    from mmpt_jax import dvb
+
+    lv, zero = dvb.FALLBACK_LEAST_VIOLATION, dvb.FALLBACK_ZERO
+    m = _metrics_stack(
+        dvb_fallback=np.array([0, lv, zero, lv], np.int32),
+        form_fallback=np.array([[0, -1], [lv, -1], [zero, -1], [0, -1]], np.int32),
+        reach_missed=np.array([0, 2, 0, 1], np.int32),
+    )
+    s = metrics.summarize(m, dt=0.1)
+    assert s["qp_fallback"] == {
+        "dvb_least_violation": 2,
+        "dvb_zero_control": 1,
+        "formation_least_violation": 1,
+        "formation_zero_control": 1,
+    }
+    assert s["reach_missed_steps"] == 2
+    json.dumps(s)
+    # hand-built metrics without them (None) leave the counts out
+    assert "qp_fallback" not in metrics.summarize(_metrics_stack(), dt=0.1)
+
+
+class FakeRegions(NamedTuple):
+    ok: Any
+
+
+class FakeRecordFull(NamedTuple):
+    dvb: Any
+    roll_info: Any
+    form_info: Any
+    u_k: Any
+    f_k: Any
+    reachable: Any
+    regions: Any
+    form_fallback: Any
+
+
+class FakeDVBFull(NamedTuple):
+    u: Any
+    info: Any
+    fallback: Any
+
+
+def test_step_metrics_read_the_fallbacks_and_the_regions():
+    sys, new = _held_state()
+    env = make_env(Dims(k_max=3, n_static=1, n_dynamic=1), (5.0, 0.0), 2)
+    r = _record()
+    ok = jnp.ones((3, 3), bool).at[1, 0].set(False).at[0, 2].set(False).at[2, 0].set(False)
+    rec = FakeRecordFull(
+        FakeDVBFull(r.dvb.u, r.dvb.info, jnp.int32(1)),
+        *r[1:],
+        FakeRegions(ok),
+        jnp.array([0, 2, 1], jnp.int32),
+    )
+    m = step_metrics(PARAMS, sys, env, new, new, rec)
+    assert int(m.dvb_fallback) == 1
+    np.testing.assert_array_equal(m.form_fallback, [0, 2, -1])  # robot 2 is padding
+    assert int(m.reach_missed) == 1  # robot 1 at n = 1; robot 0 only later, robot 2 absent
+    m = step_metrics(PARAMS, sys, env, new, new, r)  # a record without them
+    assert int(m.dvb_fallback) == -1 and int(m.reach_missed) == 0

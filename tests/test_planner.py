@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import planner
+from mmpt_jax import dvb, planner, qp
 from mmpt_jax.benchtools import random_envs, stack
 from mmpt_jax.params import Params
 from mmpt_jax.system import make_system
-from mmpt_jax.types import make_env
+from mmpt_jax.types import QPWarm, make_env
 
 
 @pytest.fixture(scope="module")
@@ -136,3 +136,120 @@ def test_second_call_does_not_recompile(params):
     other = params.with_overrides(dvb_w_u=0.7, F_max=2.0).as_arrays()
     STEP_B(other, stack(envs2), state)  # new data and new weights: same program
     assert STEP_B._cache_size() == before
+
+
+# --- what is executed after an infeasible or non-finite QP (docs/model.md, "Infeasible QPs")
+
+
+def _solution(status, x, m=4):
+    info = qp.Info(jnp.int32(status), jnp.int32(0), 0.0, 0.0, 0.0)
+    return qp.Solution(x, jnp.full(m, 0.5), jnp.full(m, 7.0), info)
+
+
+@pytest.mark.parametrize(
+    "status",
+    [qp.SOLVED, qp.SOLVED_INACCURATE, qp.MAX_ITER_REACHED]
+    + [qp.PRIMAL_INFEASIBLE, qp.DUAL_INFEASIBLE, qp.NON_CVX, qp.UNSOLVED],
+)
+def test_executed_controls_per_status(status):
+    x = jnp.array([3.0, -0.2, 0.1, -5.0])
+    lo, hi = jnp.array([[-1.0, -1.0], [0.5, -1.0]]), jnp.array([[1.0, 1.0], [1.0, 1.0]])
+    u, code, warm = dvb.executed_controls(_solution(status, x), (2, 2), lo, hi)
+    if status == qp.UNSOLVED:  # no control: the point of the box nearest 0
+        assert int(code) == dvb.FALLBACK_ZERO
+        np.testing.assert_array_equal(u, [[0.0, 0.0], [0.5, 0.0]])
+    else:  # the answer or the least-violation iterate, clipped to the box
+        np.testing.assert_array_equal(u, np.float32([[1.0, -0.2], [0.5, -1.0]]))
+    reset = status in dvb.RESET_STATUSES
+    if status in (qp.PRIMAL_INFEASIBLE, qp.DUAL_INFEASIBLE, qp.NON_CVX):
+        assert int(code) == dvb.FALLBACK_LEAST_VIOLATION
+    elif not reset:
+        assert int(code) == dvb.FALLBACK_NONE
+    for got, kept in ((warm.x, x), (warm.z, jnp.full(4, 0.5)), (warm.y, jnp.full(4, 7.0))):
+        np.testing.assert_array_equal(got, jnp.zeros_like(kept) if reset else kept)
+
+
+def test_executed_controls_non_finite_iterate_whatever_the_status():
+    """A NaN iterate falls back to no control even where the worst status of
+    the blocks is another one (qp._worst_status ranks NON_CVX above UNSOLVED)."""
+    x = jnp.array([jnp.nan, 0.3, 0.2, 0.1])
+    lo, hi = -jnp.ones((2, 2)), jnp.ones((2, 2))
+    for status in (qp.SOLVED, qp.NON_CVX):
+        u, code, warm = dvb.executed_controls(_solution(status, x), (2, 2), lo, hi)
+        assert int(code) == dvb.FALLBACK_ZERO and np.all(np.asarray(u) == 0.0)
+        assert np.all(np.asarray(warm.x) == 0.0) and np.all(np.asarray(warm.y) == 0.0)
+
+
+def test_control_bounds_clamp_where_the_field_is_too_strong(params):
+    """|f| > dvb_u_max + dvb_v_max: the control saturates at ±dvb_u_max against
+    the field (it used to swap the crossing ends, letting u reach |f| − v_max);
+    elsewhere the bounds are max(−u_max, −v_max − f), min(u_max, v_max − f)."""
+    from mmpt_jax import reference
+
+    u_max, v_max = float(params.dvb_u_max), float(params.dvb_v_max)
+    f = jnp.array([[-6.0, 5.0], [0.5, -0.5], [0.0, 3.4], [-3.6, 3.6]], jnp.float32)
+    lo, hi = dvb.control_bounds(params, f)
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    assert np.all(lo <= hi) and np.all(np.abs(lo) <= u_max) and np.all(np.abs(hi) <= u_max)
+    np.testing.assert_array_equal(lo[0], [u_max, -u_max])
+    np.testing.assert_array_equal(hi[0], [u_max, -u_max])
+    np.testing.assert_array_equal(lo[3], [u_max, -u_max])
+    np.testing.assert_array_equal(hi[3], [u_max, -u_max])
+    fn = np.asarray(f[1:3])
+    np.testing.assert_array_equal(lo[1:3], np.maximum(-u_max, -v_max - fn).astype(np.float32))
+    np.testing.assert_array_equal(hi[1:3], np.minimum(u_max, v_max - fn).astype(np.float32))
+    r_lo, r_hi = reference.dvb_control_bounds(reference._p(params), np.asarray(f, float))
+    np.testing.assert_allclose(r_lo, lo, atol=1e-6)
+    np.testing.assert_allclose(r_hi, hi, atol=1e-6)
+    # at the defaults the field (≤ F_max) never makes them cross
+    assert float(params.F_max) < u_max + v_max
+
+
+def test_infeasible_dvb_qp_resets_the_warm_start_and_is_recorded(params):
+    """The DVB outside its workspace bound (workspace − r_max) by more than one
+    step's motion: the QP is primal infeasible. The clipped least-violation
+    iterate is executed (back at the velocity limit), the warm start of the
+    next step is the cold start, and the record and the metrics say so."""
+    from mmpt_jax import metrics
+
+    env = make_env(params.dims, (6.0, 2.0), 2, [((3.0, 3.5), 0.5)])
+    s = INIT_1(params, env, jnp.array([31.0, 0.0]), 0.3)
+    ones = lambda a: jnp.ones_like(a)
+    s = s.replace(dvb_warm=QPWarm(ones(s.dvb_warm.x), ones(s.dvb_warm.z), ones(s.dvb_warm.y)))
+    new, rec = STEP_1(params, env, s)
+    assert int(rec.dvb.info.status) == qp.PRIMAL_INFEASIBLE
+    assert int(rec.dvb.fallback) == dvb.FALLBACK_LEAST_VIOLATION
+    for a in (new.dvb_warm.x, new.dvb_warm.z, new.dvb_warm.y):
+        assert np.all(np.asarray(a) == 0.0)
+    lo, hi = dvb.control_bounds(params, rec.dvb.f)
+    assert np.all(np.asarray(rec.dvb.u) >= np.asarray(lo)) and np.all(rec.dvb.u <= hi)
+    assert float(rec.dvb.u[0, 0]) == float(lo[0, 0])  # pulled back as hard as allowed
+    sys = make_system(params, env.robot_mask)
+    m = metrics.step_metrics(params, sys, env, s, new, rec)
+    assert int(m.dvb_fallback) == dvb.FALLBACK_LEAST_VIOLATION
+    # a solved step keeps its iterate as the next warm start
+    s0 = INIT_1(params, env, jnp.zeros(2), 0.3)
+    new0, rec0 = STEP_1(params, env, s0)
+    assert int(rec0.dvb.info.status) in (qp.SOLVED, qp.SOLVED_INACCURATE)
+    assert int(rec0.dvb.fallback) == dvb.FALLBACK_NONE
+    assert np.any(np.asarray(new0.dvb_warm.y) != 0.0)
+    np.testing.assert_array_equal(rec0.form_fallback, 0)
+
+
+def test_non_finite_dvb_solve_falls_back_to_no_control(params):
+    """A NaN in the DVB's warm start (injected) makes the iterates NaN: the
+    status is UNSOLVED, the control executed is the box's point nearest 0 (the
+    DVB moves with its field alone), the state stays finite, the warm start
+    is reset and the next step solves again."""
+    env = make_env(params.dims, (6.0, 2.0), 2, [((3.0, 3.5), 0.5)])
+    s = INIT_1(params, env, jnp.zeros(2), 0.3)
+    s = s.replace(dvb_warm=s.dvb_warm.replace(y=jnp.full_like(s.dvb_warm.y, jnp.nan)))
+    new, rec = STEP_1(params, env, s)
+    assert int(rec.dvb.info.status) == qp.UNSOLVED
+    assert int(rec.dvb.fallback) == dvb.FALLBACK_ZERO
+    lo, hi = dvb.control_bounds(params, rec.dvb.f)
+    np.testing.assert_array_equal(rec.dvb.u, jnp.clip(0.0, lo, hi))
+    assert _finite(new) and np.all(np.asarray(new.dvb_warm.y) == 0.0)
+    new2, rec2 = STEP_1(params, env, new)
+    assert int(rec2.dvb.fallback) == dvb.FALLBACK_NONE
+    assert int(rec2.dvb.info.status) in (qp.SOLVED, qp.SOLVED_INACCURATE)

@@ -48,6 +48,41 @@ def dumped():
     return {name: (d, *_osqp_quiet(d.family)) for name, d in (("dvb", dvb), ("formation", form))}
 
 
+@pytest.fixture(scope="module")
+def ours(dumped):
+    """The dumped QPs re-solved at the planner's settings and warm starts (the
+    planner's answers, test_dump_reproduces_the_planner): (x clipped to the
+    control box, status) per layer."""
+    from mmpt_jax import planner
+
+    p = _params()
+    out = {}
+    for name, settings in (
+        ("dvb", planner.dvb_settings(p)),
+        ("formation", planner.formation_settings(p)),
+    ):
+        dump = dumped[name][0]
+        sol = bq.solve_dumped(dump, settings, blocks=2)
+        n, fam = dump.family.P.shape[0], dump.family
+        x = np.clip(np.asarray(sol.x), fam.l[:, :n], fam.u[:, :n])  # the control box
+        out[name] = (x, np.asarray(sol.info.status))
+    return out
+
+
+def _solved_answers_are_accurate(dump, x_ref, status, ours_status, tol):
+    """Where our status is SOLVED, OSQP solves the instance too and our answer
+    is within ``tol`` of OSQP's and inside the bounds (1e-4): the status is
+    not a label on whatever the iterations reached."""
+    solved = ours_status == 1
+    assert solved.sum() >= 1000
+    assert np.all(status[solved] == 1), "SOLVED where OSQP does not solve"
+    err = np.abs(dump.u.astype(float) - x_ref).max(axis=1)[solved]
+    viol = bq.violation(dump.family, dump.u)[solved]
+    print(dict(solved=int(solved.sum()), max_err=float(err.max()), max_viol=float(viol.max())))
+    assert err.max() <= tol
+    assert viol.max() <= 1e-4
+
+
 def _compare(dump, x_ref, status):
     ok = status == 1
     err = np.abs(dump.u.astype(float) - x_ref).max(axis=1)[ok]
@@ -76,6 +111,19 @@ def test_dvb_qps_match_osqp(dumped):
     assert s["max_violation"] <= 1e-4, s
 
 
+def test_dvb_solved_answers_are_accurate(dumped, ours):
+    """Measured: 1.2e-6 at most (the DVB QPs are polished)."""
+    _solved_answers_are_accurate(*dumped["dvb"], ours["dvb"][1], 1e-4)
+
+
+def test_formation_solved_answers_are_accurate(dumped, ours):
+    """The 0.1 m/s of test_formation_qps_match_osqp covers the answers our
+    solver does not call SOLVED (SOLVED_INACCURATE, MAX_ITER_REACHED: up to
+    about 1 cm/s measured); a SOLVED one must be within 1e-3 of OSQP
+    (measured: 3.4e-4 at most, the tolerances being 1e-4 on the residuals)."""
+    _solved_answers_are_accurate(*dumped["formation"], ours["formation"][1], 1e-3)
+
+
 def test_formation_qps_match_osqp(dumped):
     """The tight-region formation QPs (regions down to zero width, the first
     step's region often barely reachable) converge slowly for ADMM: at the
@@ -92,19 +140,9 @@ def test_formation_qps_match_osqp(dumped):
     assert s["max_violation"] <= 1e-2, s
 
 
-def test_dump_reproduces_the_planner(dumped):
+def test_dump_reproduces_the_planner(dumped, ours):
     """The rebuilt QPs are the planner's: re-solving them at the planner's
     settings and warm starts gives the planner's answers."""
-    from mmpt_jax import planner
-
-    p = _params()
-    for name, settings in (
-        ("dvb", planner.dvb_settings(p)),
-        ("formation", planner.formation_settings(p)),
-    ):
-        dump = dumped[name][0]
-        sol = bq.solve_dumped(dump, settings, blocks=2)
-        n, fam = dump.family.P.shape[0], dump.family
-        x = np.clip(np.asarray(sol.x), fam.l[:, :n], fam.u[:, :n])  # the control box
-        e = np.abs(x - dump.u).max(axis=1)
+    for name in ("dvb", "formation"):
+        e = np.abs(ours[name][0] - dumped[name][0].u).max(axis=1)
         assert np.quantile(e, 0.99) <= 1e-4, name

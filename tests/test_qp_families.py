@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -138,6 +139,85 @@ def test_non_convex_and_non_finite_statuses():
     assert int(Q.solve(free).info.status) == Q.NON_CVX
     nan = Q.QP(jnp.eye(2), jnp.array([jnp.nan, 1.0]), *box)
     assert int(Q.solve(nan).info.status) == Q.UNSOLVED
+
+
+_BASIC = dict(
+    P=np.array([[4.0, 1.0], [1.0, 2.0]], np.float32),
+    q=np.array([1.0, 1.0], np.float32),
+    A=np.array([[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]], np.float32),
+    l=np.array([1.0, 0.0, 0.0], np.float32),
+    u=np.array([1.0, 0.7, 0.7], np.float32),
+)
+# (field, value) written into entry 0: every way the data can fail to be a QP
+_NON_FINITE = [(f, v) for f in ("P", "q", "A") for v in (np.nan, np.inf, -np.inf)] + [
+    ("l", np.nan),
+    ("l", np.inf),
+    ("u", np.nan),
+    ("u", -np.inf),
+]
+
+
+def _basic(field=None, value=None):
+    d = {k: v.copy() for k, v in _BASIC.items()}
+    if field is not None:
+        d[field].flat[0] = value
+    return Q.QP(**{k: jnp.asarray(v) for k, v in d.items()})
+
+
+@pytest.mark.parametrize("case", _NON_FINITE, ids=lambda c: f"{c[0]}={c[1]}")
+def test_non_finite_data_is_unsolved(case):
+    """NaN or ±inf in P, q or A, a NaN bound, l = +inf or u = −inf: UNSOLVED
+    (docs/solver.md, "What it solves"), never MAX_ITER_REACHED, NON_CVX or a
+    SOLVED answer, with the library's settings and with the planner's (reduced
+    iteration, polishing, one test after the loop), alone and as one
+    instance of a batch whose others stay solved."""
+    from mmpt_jax import planner
+
+    settings = [Q.Settings(), Q.Settings(polish=True), planner._planner_settings(30, True, True)]
+    field, value = case
+    for s in settings:
+        assert int(Q.solve(_basic(field, value), s).info.status) == Q.UNSOLVED, s
+    batch = jax.tree_util.tree_map(
+        lambda *a: jnp.stack(a), _basic(), _basic(field, value), _basic()
+    )
+    axes = Q.QP(*[0 if f == field else None for f in ("P", "q", "A", "l", "u")])
+    shared = jax.tree_util.tree_map(lambda a: a[0], batch)
+    batch = Q.QP(*[getattr(batch if f == field else shared, f) for f in ("P", "q", "A", "l", "u")])
+    sol = jax.vmap(lambda p: Q.solve(p, settings[2]), in_axes=(axes,))(batch)
+    assert np.asarray(sol.info.status).tolist() == [Q.SOLVED, Q.UNSOLVED, Q.SOLVED]
+
+
+def test_inactive_infinite_bounds_are_data():
+    """l = −inf and u = +inf are inactive bounds, not non-finite data."""
+    qp = _basic("u", np.inf)
+    assert int(Q.solve(qp, Q.Settings(polish=True)).info.status) == Q.SOLVED
+    qp = Q.QP(qp.P, qp.q, qp.A, qp.l.at[1].set(-jnp.inf), qp.u)
+    assert int(Q.solve(qp, Q.Settings(polish=True)).info.status) == Q.SOLVED
+
+
+def test_dual_infeasible_reported():
+    """Unbounded below: min −x₁ s.t. x₁ ≥ 0 (P = 0), alone and with a second,
+    bounded variable; DUAL_INFEASIBLE at every iteration count, as OSQP says."""
+    one = Q.QP(
+        jnp.zeros((1, 1)), -jnp.ones(1), jnp.ones((1, 1)), jnp.zeros(1), jnp.full(1, jnp.inf)
+    )
+    two = Q.QP(
+        jnp.zeros((2, 2)),
+        jnp.array([-1.0, 0.5]),
+        jnp.eye(2),
+        jnp.array([0.0, -1.0]),
+        jnp.array([jnp.inf, 1.0]),
+    )
+    for qp in (one, two):
+        for iters in (40, 200, 2000):
+            assert int(Q.solve(qp, Q.Settings(iters=iters)).info.status) == Q.DUAL_INFEASIBLE
+    import osqp  # a core dependency: it imports or the test fails
+    import scipy.sparse as sp
+
+    m = osqp.OSQP()
+    m.setup(sp.csc_matrix(np.zeros((2, 2))), np.array([-1.0, 0.5]), sp.csc_matrix(np.eye(2)),
+            np.array([0.0, -1.0]), np.array([np.inf, 1.0]), verbose=False)  # fmt: skip
+    assert m.solve().info.status_val == Q.DUAL_INFEASIBLE
 
 
 def test_certificate_kept_once_fired():
