@@ -250,6 +250,7 @@ def test_phi_max_reduced_for_a_wide_payload_and_reported():
 
 def test_geometry_matches_the_system_module():
     from mmpt_jax import system  # a core module: it imports or the test fails
+
     make_system = jax.jit(system.make_system)
     wide = S.validate(S.parse_scenario(_with(system__payload_size=[3.0, 4.0, 0.1])))
     for sc in [S.load_scenario(HERE / f"{n}.toml") for n in ("corridor", "team4", "team8")] + [
