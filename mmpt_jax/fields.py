@@ -1,4 +1,4 @@
-"""Repulsive potential fields: obstacles, approach angle, expansion, elbows (SPEC §2.2, §2.3, §2.7).
+"""Repulsive potential fields: obstacles, approach angle, expansion, elbows (docs/model.md, Fields).
 
 Legend. ``F(d)`` (:func:`magnitude`) is the paper's hyperbolic field magnitude
 for a distance-like argument ``d`` between the limits ``d_min`` and ``d_max``,
@@ -28,7 +28,7 @@ _HALF_PI = 0.5 * jnp.pi
 
 
 def magnitude(d: ArrayLike, d_min: ArrayLike, d_max: ArrayLike, F_max: ArrayLike) -> Array:
-    """SPEC §2.2 ``F(d)``: ``F_max`` below ``d_min``, hyperbolic between, 0 above.
+    """``F(d)`` (docs/model.md, "Fields"): ``F_max`` below ``d_min``, hyperbolic between, 0 above.
 
     Between the limits ``F = (π/2)(cot z + z − π/2)/(d_max − d_min)`` with
     ``z = (π/2)(d − d_min)/(d_max − d_min)``; it is 0 at ``d_max`` (continuous)
@@ -46,7 +46,7 @@ def magnitude_of_gap(s: ArrayLike, span: ArrayLike, F_max: ArrayLike) -> Array:
     """
     span_safe = jnp.maximum(span, 1e-9)
     # z is clipped into (0, π/2] so the unused branches of the `where`s below
-    # never see cot(0) or cot beyond π/2 (finite gradients, SPEC §2.2).
+    # never see cot(0) or cot beyond π/2 (finite gradients; docs/model.md, "Fields").
     z = jnp.clip(_HALF_PI * s / span_safe, 1e-6, _HALF_PI)
     hyperbolic = _HALF_PI * (safe.cot(z) + z - _HALF_PI) / span_safe
     f = jnp.where(s < 0.0, F_max, jnp.where(s > span, 0.0, hyperbolic))
@@ -108,7 +108,7 @@ def obstacle_field(
     delta: ArrayLike,
     F_max: ArrayLike,
 ) -> Array:
-    """SPEC §2.2 static / dynamic obstacle field at ``x``: ``Σ_i F(d_i) β_i``, shape (2,).
+    """The static / dynamic obstacle field at ``x``: ``Σ_i F(d_i) β_i``, shape (2,).
 
     ``d_i = ‖x − S_i‖``, ``d_min = r_B + radius_i`` (decision D2),
     ``d_max = d_min + δ``, ``β_i = (x − S_i)/d_i`` (zero when ``x`` sits exactly
@@ -192,7 +192,7 @@ def approach_angle_field(
     k_ang: ArrayLike,
     F_max: ArrayLike,
 ) -> Array:
-    """SPEC §2.2 approach-angle force on the DVB, shape (2,).
+    """The approach-angle force on the DVB, shape (2,).
 
     For each real obstacle between the DVB and the target
     (``‖S_i − x_T‖ < ‖x_B − x_T‖``): ``d_ang = |wrap(psi_TB − psi_TS)|``,
@@ -283,7 +283,7 @@ def elbow_repulsion(
     F_max: ArrayLike,
     u_max: ArrayLike,
 ) -> Array:
-    """SPEC §2.7 inter-manipulator repulsion, shape (K, 2).
+    """The inter-manipulator (elbow) repulsion, shape (K, 2).
 
     ``f_k = Σ_{j≠k} F(d_kj) β_kj`` with ``d_kj = ‖m3_k − m3_j‖`` (3-D),
     ``β_kj`` the ground-plane unit direction from ``m3_j`` to ``m3_k``,

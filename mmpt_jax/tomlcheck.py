@@ -58,10 +58,8 @@ def number(
     key: str,
     positive: bool = False,
     nonneg: bool = False,
-    lo: float | None = None,
-    hi: float | None = None,
 ) -> float:
-    """A finite real number within ``MAX_MAGNITUDE`` (and ``[lo, hi]`` where given)."""
+    """A finite real number within ``MAX_MAGNITUDE`` (planner parameters: :func:`parameter`)."""
     if isinstance(v, bool) or not isinstance(v, int | float):
         fail(key, f"must be a number, got {type(v).__name__} {_show(v)}")
     if isinstance(v, int) and abs(v) > MAX_MAGNITUDE:
@@ -74,10 +72,6 @@ def number(
         fail(key, f"must be positive, got {v!r}")
     if nonneg and v < 0:
         fail(key, f"must not be negative, got {v!r}")
-    if lo is not None and v < lo:
-        fail(key, f"must be at least {lo:g}, got {v!r}")
-    if hi is not None and v > hi:
-        fail(key, f"must be at most {hi:g}, got {v!r}")
     return float(v)
 
 
