@@ -679,10 +679,9 @@ def run(quick: bool = False) -> dict:
         # The general-purpose defaults, for comparison (full batch only).
         default = _bench_family(fam, ref, Settings(), [count], rate)[0]
         speed.append(dict(default, solver="ours, Settings() defaults"))
-        # Sharded over the host devices only where P and A are shared: the
-        # per-instance factorisations (batched LAPACK calls, the formation
-        # family) hung intermittently under pmap and shard_map on two host
-        # devices (jax 0.10.2, CPU), so that family is not measured sharded.
+        # Sharded over the host devices only where P and A are shared (the
+        # formation family factorises per instance: looped LAPACK calls,
+        # docs/solver.md "LAPACK calls"; not measured sharded).
         if jax.device_count() > 1 and fam.shared_A:
             fn, put = _sharded_solver(fam, settings)
             qps = put(as_qp(fam))

@@ -53,6 +53,7 @@ _DIV_TOL = 1e-30  # OSQP_DIVISION_TOL for the certificates
 POLISH_DELTA = 1e-5  # KKT regularisation of the polishing step, relative to max|P̄|
 POLISH_REFINE = 3  # iterative-refinement passes of the polishing step
 POLISH_UNROLLED_N = 16  # up to this n the polishing step's substitutions are written out
+KKT_REFINE = 3  # iterative-refinement passes of the implicit gradient's KKT solve
 SMALL_BATCH = 64  # up to this many instances the loop is unrolled 4× (latency)
 
 Array = jax.Array
@@ -263,6 +264,69 @@ def _row_rho(l_s: Array, u_s: Array, rho: Array, per_row: bool = True) -> Array:
     return jnp.where(free, RHO_MIN, jnp.where(eq, RHO_EQ_OVER_RHO_INEQ * rho, rho))
 
 
+# ----------------------------------------------------------------------------- LAPACK calls
+
+
+def _one_at_a_time(f):
+    """``f`` (a LAPACK-backed function of unbatched arrays) that, under ``vmap``,
+    loops over the batch (``lax.map``) instead of making one batched call.
+
+    jaxlib 0.10's batched CPU LAPACK kernels split the batch over XLA's
+    intra-op thread pool and wait for the pieces from inside that pool: when
+    every pool thread does so at once (two host devices each in a batched
+    Cholesky, eigendecomposition or LU), nothing is left to run the pieces
+    and the process hangs for good. An unbatched call runs inline, so looping
+    is safe; it also gives the same numbers as the batched kernel.
+    ``docs/solver.md``, "LAPACK calls"."""
+    g = custom_vmap(f)
+
+    @g.def_vmap
+    def rule(axis_size, in_batched, *args):
+        args = tuple(
+            a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+            for a, b in zip(args, in_batched, strict=True)
+        )
+        out = lax.map(lambda xs: g(*xs), args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return g
+
+
+def _spd_solve_lapack(K: Array, B: Array) -> Array:
+    L = jnp.linalg.cholesky(K)
+    return jax.scipy.linalg.cho_solve((L, True), B)
+
+
+_spd_solve_looped = _one_at_a_time(_spd_solve_lapack)
+
+
+@jax.custom_vjp
+def _spd_solve(K: Array, B: Array) -> Array:
+    """``K⁻¹ B`` for a symmetric positive definite ``K`` (its symmetric part;
+    NaN where it is not positive definite) by Cholesky, one LAPACK
+    factorisation per instance under ``vmap``."""
+    return _spd_solve_looped(K, B)
+
+
+def _spd_solve_fwd(K, B):
+    X = _spd_solve_looped(K, B)
+    return X, (K, X)
+
+
+def _spd_solve_bwd(res, G):
+    # X = K⁻¹B: B̄ = K⁻ᵀ Ḡ = K⁻¹ Ḡ, K̄ = −B̄ Xᵀ (symmetrised, as K is used).
+    K, X = res
+    GB = _spd_solve_looped(K, G)
+    GK = GB @ X.T if X.ndim == 2 else jnp.outer(GB, X)
+    return -0.5 * (GK + GK.T), GB
+
+
+_spd_solve.defvjp(_spd_solve_fwd, _spd_solve_bwd)
+
+
+_smallest_eigenvalue = _one_at_a_time(lambda P: jnp.linalg.eigvalsh(P)[0])
+
+
 def _rule_rho(sc: _Scaling, s: Settings) -> Array:
     """ρ per row before the row classes and the schedule (``docs/solver.md``, "ρ").
 
@@ -279,8 +343,7 @@ def _rule_rho(sc: _Scaling, s: Settings) -> Array:
     n = P.shape[0]
     curvature = jnp.mean(jnp.abs(jnp.diagonal(P)))
     tau = jnp.maximum(s.sigma, RHO_RULE_TAU * curvature)
-    L = jnp.linalg.cholesky(P + tau * jnp.eye(n, dtype=P.dtype))
-    weight = jnp.sum(A.T * jax.scipy.linalg.cho_solve((L, True), A.T), axis=0)
+    weight = jnp.sum(A.T * _spd_solve(P + tau * jnp.eye(n, dtype=P.dtype), A.T), axis=0)
     base = jnp.where(curvature > 0, 1.0 / jnp.maximum(weight, 1e-12), 0.1)
     return s.rho * jnp.clip(base, RHO_MIN, RHO_MAX)
 
@@ -304,8 +367,7 @@ def _kkt_inverse(sc: _Scaling, rho_vec: Array, sigma: Array) -> Array:
     """(P̄ + σI + ĀᵀRĀ)⁻¹ by Cholesky: the reduced KKT system of eq. 24."""
     n = sc.P.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.P.dtype) + sc.A.T @ (rho_vec[:, None] * sc.A)
-    L = jnp.linalg.cholesky(K)
-    Kinv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(n, dtype=K.dtype))
+    Kinv = _spd_solve(K, jnp.eye(n, dtype=K.dtype))
     return 0.5 * (Kinv + Kinv.T)
 
 
@@ -566,8 +628,8 @@ def _reduced_kit(sc: _Scaling, Kinv, rho_vec, q_s, l_s, u_s, it0, s: Settings):
 def _cholesky_bl(K: Array) -> Array:
     """Lower Cholesky factor of ``K`` (n, n, B), batch last, written out
     column by column (left-looking): elementwise passes over the batch, no
-    per-instance library call (which is slower for small n and, run inside a
-    ``lax.map`` beside another process, wedged XLA's CPU thread pool here)."""
+    per-instance library call (slower for small n; docs/solver.md, "LAPACK
+    calls")."""
     n = K.shape[0]
     cols = []  # cols[k]: column k of L below and on the diagonal, (n − k, B)
     for j in range(n):
@@ -628,8 +690,7 @@ def _polish(sc: _Scaling, q_s, l_s, u_s, it: _Iterate, res, s: Settings):
         L_bl = _cholesky_bl(jnp.moveaxis(K, 0, -1))  # (n, n, B)
         solve = lambda r: _cholesky_solve(L_bl, r)
     else:
-        L = jnp.linalg.cholesky(K)
-        solve = lambda r: jax.scipy.linalg.cho_solve((L, True), r.T[..., None])[..., 0].T
+        solve = lambda r: jax.vmap(_spd_solve)(K, r.T).T  # refactorised per call
 
     def correction(e_x, e_y):  # K_reg Δ = e, Δ = (Δx, Δy)
         dx = solve(e_x + _mtv(A, a * e_y) / delta)
@@ -665,7 +726,7 @@ def _non_convex(P: Array) -> Array:
     max(1, max|P|)``: OSQP's NON_CVX. One small eigenvalue problem per P (per
     batch where P is shared)."""
     P = 0.5 * (P + P.T)
-    lam = jnp.linalg.eigvalsh(P)[0]
+    lam = _smallest_eigenvalue(lax.stop_gradient(P))
     return lam < -NON_CVX_TOL * jnp.maximum(1.0, jnp.max(jnp.abs(P), initial=0.0))
 
 
@@ -971,7 +1032,7 @@ def _active_set(qp: QP, sol: Solution):
     return upper, lower
 
 
-def _kkt_solve(P: Array, A: Array, active: Array, rhs: Array, refine: int = 3) -> Array:
+def _kkt_solve_one(P: Array, A: Array, active: Array, rhs: Array) -> Array:
     """Solve [[P, AᵀM], [MA, −(I−M)]] w = rhs, regularised (δ) and refined."""
     n, m = P.shape[0], A.shape[0]
     mask = active.astype(P.dtype)
@@ -980,9 +1041,12 @@ def _kkt_solve(P: Array, A: Array, active: Array, rhs: Array, refine: int = 3) -
     reg = jnp.concatenate([jnp.full(n, delta), jnp.full(m, -delta)]).astype(P.dtype)
     lu = jax.scipy.linalg.lu_factor(K + jnp.diag(reg))
     w = jax.scipy.linalg.lu_solve(lu, rhs)
-    for _ in range(refine):
+    for _ in range(KKT_REFINE):
         w = w + jax.scipy.linalg.lu_solve(lu, rhs - K @ w)
     return w
+
+
+_kkt_solve = _one_at_a_time(_kkt_solve_one)  # one LU per instance under vmap
 
 
 def _implicit_bwd(res, g: Solution):

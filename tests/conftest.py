@@ -22,8 +22,7 @@ Compiling (XLA on 2 CPU cores) is most of the suite's time, so:
   from the cache); when the process has not started yet, it is cancelled and
   ``fn`` runs in the tests' process. The tests see the same values; only the
   wall time differs. No JAX computation ever runs beside the tests in their
-  own process: two executions at once in one process wedged XLA's CPU
-  runtime (every thread parked on a futex) in the formation-family QP test.
+  own process (one execution at a time, as a user's process has it).
 """
 
 from __future__ import annotations

@@ -14,6 +14,8 @@ import jax
 import numpy as np
 import pytest
 
+from _hlo import lapack_calls
+
 from mmpt_jax import metrics, rollout, scenarios
 
 HERE = Path(__file__).parent
@@ -128,3 +130,18 @@ def test_batch_equals_single_runs(common, ahead):
         alone = runner.run(scenarios.to_arrays(v, dims, n_wp), keys[i], CHUNK)
         np.testing.assert_allclose(together.state.x_B[i], alone.state.x_B, atol=1e-4)
         np.testing.assert_allclose(together.world.dyn_p[i], alone.world.dyn_p, atol=1e-5)
+
+
+def test_batched_closed_loop_makes_no_batched_lapack_call():
+    """A sweep's program (environments batched, parameters per environment, so
+    the MPC matrices are per environment) factorises one instance at a time:
+    a batched LAPACK call hangs two-device runs (docs/solver.md, "LAPACK calls")."""
+    sc = scenarios.get_scenario("paper")
+    batch = scenarios.batch_arrays([sc, sc.replace(seed=1)], scenarios.dims_for([sc]))
+    params, env0, w, x_B0, psi_B0 = batch
+    assert np.ndim(params.dt) == 1  # per-environment parameters
+    state = jax.vmap(rollout.start)(params, env0, w, x_B0, psi_B0)
+    keys = jax.random.split(jax.random.key(0), 2)
+    f = jax.vmap(lambda p, e, w_, s, k: rollout.rollout(p, e, w_, s, k, 2))
+    calls = lapack_calls(jax.jit(f).lower(params, env0, w, state, keys).as_text())
+    assert calls and all(batch == 0 for _, batch in calls), calls

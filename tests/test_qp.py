@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+
 from dataclasses import replace
 
 import jax
@@ -10,6 +11,8 @@ import numpy as np
 import osqp
 import pytest
 from scipy import sparse
+
+from _hlo import lapack_calls
 
 from mmpt_jax import bench_qp as bq
 from mmpt_jax import qp as Q
@@ -245,11 +248,13 @@ def _cholesky_shapes(jaxpr) -> list[tuple]:
 def test_shared_factorisation(dvb):
     """Shared P, A, l, u and batched q: one (n, n) Cholesky for the batch's
     ADMM (one per ρ stage); polishing factorises per instance: written out
-    batch last for n ≤ 16, a batched library Cholesky above."""
+    batch last for n ≤ 16, one library Cholesky per instance in a loop above
+    (never a batched one: see test_no_batched_lapack_call)."""
     fam, _ = dvb
     small = fam.take(16)
     P, A, l, u = (jnp.asarray(v) for v in (small.P, small.A, small.l[0], small.u[0]))
     stages = len(Q.Settings().rho_schedule)
+    counts = {}
     for polish in (False, True):
         s = Q.Settings(polish=polish)
         fn = jax.vmap(lambda q, s=s: Q.solve(Q.QP(P, q, A, l, u), s))
@@ -258,13 +263,67 @@ def test_shared_factorisation(dvb):
         batched = [sh for sh in shapes if len(sh) == 3]
         assert len(shared) >= stages  # the ρ rule's factor and one per stage
         n = shared[0][0]
-        big = polish and n > Q.POLISH_UNROLLED_N  # a library Cholesky per instance
-        assert batched == ([(16, n, n)] if big else [])
+        assert batched == []
+        counts[polish] = shapes.count((n, n))
+    big = n > Q.POLISH_UNROLLED_N  # polishing: a library Cholesky per instance and pass, looped
+    assert counts[True] == counts[False] + big * (1 + Q.POLISH_REFINE)
     # batched bounds: the shared branch exists (the cond picks it at run time)
     fn = jax.vmap(lambda q, l_, u_: Q.solve(Q.QP(P, q, A, l_, u_), Q.Settings(polish=False)))
     args = (jnp.asarray(small.q), jnp.asarray(small.l), jnp.asarray(small.u))
     shapes = _cholesky_shapes(jax.make_jaxpr(fn)(*args).jaxpr)
     assert any(len(s) == 2 for s in shapes)
+
+
+def test_no_batched_lapack_call(dvb):
+    """No compiled solve makes a batched LAPACK call (num_batch_dims > 0): those
+    wait inside XLA's CPU thread pool and hung two-device runs for good
+    (docs/solver.md, "LAPACK calls"). Per-instance P (per-instance ρ rule,
+    factorisations and convexity test), polishing above the written-out size,
+    the implicit gradient's KKT solve, and the unrolled gradient: each
+    batched by vmap, each making only unbatched calls, looped."""
+    fam, _ = dvb
+    small = fam.take(8)
+    n = small.P.shape[-1]
+    assert n > Q.POLISH_UNROLLED_N  # the polishing step's library path
+    P = jnp.asarray(small.P) + jnp.linspace(0.0, 0.1, 8)[:, None, None] * jnp.eye(n)
+    A, q, l, u = (jnp.asarray(v) for v in (small.A, small.q, small.l, small.u))
+    s = Q.Settings(iters=20, polish=True)
+    si = Q.Settings(iters=20, implicit_diff=True)
+    loss = lambda s_: lambda P_, q_: jnp.sum(Q.solve(Q.QP(P_, q_, A, l[0], u[0]), s_).x ** 2)
+    programs = {
+        "per-instance P, polished": jax.vmap(lambda P_, q_: Q.solve(Q.QP(P_, q_, A, l[0], u[0]), s).x),
+        "implicit gradient": jax.vmap(jax.grad(loss(si), argnums=(0, 1))),
+        "unrolled gradient": jax.vmap(jax.grad(loss(Q.Settings(iters=20)), argnums=(0, 1))),
+    }
+    for name, fn in programs.items():
+        calls = lapack_calls(jax.jit(fn).lower(P, q).as_text())
+        assert calls, name  # the programs do factorise
+        assert all(batch == 0 for _, batch in calls), (name, calls)
+
+
+def test_spd_solve_gradient_matches_finite_differences(x64):
+    """The factor-and-solve's own derivative rule (B̄ = K⁻¹Ḡ, K̄ = −B̄Xᵀ,
+    symmetrised) against central differences, in float64, alone and under
+    vmap, for a matrix and a vector right-hand side."""
+    rng = np.random.default_rng(3)
+    M = rng.standard_normal((3, 5, 5))
+    K = jnp.asarray(M @ np.swapaxes(M, 1, 2) + 5 * np.eye(5))
+    for B in (jnp.asarray(rng.standard_normal((3, 5, 4))), jnp.asarray(rng.standard_normal((3, 5)))):
+        W = jnp.asarray(rng.standard_normal(B.shape[1:]))
+        f = lambda K_, B_, W=W: jnp.sum(W * Q._spd_solve(K_, B_))
+        gK, gB = jax.grad(f, argnums=(0, 1))(K[0], B[0])
+        E = rng.standard_normal((5, 5))
+        E, F = jnp.asarray(E + E.T), jnp.asarray(rng.standard_normal(B.shape[1:]))
+        h = 1e-6
+        fd = (f(K[0] + h * E, B[0] + h * F) - f(K[0] - h * E, B[0] - h * F)) / (2 * h)
+        np.testing.assert_allclose(jnp.sum(gK * E) + jnp.sum(gB * F), fd, rtol=1e-6)
+        gKv, gBv = jax.vmap(jax.grad(f, argnums=(0, 1)))(K, B)
+        np.testing.assert_allclose(gKv[0], gK, rtol=1e-10)
+        np.testing.assert_allclose(gBv[0], gB, rtol=1e-10)
+        np.testing.assert_allclose(
+            jax.vmap(Q._spd_solve)(K, B)[1], np.linalg.solve(np.asarray(K[1]), np.asarray(B[1])),
+            rtol=1e-10,
+        )
 
 
 def test_jit_equals_eager_and_no_recompile(dvb):
