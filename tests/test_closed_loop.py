@@ -13,7 +13,6 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-
 from _hlo import lapack_calls
 
 from mmpt_jax import metrics, rollout, scenarios

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 from dataclasses import replace
 
 import jax
@@ -10,9 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import osqp
 import pytest
-from scipy import sparse
-
 from _hlo import lapack_calls
+from scipy import sparse
 
 from mmpt_jax import bench_qp as bq
 from mmpt_jax import qp as Q
@@ -291,7 +289,9 @@ def test_no_batched_lapack_call(dvb):
     si = Q.Settings(iters=20, implicit_diff=True)
     loss = lambda s_: lambda P_, q_: jnp.sum(Q.solve(Q.QP(P_, q_, A, l[0], u[0]), s_).x ** 2)
     programs = {
-        "per-instance P, polished": jax.vmap(lambda P_, q_: Q.solve(Q.QP(P_, q_, A, l[0], u[0]), s).x),
+        "per-instance P, polished": jax.vmap(
+            lambda P_, q_: Q.solve(Q.QP(P_, q_, A, l[0], u[0]), s).x
+        ),
         "implicit gradient": jax.vmap(jax.grad(loss(si), argnums=(0, 1))),
         "unrolled gradient": jax.vmap(jax.grad(loss(Q.Settings(iters=20)), argnums=(0, 1))),
     }
@@ -308,7 +308,10 @@ def test_spd_solve_gradient_matches_finite_differences(x64):
     rng = np.random.default_rng(3)
     M = rng.standard_normal((3, 5, 5))
     K = jnp.asarray(M @ np.swapaxes(M, 1, 2) + 5 * np.eye(5))
-    for B in (jnp.asarray(rng.standard_normal((3, 5, 4))), jnp.asarray(rng.standard_normal((3, 5)))):
+    for B in (
+        jnp.asarray(rng.standard_normal((3, 5, 4))),
+        jnp.asarray(rng.standard_normal((3, 5))),
+    ):
         W = jnp.asarray(rng.standard_normal(B.shape[1:]))
         f = lambda K_, B_, W=W: jnp.sum(W * Q._spd_solve(K_, B_))
         gK, gB = jax.grad(f, argnums=(0, 1))(K[0], B[0])
@@ -321,7 +324,8 @@ def test_spd_solve_gradient_matches_finite_differences(x64):
         np.testing.assert_allclose(gKv[0], gK, rtol=1e-10)
         np.testing.assert_allclose(gBv[0], gB, rtol=1e-10)
         np.testing.assert_allclose(
-            jax.vmap(Q._spd_solve)(K, B)[1], np.linalg.solve(np.asarray(K[1]), np.asarray(B[1])),
+            jax.vmap(Q._spd_solve)(K, B)[1],
+            np.linalg.solve(np.asarray(K[1]), np.asarray(B[1])),
             rtol=1e-10,
         )
 
