@@ -1082,6 +1082,10 @@ _solve_implicit.defvjp(_implicit_fwd, _implicit_bwd)
 def solve(qp: QP, settings: Settings = Settings(), warm_start: Solution | None = None) -> Solution:
     """Solve one QP with a fixed number of OSQP iterations (jit/vmap/grad safe).
 
+    Always one compiled program (``jax.jit``; inlined where the caller is
+    itself traced): called eagerly, the solver would otherwise run op by op,
+    compiling hundreds of tiny programs (docs/solver.md, "Batching").
+
     Returns ``z`` clipped to [l, u] and ``x`` clipped to the bounds of rows of A
     that have a single nonzero (pure box rows), so those bounds hold exactly.
     Under ``vmap`` with shared P, A and settings the KKT factorisation is
@@ -1089,6 +1093,11 @@ def solve(qp: QP, settings: Settings = Settings(), warm_start: Solution | None =
     Gradients: unrolled through the iterations (default) or, with
     ``Settings(implicit_diff=True)``, through the active-set KKT conditions.
     """
+    return _solve_jit(qp, settings, warm_start)
+
+
+@jax.jit
+def _solve_jit(qp: QP, settings: Settings, warm_start: Solution | None) -> Solution:
     s = jax.tree_util.tree_map(jnp.asarray, settings)
     n, m = qp.P.shape[-1], qp.A.shape[-2]
     dtype = jnp.result_type(qp.P, qp.q, qp.A, qp.l, qp.u)

@@ -343,7 +343,7 @@ def test_jit_equals_eager_and_no_recompile(dvb):
         qp = Q.QP(*map(jnp.asarray, fam.instance(i)))
         sol = jitted(qp)
     eager = Q.solve(qp)
-    np.testing.assert_allclose(sol.x, eager.x, atol=5e-5)  # float32 rounding, jit vs eager
+    np.testing.assert_allclose(sol.x, eager.x, atol=5e-5)  # inlined into run vs solve's own program
     assert len(traces) == 1
     # traced settings: a new ρ does not recompile either
     jitted_s = jax.jit(lambda qp, s: (traces.append(1), Q.solve(qp, s))[1])
