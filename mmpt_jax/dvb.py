@@ -320,12 +320,12 @@ def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
 
 
 def control_bounds(params: Params, f):
-    """Bounds on u_B(n): the SPEC's box, and |u_B + f| ≤ dvb_v_max per axis.
+    """Bounds on u_B(n): the box of docs/model.md §2.4, and |u_B + f| ≤ dvb_v_max per axis.
 
     The second keeps the executed DVB velocity within what the bases can
     follow (their control range is halved while the elbow field acts), so a
     strong field deflects the DVB rather than flinging it ahead of its team.
-    Both ends are clamped into the SPEC's box, so the bounds never cross and
+    Both ends are clamped into the box of docs/model.md §2.4, so the bounds never cross and
     never leave ±dvb_u_max: where the field alone exceeds the velocity limit
     by more than the control can take back (``|f| > dvb_u_max + dvb_v_max``),
     the control saturates at ±dvb_u_max against it (lo = hi) and the

@@ -1,5 +1,5 @@
 """Regional constraints and the decentralised formation MPC (paper §IV-C,
-SPEC §2.6–2.8).
+docs/model.md §2.6–2.8).
 
 Legend: at each formation-horizon step n the DVB rectangle DVB(n) (centre
 ``x_B(n)``, yaw ``psi_B(n)``, size ``l_B × w_B(n)``) is split into cells, one

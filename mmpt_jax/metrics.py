@@ -1,4 +1,4 @@
-"""Ground-truth safety and quality metrics of the closed loop (SPEC §3).
+"""Ground-truth safety and quality metrics of the closed loop (docs/model.md §3).
 
 Legend. After every step the *executed* geometry is judged, never the
 planner's beliefs: the payload footprint (ground projection of the hull
@@ -14,7 +14,7 @@ padded (robots, obstacles); every reduction masks them and returns ``+inf``
 where nothing real is left. Also: payload containment in the DVB rectangle
 ``l_B × w_B`` (the worst vertex's excess, m), IK reachability (wrist misses the
 grasp point), tracking error ``| ‖x_B − x_T‖ − d_des |`` (= ``‖x_B − x_Bd‖``,
-SPEC §2.1), target lost (``‖x_B − x_T‖ > d_des + 1 m``), joint speeds
+docs/model.md §2.1), target lost (``‖x_B − x_T‖ > d_des + 1 m``), joint speeds
 ``|wrap(Δθ)|/dt`` and each layer's QP status. The geometry is written here
 again on purpose, independently of the planner's own modules.
 

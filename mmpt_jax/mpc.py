@@ -1,6 +1,6 @@
-"""The condensed MPC QP shared by the DVB layer (SPEC §2.4) and the formation layer (§2.8).
+"""The condensed MPC QP shared by the DVB layer (docs/model.md §2.4) and the formation layer (§2.8).
 
-Legend (SPEC → code): the single-integrator model ``x(n+1) = x(n) + dt (u(n) + f(n))``
+Legend (docs/model.md → code): the single-integrator model ``x(n+1) = x(n) + dt (u(n) + f(n))``
 (A = I, B = dt I) for ``n = 0..N-1`` in the plane; ``U = [u(0)ₓ, u(0)ᵧ, u(1)ₓ, …]``
 the decision (2N,), ``F`` the external input (potential fields) stacked the same
 way, ``X = [x(1); …; x(N)]`` the predicted states; the states are eliminated
@@ -11,7 +11,7 @@ triangular of ``dt I₂`` blocks. The cost ``Σ w_u ‖u(n)‖² + w_x ‖x(n+1)
 the 2N state box rows (S), then optional half-planes ``lo ≤ aᵀ x(n+1) ≤ hi``
 (the regional constraints ``Reg_k(n+1) x ≤ b_k(n+1)``). P, S and the first 4N rows
 of A depend on the horizon and weights only; q, l, u (and half-plane rows) are
-per instance. ``N`` is the number of control steps (SPEC's ``u(0..H)`` is N = H + 1).
+per instance. ``N`` is the number of control steps (the model's ``u(0..H)`` is N = H + 1).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Planner-parameter files: what ``mmpt tune`` writes and ``--params FILE`` reads.
 
-A parameter file is TOML with one ``[planner]`` table of SPEC §4 names
+A parameter file is TOML with one ``[planner]`` table of docs/model.md names
 (``Params.names()``), checked exactly like a scenario's ``[planner]`` table;
 static dimensions (horizons, iteration counts) are not parameters and are
 refused. An optional ``[meta]`` table (who wrote it, from what) is kept for
@@ -64,7 +64,7 @@ def _value(v: float) -> str:
 
 
 def dumps(values: dict[str, float], meta: dict[str, Any] | None = None) -> str:
-    """A parameter file's text (only SPEC names, in ``Params.names()`` order)."""
+    """A parameter file's text (only parameter names, in ``Params.names()`` order)."""
     unknown = sorted(set(values) - set(Params.names()))
     if unknown:
         raise KeyError(f"unknown planner parameter(s): {', '.join(unknown)}")

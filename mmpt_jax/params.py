@@ -1,4 +1,4 @@
-"""Static dimensions and traced parameters of the planner (SPEC §4).
+"""Static dimensions and traced parameters of the planner (docs/model.md).
 
 Two groups, kept apart because JAX treats them differently:
 
@@ -8,7 +8,7 @@ Two groups, kept apart because JAX treats them differently:
   scalar array. Changing one never recompiles, and every one can be swept
   under ``vmap`` or differentiated.
 
-Names follow the SPEC table; ``Params.names()`` lists them, and
+Names follow the parameter table of docs/model.md; ``Params.names()`` lists them, and
 ``with_overrides`` accepts them (the scenario files' ``[planner]`` table).
 """
 
@@ -75,7 +75,7 @@ def _p(default: float, doc: str, lo: float, hi: float, open_lo=False, open_hi=Fa
 
 @dataclass(frozen=True)
 class Params:
-    """Every traced parameter, SPEC §4 defaults. All leaves are scalars.
+    """Every traced parameter, docs/model.md defaults. All leaves are scalars.
 
     ``dims`` rides along as a static (non-leaf) field, so that one object
     carries the whole configuration into ``plan_step``; two ``Params`` with

@@ -1,4 +1,4 @@
-"""Payload roll planning (paper §IV-B, eq. 9; SPEC §1, §2.5, decision D3).
+"""Payload roll planning (paper §IV-B, eq. 9; docs/model.md §1, §2.5, decision D3).
 
 Legend. The payload P is a convex body given by its hull vertices ``v_i``
 (``vertices``, (V, 3), padded, ``mask``) in the payload frame: x along the
@@ -527,7 +527,7 @@ def plan_roll(
     phi0, widths, l_B, vertices, mask, w1, w2, phi_max, omega_max, dt,
     iters: int, centre_offset=(0.0, 0.0),
 ):  # fmt: skip
-    """Plan the roll over H_p = len(widths) steps (SPEC §2.5). Unbatched; vmap outside.
+    """Plan the roll over H_p = len(widths) steps (docs/model.md §2.5). Unbatched; vmap outside.
 
     Args: phi0 the current roll (clipped into [0, phi_max]); widths (H_p,),
     ``widths[n] = w_B(n+1)``; l_B the DVB length; vertices (V, 3) and mask

@@ -1,4 +1,4 @@
-"""One planning step of the hierarchical planner (paper Fig. 3, SPEC §2).
+"""One planning step of the hierarchical planner (paper Fig. 3, docs/model.md).
 
 ``plan_step(params, env, state) -> (state, record)`` runs the four layers in
 the paper's order, for one environment:

@@ -1,7 +1,7 @@
-"""A plain NumPy / OSQP / SciPy re-implementation of one planning step (issue 3).
+"""A plain NumPy / OSQP / SciPy re-implementation of one planning step.
 
 ``reference_step(params, env, state) -> (state, record)`` computes what
-:func:`mmpt_jax.planner.plan_step` computes (SPEC §2, with the modelling
+:func:`mmpt_jax.planner.plan_step` computes (docs/model.md, with the modelling
 choices of ``docs/model.md`` and the module legends), written independently:
 one environment at a time, float64, for loops where natural, and general
 purpose solvers instead of the planner's fixed-iteration ones:
@@ -17,9 +17,9 @@ purpose solvers instead of the planner's fixed-iteration ones:
   controls are boxed per axis of the frame of the DVB's next yaw psi(1), and
   the region of a later step n, rotated by psi(n) − psi(1) in that frame, is
   replaced by the largest box of the same centre and aspect inside it
-  (``formation`` legend, ``body_frame_bounds``). The SPEC's workspace bound
+  (``formation`` legend, ``body_frame_bounds``). The workspace bound (docs/model.md §2.4)
   on the bases is kept (it is redundant when the DVB's holds). The DVB's
-  controls are limited per axis by the SPEC's box and by the executed
+  controls are limited per axis by the box of docs/model.md §2.4 and by the executed
   velocity ``|u_B(n) + f(n)| ≤ dvb_v_max`` (``dvb.control_bounds``; where
   the two cross, the control saturates at ±dvb_u_max against the field);
   a base's control range is halved
@@ -140,7 +140,7 @@ def bearing(v):
 
 
 def field_magnitude(d, d_min, d_max, F_max):
-    """SPEC §2.2 F(d): F_max below d_min, hyperbolic between, 0 above, clamped."""
+    """docs/model.md §2.2 F(d): F_max below d_min, hyperbolic between, 0 above, clamped."""
     if d < d_min:
         return F_max
     if d > d_max:
@@ -170,7 +170,7 @@ def payload_R(psi, phi):
 
 
 class Geometry:
-    """The team's derived geometry (SPEC §1, §2.3 D3, §2.6; docs/model.md)."""
+    """The team's derived geometry (docs/model.md D3, §2.6; docs/model.md)."""
 
     def __init__(self, p: dict, K_env: int, K_slots: int):
         L, W, T = p["payload_length"], p["payload_width"], p["payload_thickness"]
@@ -334,7 +334,7 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
 def dvb_control_bounds(p: dict, f):
     """Per-step, per-axis bounds (lo, hi) on the DVB's controls u_B(n).
 
-    |u_B| ≤ dvb_u_max (SPEC §2.4) and |u_B + f| ≤ dvb_v_max (the executed
+    |u_B| ≤ dvb_u_max (docs/model.md §2.4) and |u_B + f| ≤ dvb_v_max (the executed
     velocity). Where the field alone is too strong for both, the two
     intervals are disjoint, and the control saturates at the end of the box
     that opposes the field (lo = hi = ±dvb_u_max).
@@ -424,7 +424,7 @@ def safe_boxes(p: dict, env: dict, centres, rho, goal, lim):
 
 
 class _RollProblem:
-    """SPEC §2.5 as an NLP in omega(0..Hp-1); widths[n] = w_B(n+1)."""
+    """docs/model.md §2.5 as an NLP in omega(0..Hp-1); widths[n] = w_B(n+1)."""
 
     def __init__(self, geo: Geometry, p: dict, phi0, widths):
         self.geo, self.phi0, self.w = geo, phi0, np.asarray(widths, float)
@@ -504,7 +504,7 @@ def _track(phi0, targets, dt, om_max):
 
 
 def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None, sides=None):
-    """SPEC §2.5 by SLSQP from several starts. Returns phi (Hp+1,), omega (Hp,), info.
+    """docs/model.md §2.5 by SLSQP from several starts. Returns phi (Hp+1,), omega (Hp,), info.
 
     A vertex within ROLL_TOL of the DVB edge counts as inside (as in the
     planner: a level payload on a full-width DVB fits). ``fits`` (Hp,) of
@@ -612,7 +612,7 @@ def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None,
 
 
 def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H, r_arm=0.0):
-    """SPEC §2.2–2.3 over n = 0..H, one step after the other (docs/model.md).
+    """docs/model.md over n = 0..H, one step after the other (docs/model.md).
 
     At step n the system's radius for the repulsive fields is
     ``max(r_B(n), arm_reach_fields · r_arm)``, r_arm the arms' reach
@@ -706,7 +706,7 @@ def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H, r_a
 
 
 def elbow_field(p: dict, elbows, mask):
-    """SPEC §2.7: Σ_{j≠k} F(‖m3_k − m3_j‖) β_kj, clamped to 0.5‖(u_max, u_max)‖."""
+    """docs/model.md §2.7: Σ_{j≠k} F(‖m3_k − m3_j‖) β_kj, clamped to 0.5‖(u_max, u_max)‖."""
     K = len(mask)
     f = np.zeros((K, 2))
     d_min, d_max = 2.0 * p["link_radius"], max(p["l2"], p["l3"])
@@ -784,7 +784,7 @@ def _nearer(a, alt, prev):
 
 
 def inverse_kinematics(*args, **kwargs):
-    """SPEC §2.9 closed form; returns (theta (6,), reachable):
+    """docs/model.md §2.9 closed form; returns (theta (6,), reachable):
     :func:`inverse_kinematics_wrist` without the wrist's orientation error."""
     theta, reachable, _ = inverse_kinematics_wrist(*args, **kwargs)
     return theta, reachable
@@ -830,9 +830,9 @@ def inverse_kinematics_wrist(
     theta6_prev=None,
     wrist_step=None,
 ):
-    """SPEC §2.9 closed form; returns (theta (6,), reachable, wrist_error).
+    """docs/model.md §2.9 closed form; returns (theta (6,), reachable, wrist_error).
 
-    Without previous angles: θ1 faces g (the SPEC formula) and θ4 is the
+    Without previous angles: θ1 faces g (the formula of docs/model.md §2.9) and θ4 is the
     spherical angle of the approach in the forearm frame (θ5 ∈ [0, π]). With
     ``theta1_prev`` the arm plane keeps its orientation: θ1 is whichever of
     the azimuth of g and its opposite (then the reach in the plane is
@@ -992,7 +992,7 @@ def _np(x):
 
 
 def reference_step(params: Params, env: Env, state: State, roll=None, box=None, dvb_x=None):
-    """One planning step (SPEC §2), plainly. Unbatched; returns (State, record dict).
+    """One planning step (docs/model.md), plainly. Unbatched; returns (State, record dict).
 
     ``roll``: optional ``(phi (Hp+1,), omega (Hp,))`` used instead of planning
     the roll, so that a test can check the later layers on the same roll.

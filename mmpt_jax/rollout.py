@@ -1,4 +1,4 @@
-"""The closed loop (SPEC §3): the planner drives the world, the world is judged
+"""The closed loop (docs/model.md §3): the planner drives the world, the world is judged
 by its geometry.
 
 One rollout is a ``lax.scan`` of (perceive, plan, world update, metrics) over a

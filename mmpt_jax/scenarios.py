@@ -1,14 +1,14 @@
-"""Scenarios of the closed loop: files, the paper's run, random variants (SPEC §1, §3, §5).
+"""Scenarios of the closed loop: files, the paper's run, random variants (docs/model.md).
 
 Legend. A :class:`Scenario` is a plain description (Python / NumPy, never
 traced): K robots under an ``L × W × T`` payload at height ``h_P``, the DVB's
 start centroid ``x_B0`` (default: ``d_des`` behind the first waypoint along the
-first path segment, SPEC §2.1) and yaw ``psi_B0`` (towards the first
+first path segment, docs/model.md §2.1) and yaw ``psi_B0`` (towards the first
 waypoint), the target's waypoints and speed, static obstacles (centre,
 radius), dynamic obstacles (position, velocity, radius, motion model), planner
 overrides by their documented names (``Params.names()`` and the horizons /
 iteration counts of ``Dims``), and steps, ``dt`` and seed. :func:`validate`
-applies the SPEC §1 geometry check (every grasp point reachable from its cell
+applies the docs/model.md §1 geometry check (every grasp point reachable from its cell
 and the payload's underside above the base tops over the whole roll range,
 ``phi_max`` reduced where needed) and refuses anything else wrong with one
 line naming the key (:class:`ScenarioError`). :func:`to_arrays` turns a
@@ -75,7 +75,7 @@ class DynamicObstacle:
 
 @dataclass(frozen=True)
 class Scenario:
-    """One closed-loop run, as written in a scenario file (SPEC §3).
+    """One closed-loop run, as written in a scenario file (docs/model.md §3).
 
     ``phi_max_effective`` and ``notes`` are filled in by :func:`validate`.
     """
@@ -104,7 +104,7 @@ class Scenario:
 
 @dataclass(frozen=True)
 class Geometry:
-    """The scenario's derived limits (SPEC §1, §2.1, D3)."""
+    """The scenario's derived limits (docs/model.md §1, §2.1, D3)."""
 
     phi_max: float  # effective roll limit (rad)
     phi_max_requested: float
@@ -134,7 +134,7 @@ def scenario_params(sc: Scenario, dims: Dims | None = None) -> Params:
 
 
 def cell_layout(K: int, L: float, W: float):
-    """SPEC §2.6 / system.cell_layout: (rows, cols, col[k], row[k])."""
+    """docs/model.md §2.6 / system.cell_layout: (rows, cols, col[k], row[k])."""
     cols2 = math.ceil(K / 2)
     one_row = min(L / K, W) > min(L / cols2, W / 2)
     k = np.arange(K)
@@ -177,7 +177,7 @@ def _hold_problem(p: Params, K: int, phi: float) -> str | None:
 
 
 def geometry(sc: Scenario) -> Geometry:
-    """The SPEC §1 check: the largest roll limit the arms can hold, or a refusal."""
+    """The docs/model.md §1 check: the largest roll limit the arms can hold, or a refusal."""
     planner = tuple(sorted(sc.planner.items()))
     return _geometry(sc.robots, tuple(sc.payload_size), sc.payload_height, planner)
 
@@ -245,7 +245,7 @@ def start_pose(sc: Scenario, d_des: float | None = None) -> tuple[np.ndarray, fl
     return x0, float(math.atan2(d[1], d[0])) if np.hypot(*d) > 1e-9 else 0.0
 
 
-# --- parsing (TOML, issue 4's format) -------------------------------------------
+# --- parsing (TOML, the format of docs/model.md §3) -------------------------------------------
 
 
 def _waypoints(v: Any) -> tuple[tuple[float, float], ...]:
@@ -415,7 +415,7 @@ def validate(sc: Scenario) -> Scenario:
 
 
 def paper_scenario() -> Scenario:
-    """The paper's headline run (SPEC §5): K = 6, 3 × 3 × 0.1 m payload, a gate of
+    """The paper's headline run (docs/model.md): K = 6, 3 × 3 × 0.1 m payload, a gate of
     two obstacles, a third on the inside of a sharp left turn, four
     randomly walking obstacles, target at 0.4 m/s (≈ 29 m of path)."""
     rw = lambda p, v: DynamicObstacle(p, v, 0.4, "random_walk")

@@ -2,7 +2,7 @@
 in closed loop and write its summary, trajectory and pictures.
 
 Outputs in ``--out`` (default ``results/simulate/<name>``): ``summary.json``
-(SPEC §3 metrics; with ``--batch``, distributions over environments),
+(docs/model.md §3 metrics; with ``--batch``, distributions over environments),
 ``trajectory.npz`` (every field of the executed state, world, metrics and,
 for a single run, the planner's record, flattened as ``group.field``) and the
 pictures of :mod:`mmpt_jax.plots`. Every file is written atomically.

@@ -1,4 +1,4 @@
-"""The system's derived geometry (paper §III, SPEC §1, §2.3 and decision D3).
+"""The system's derived geometry (paper §III, docs/model.md and decision D3).
 
 Everything here follows from the traced parameters and the environment's
 robot count, so it is recomputed (cheaply) inside the jitted step and stays
@@ -7,7 +7,7 @@ differentiable:
 * the payload hull (``vertices`` in the payload frame: x along the length L,
   y along the width W, z up) and the grasp points ``grasp`` (on the
   underside, above the centre of each robot's cell at full width);
-* the cell layout (SPEC §2.6): ``n_rows`` across the width (2, or 1 when one
+* the cell layout (docs/model.md §2.6): ``n_rows`` across the width (2, or 1 when one
   row gives the larger smallest cell side) and ``n_cols`` along the length;
   robot k sits in column ``col[k]``, row ``row[k]``;
 * the DVB limits (D3): ``l_B = L``, ``w_max = W``, ``w_min`` = the larger of
@@ -66,12 +66,12 @@ class System:
 
 
 def half_diagonal(l_B, w_B):
-    """r_B = ½‖[l_B, w_B]‖ (SPEC §2.3)."""
+    """r_B = ½‖[l_B, w_B]‖ (docs/model.md)."""
     return 0.5 * jnp.sqrt(l_B**2 + w_B**2)
 
 
 def cell_layout(n_robots, L, W, k_max: int):
-    """Rows, columns and each slot's (col, row, outboard side), SPEC §2.6.
+    """Rows, columns and each slot's (col, row, outboard side), docs/model.md §2.6.
 
     Two rows across the width and ⌈K/2⌉ columns, unless one row of K cells
     gives the larger smallest cell side (ties go to two rows). Slot k of two
@@ -88,7 +88,7 @@ def cell_layout(n_robots, L, W, k_max: int):
     col = jnp.where(one_row, k, jnp.floor(k / 2.0))
     row = jnp.where(one_row, 0.0, k % 2.0)
     # Which side of its grasp point a base keeps to (away from the shoulder
-    # singularity, SPEC §2.6): outboard for two rows, alternating for one.
+    # singularity, docs/model.md §2.6): outboard for two rows, alternating for one.
     outboard = jnp.where(one_row, 1.0 - 2.0 * (k % 2.0), 1.0 - 2.0 * row)
     return n_rows, n_cols, col, row, outboard
 

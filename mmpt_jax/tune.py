@@ -1,5 +1,5 @@
 """``mmpt tune CONFIG``: tune the planner's weights by gradient descent through
-the closed loop (issue 6; see ``docs/tuning.md``).
+the closed loop (see ``docs/tuning.md``).
 
 A config (TOML) names a base scenario and how to randomise it, the parameters
 to tune, the optimiser and the loss weights::

@@ -2,11 +2,11 @@
 differences with bootstrap intervals, the report and the loss curve.
 
 Legend. A *before/after* comparison runs the same held-out scenarios (same
-obstacles, same world PRNG keys) with the SPEC defaults and with the tuned
+obstacles, same world PRNG keys) with the default parameters and with the tuned
 parameters; every quantity is a per-environment value, and its change is the
 mean of the paired differences ``after − before`` with a 95 % percentile
 bootstrap interval over environments (``BOOTSTRAP`` resamples, fixed seed).
-*success*: no collision of any type (SPEC §3), the target never lost and
+*success*: no collision of any type (docs/model.md §3), the target never lost and
 every step finite (``metrics.success``: a NaN counts as a failure);
 *collisions*: collision steps summed over the types; *clearance*: the
 smallest clearance of the run (m); *tracking*: mean ``‖x_B − x_Bd‖`` (m);

@@ -1,6 +1,6 @@
 """The planner's data: scenario data, the scan carry and the per-step record.
 
-Legend (paper §III–IV, SPEC §1–2): ``x_B``, ``psi_B``, ``w_B``, ``r_B`` are the
+Legend (paper §III–IV, docs/model.md): ``x_B``, ``psi_B``, ``w_B``, ``r_B`` are the
 DVB centroid, yaw, width and half-diagonal scale; ``phi`` the payload roll;
 ``x_k``, ``psi_k``, ``theta_k`` robot k's base position, yaw and six joint
 angles; ``g_k`` its grasp point; ``m3_k`` its elbow. Robots and obstacles are

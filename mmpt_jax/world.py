@@ -1,4 +1,4 @@
-"""The world around the planner: the walking target and the moving obstacles (SPEC §3).
+"""The world around the planner: the walking target and the moving obstacles (docs/model.md §3).
 
 Legend. The target ``x_T`` (a person) walks a polyline of waypoints at a
 constant ``target_speed`` and stops at the last one; ``wp_index`` is the
