@@ -316,6 +316,7 @@ class FakeInfo(NamedTuple):
 class FakeDVB(NamedTuple):
     u: Any
     info: Any
+    fallback: Any = None  # absent: metrics read no fallback
 
 
 class FakeRecord(NamedTuple):
@@ -325,6 +326,8 @@ class FakeRecord(NamedTuple):
     u_k: Any
     f_k: Any
     reachable: Any
+    regions: Any = None  # absent: metrics read no regions or fallbacks
+    form_fallback: Any = None
 
 
 class FakeState(NamedTuple):
@@ -565,31 +568,14 @@ class FakeRegions(NamedTuple):
     ok: Any
 
 
-class FakeRecordFull(NamedTuple):
-    dvb: Any
-    roll_info: Any
-    form_info: Any
-    u_k: Any
-    f_k: Any
-    reachable: Any
-    regions: Any
-    form_fallback: Any
-
-
-class FakeDVBFull(NamedTuple):
-    u: Any
-    info: Any
-    fallback: Any
-
-
 def test_step_metrics_read_the_fallbacks_and_the_regions():
     sys, new = _held_state()
     env = make_env(Dims(k_max=3, n_static=1, n_dynamic=1), (5.0, 0.0), 2)
     r = _record()
     ok = jnp.ones((3, 3), bool).at[1, 0].set(False).at[0, 2].set(False).at[2, 0].set(False)
-    rec = FakeRecordFull(
-        FakeDVBFull(r.dvb.u, r.dvb.info, jnp.int32(1)),
-        *r[1:],
+    rec = FakeRecord(
+        FakeDVB(r.dvb.u, r.dvb.info, jnp.int32(1)),
+        *r[1:6],
         FakeRegions(ok),
         jnp.array([0, 2, 1], jnp.int32),
     )
