@@ -48,7 +48,7 @@ class DVBPlan:
     | w       | (H+2,)   | w_B(0..H+1)                                    |
     | r       | (H+2,)   | r_B(0..H+1)                                    |
     | psi     | (H+2,)   | predicted yaw psi_B(0..H+1)                    |
-    | box_lo, box_hi | (H+1, 2) | the state bounds of x_B(1..H+1) (safe boxes) |
+    | box_lo, box_hi | (H+1, D) | bounds of e_a·x_B(1..H+1) (safe regions; D normals) |
     | info    | qp.Info  | the DVB QP's solver info                       |
     | fallback | () int32 | FALLBACK_NONE / _LEAST_VIOLATION / _ZERO: what u is |
     """
@@ -246,56 +246,98 @@ def yaw_step(params: Params, psi, psi_TB):
     return jnp.clip(params.yaw_gain * safe.wrap(psi_TB - psi), -lim, lim)
 
 
-def safe_boxes(params: Params, env: Env, centres, rho, goal, x_lo, x_hi):
-    """Per-step boxes for the centroid that keep the system off the static obstacles.
+def safe_normals(n_dirs: int, dtype=jnp.float32):
+    """The safe region's fixed unit normals (n_dirs, 2), at angles kπ/n_dirs:
+    row 0 is the x axis, row n_dirs/2 the y axis (docs/model.md, "Static
+    obstacles as constraints")."""
+    angle = jnp.arange(n_dirs, dtype=dtype) * (jnp.pi / n_dirs)
+    return (
+        jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+        .at[n_dirs // 2]
+        .set(jnp.asarray([0.0, 1.0], dtype))
+    )
+
+
+def safe_obstacles(params: Params, env: Env, n_steps: int):
+    """The obstacles that bound the safe region at the QP's states x_B(1..N):
+    centres (N, M, 2), radii (M,), mask (M,). The static obstacles, and with
+    ``safe_dynamic`` on the moving ones at their constant-velocity forecast
+    for the time of x_B(n+1)."""
+    dtype = env.static_c.dtype
+    t = (jnp.arange(n_steps, dtype=dtype) + 1.0) * params.dt
+    moving = env.dyn_p[None] + t[:, None, None] * env.dyn_v[None]  # (N, Md, 2)
+    still = jnp.broadcast_to(env.static_c[None], (n_steps,) + env.static_c.shape)
+    centres = jnp.concatenate([still, moving], axis=1)
+    radii = jnp.concatenate([env.static_r, env.dyn_r])
+    mask = jnp.concatenate([env.static_mask, env.dyn_mask & (params.safe_dynamic > 0.5)])
+    return centres, radii, mask
+
+
+def safe_region(params: Params, env: Env, centres, rho, goal, x_lo, x_hi, n_dirs: int = 2):
+    """Per-step convex regions for the centroid that keep the system off the obstacles.
 
     ``centres`` (N, 2): the previous plan's positions for the same times as the
     QP's states x_B(1..N); ``rho`` (N,): the system's radius at those steps
-    (``max(r_B(n), r_arm)``); ``goal`` (2,): where the DVB heads (the target).
-    Obstacle i, with inflated radius ``R_i = rho + radius_i + obstacle_margin``,
-    cuts the box along one world axis, at ``S_i ∓ R_i``: every point of the box
-    then keeps a distance ≥ R_i from S_i along that axis, so ≥ R_i in the
-    plane. Of the two axes, those whose cut keeps the centre are candidates,
-    and the one that leaves more of the segment from the centre towards the
-    goal is taken (so a gate's obstacles cut sideways, not across the way
-    through). Where neither axis keeps the centre (the system is already
-    within R_i of the obstacle along both), the box is cut at the centre
-    itself along the axis of larger separation: no closer along that axis.
-    Every cut keeps the centre, so the box is never empty; the boxes are plain
-    state bounds, so the QP's A (and its factorisation) stays shared
-    (docs/model.md, "Static obstacles as constraints").
+    (``max(r_B(n), r_arm)``); ``goal`` (2,): where the DVB heads (the target);
+    ``n_dirs`` the number of fixed normals e_a (:func:`safe_normals`).
+    Returns lo, hi (N, n_dirs): region n is ``lo[n, a] ≤ e_a·x ≤ hi[n, a]``.
+
+    Obstacle i (:func:`safe_obstacles`), with inflated radius ``R_i = rho +
+    radius_i + obstacle_margin``, cuts the region along one normal, at
+    ``e_a·S_i ∓ R_i``: every point of the region then keeps a distance ≥ R_i
+    from S_i along e_a, so ≥ R_i in the plane. Of the normals, those whose cut
+    keeps the centre are candidates, and the one that leaves more of the
+    segment from the centre towards the goal is taken (so a gate's obstacles
+    cut sideways, not across the way through; ties go to the lower index, x
+    before y). Where no normal keeps the centre (the system is already within
+    R_i of the obstacle along all of them), the region is cut at the centre
+    itself along the normal of largest separation: no closer along it. Every
+    cut keeps the centre, so the region is never empty. The normals are
+    fixed, so the QP's A (and its factorisation) stays shared; with two
+    normals the region is a box of plain state bounds (docs/model.md, "Static
+    obstacles as constraints").
     """
-    R = rho[:, None] + env.static_r[None, :] + params.obstacle_margin  # (N, M)
+    E = safe_normals(n_dirs, centres.dtype)  # (D, 2)
+    obs, radii, mask = safe_obstacles(params, env, centres.shape[0])  # (N, M, 2)
+    R = (rho[:, None] + radii[None, :] + params.obstacle_margin)[..., None]  # (N, M, 1)
     c = centres[:, None, :]  # (N, 1, 2)
-    S = env.static_c[None, :, :]  # (1, M, 2)
-    delta = S - c
-    plus = delta > 0.0  # the obstacle lies on the + side of the centre, per axis
-    bound = jnp.where(plus, S - R[..., None], S + R[..., None])  # (N, M, 2)
-    keeps = jnp.abs(delta) >= R[..., None]
+    if n_dirs == 2:  # the box: e_a·v is v itself (fewer kernels in the step)
+        proj = lambda v: jnp.broadcast_to(v, v.shape[:-1] + (2,))
+    else:
+        proj = lambda v: v[..., 0:1] * E[:, 0] + v[..., 1:2] * E[:, 1]  # exact for the axes
+    pc, pS, pg = proj(c), proj(obs), proj(goal)  # (N, 1, D), (N, M, D), (D,)
+    delta = pS - pc
+    plus = delta > 0.0  # the obstacle lies on the + side of the centre along e_a
+    bound = jnp.where(plus, pS - R, pS + R)  # (N, M, D)
+    keeps = jnp.abs(delta) >= R
     # share of the segment centre -> goal on the kept side of each cut
-    to_goal = goal - c
-    crossing = jnp.where(plus, goal > bound, goal < bound)
+    to_goal = pg - pc
+    crossing = jnp.where(plus, pg > bound, pg < bound)
     share = jnp.where(
-        crossing, safe.divide(bound - c, jnp.where(jnp.abs(to_goal) > 1e-9, to_goal, 1e-9)), 1.0
+        crossing, safe.divide(bound - pc, jnp.where(jnp.abs(to_goal) > 1e-9, to_goal, 1e-9)), 1.0
     )
     # candidates score their share in [0, 1]; the others -2 + (a share of the
     # separation), so that of two non-candidates the larger separation wins
     score = jnp.where(keeps, share, -2.0 + jnp.abs(delta) / (1.0 + jnp.abs(delta)))
-    use_x = score[..., 0] >= score[..., 1]
-    bound = jnp.where(keeps, bound, c)
+    if n_dirs == 2:
+        choice = (score[..., 1] > score[..., 0]).astype(jnp.int32)  # (N, M); ties: x
+    else:
+        choice = jnp.argmax(score, axis=-1)  # (N, M); ties: the lower index
+    bound = jnp.where(keeps, bound, pc)
     big = jnp.asarray(jnp.inf, centres.dtype)
-    real = env.static_mask[None, :]
-
-    def cut(sel, a):
-        use = sel & real
-        hi = jnp.min(jnp.where(use & plus[..., a], bound[..., a], big), axis=1)
-        lo = jnp.max(jnp.where(use & ~plus[..., a], bound[..., a], -big), axis=1)
-        return lo, hi
-
-    lo_x, hi_x = cut(use_x, 0)
-    lo_y, hi_y = cut(~use_x, 1)
-    lo = jnp.maximum(jnp.stack([lo_x, lo_y], axis=-1), x_lo)
-    hi = jnp.minimum(jnp.stack([hi_x, hi_y], axis=-1), x_hi)
+    real = mask[None, :]
+    lo, hi = [], []
+    for a in range(n_dirs):
+        use = (choice == a) & real
+        hi.append(jnp.min(jnp.where(use & plus[..., a], bound[..., a], big), axis=1))
+        lo.append(jnp.max(jnp.where(use & ~plus[..., a], bound[..., a], -big), axis=1))
+    lo, hi = jnp.stack(lo, axis=-1), jnp.stack(hi, axis=-1)
+    if n_dirs == 2:
+        lo, hi = jnp.maximum(lo, x_lo), jnp.minimum(hi, x_hi)
+    else:
+        axes = jnp.zeros(n_dirs, bool).at[0].set(True).at[n_dirs // 2].set(True)
+        lo = jnp.where(axes, jnp.maximum(lo, x_lo), lo)
+        hi = jnp.where(axes, jnp.minimum(hi, x_hi), hi)
     return lo, jnp.maximum(hi, lo)
 
 
@@ -307,16 +349,27 @@ def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
 
     The centroid's bounds are the workspace shrunk by ``margin`` (the planner
     passes r_max, so that the whole DVB, and with it every base's region,
-    stays inside the workspace), intersected with ``box`` (per-step lo, hi
-    (H+1, 2), :func:`safe_boxes`) where given.
+    stays inside the workspace), intersected with ``box`` where given: the
+    safe region's per-step lo, hi (H+1, D) along the D fixed normals
+    (:func:`safe_region`); the two axes are state bounds, the other normals
+    half-plane rows.
     """
     n = H + 1
     m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
     ref = jnp.broadcast_to(x_Bd, (n, 2))
     ws = params.workspace - margin
     u_lo, u_hi = control_bounds(params, f)
-    x_lo, x_hi = (-ws, ws) if box is None else box
-    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, x_lo, x_hi)
+    if box is None:
+        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, -ws, ws)
+    lo, hi = box
+    D = lo.shape[-1]
+    axes = jnp.asarray([0, D // 2])
+    if D == 2:
+        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo, hi)
+    others = jnp.asarray([a for a in range(D) if a not in (0, D // 2)])
+    normals = jnp.broadcast_to(safe_normals(D, f.dtype)[others], (n, D - 2, 2))
+    rows = (normals, lo[:, others], hi[:, others])
+    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo[:, axes], hi[:, axes], rows)
 
 
 def control_bounds(params: Params, f):
@@ -384,7 +437,8 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)
     r = half_diagonal(sys.l_B, w)
-    box_lo, box_hi = (jnp.broadcast_to(b, (H + 1, 2)) for b in box)
+    D = params.dims.safe_directions
+    box_lo, box_hi = (jnp.broadcast_to(b, (H + 1, D)) for b in box)
     plan = DVBPlan(
         x_Bd,
         x_ref,
@@ -420,14 +474,23 @@ def references(params: Params, sys: System, x_Bd, x_T, x_plan):
 
 
 def plan_boxes(params: Params, sys: System, env: Env, x_plan, w, r_arm):
-    """The safe boxes of x_B(1..H+1) around the previous plan (:func:`safe_boxes`),
-    or the workspace alone where ``params.safe_box`` is off (the paper)."""
+    """The safe regions of x_B(1..H+1) around the previous plan (:func:`safe_region`,
+    (H+1, D) each), or the workspace alone (±inf along the diagonal normals)
+    where ``params.safe_box`` is off (the paper)."""
+    D = params.dims.safe_directions
+    n = x_plan.shape[0]
     ws = params.workspace - sys.r_max
-    centres = jnp.concatenate([x_plan[1:], x_plan[-1:]])
-    rho = jnp.maximum(half_diagonal(sys.l_B, w[1:]), params.arm_reach_fields * r_arm)
-    lo, hi = safe_boxes(params, env, centres, rho, env.target, -ws, ws)
-    on = params.safe_box > 0.5
-    return jnp.where(on, lo, -ws), jnp.where(on, hi, ws)
+    axes = jnp.zeros(D, bool).at[0].set(True).at[D // 2].set(True)
+    lim = jnp.broadcast_to(jnp.where(axes, ws, jnp.inf), (n, D))
+
+    def region(_):
+        centres = jnp.concatenate([x_plan[1:], x_plan[-1:]])
+        rho = jnp.maximum(half_diagonal(sys.l_B, w[1:]), params.arm_reach_fields * r_arm)
+        return safe_region(params, env, centres, rho, env.target, -ws, ws, D)
+
+    # a cond, so that a step with the regions off does not build them (under
+    # vmap with per-environment parameters it becomes a select of both)
+    return jax.lax.cond(params.safe_box > 0.5, region, lambda _: (-lim, lim), None)
 
 
 def execute_dvb(params: Params, state: State, plan: DVBPlan):

@@ -35,6 +35,10 @@ class Dims:
     dvb_iters: int = 30  # ADMM iterations of the DVB QP (docs/solver.md)
     formation_iters: int = 50  # ADMM iterations of each robot's QP (docs/solver.md)
     roll_iters: int = 60  # projected-gradient iterations of the roll
+    # fixed normals of the DVB's safe region (``safe_box``), at angles kπ/n: 2 =
+    # a box along the world axes, 4 = an octagon, ... (docs/model.md, "Static
+    # obstacles as constraints"); each pair beyond the axes adds H+1 QP rows
+    safe_directions: int = 2
 
     # The largest value of each: beyond them a program's arrays or loops outgrow
     # one machine (docs/model.md, "Valid input").
@@ -48,6 +52,7 @@ class Dims:
         "dvb_iters": 10_000,
         "formation_iters": 10_000,
         "roll_iters": 10_000,
+        "safe_directions": 16,
     }
 
     def __post_init__(self):
@@ -57,6 +62,11 @@ class Dims:
                 raise ValueError(f"Dims.{f.name} must be a positive integer, got {v!r}")
             if v > self.LIMITS[f.name]:
                 raise ValueError(f"Dims.{f.name} must be at most {self.LIMITS[f.name]}, got {v}")
+        if self.safe_directions % 2:
+            raise ValueError(
+                f"Dims.safe_directions must be even (2 = a box, 4 = an octagon), "
+                f"got {self.safe_directions}"
+            )
         if self.k_max < 2:
             raise ValueError(f"Dims.k_max must be at least 2, got {self.k_max}")
         if not self.payload_horizon <= self.horizon:
@@ -94,12 +104,19 @@ class Params:
     workspace: float = _p(30.0, "workspace half-size: [-w, w]^2 (m)", 0.0, 1e4, True)
     safe_box: float = _p(
         0.0,
-        "static obstacles as hard state bounds (a safe box per step) in the DVB QP (1); 0 = paper",
+        "obstacles as hard bounds on the DVB QP's states (a safe region per step) (1); 0 = paper",
+        0.0,
+        1.0,
+    )
+    safe_dynamic: float = _p(
+        0.0,
+        "with safe_box: moving obstacles (at their forecast) bound the safe region too (1); "
+        "0 = static only",
         0.0,
         1.0,
     )
     obstacle_margin: float = _p(
-        0.1, "safe-box clearance margin beyond the system's radius (m)", 0.0, 10.0
+        0.1, "safe-region clearance margin beyond the system's radius (m)", 0.0, 10.0
     )
     position_gain: float = _p(1.0, "executed DVB position P-gain (1/step)", 0.0, 1.0, True)
     yaw_gain: float = _p(0.5, "executed DVB yaw P-gain (1/step)", 0.0, 1.0, True)

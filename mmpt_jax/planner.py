@@ -287,7 +287,7 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
         psi_k=psi_k,
         theta=theta,
         elbows=elbows,
-        dvb_warm=_zero_warm(2 * n_dvb, 4 * n_dvb, dtype),
+        dvb_warm=_zero_warm(2 * n_dvb, (2 + d.safe_directions) * n_dvb, dtype),
         form_warm=jax.vmap(lambda _: _zero_warm(2 * n_form, 4 * n_form, dtype))(jnp.arange(K)),
         step=jnp.zeros((), jnp.int32),
     )

@@ -65,9 +65,11 @@ value, the paper's reading one of its values) are followed as well:
   paper's total field; 0: the obstacles alone, the target among them).
 * Static obstacles as constraints (docs/model.md, same name): with
   ``safe_box`` on (> 0.5) the DVB QP's states are bounded by per-step
-  boxes (:func:`safe_boxes`) around the previous plan, each obstacle
-  removing a half plane along one world axis so that the system's disc
-  plus ``obstacle_margin`` stays clear of it; off, the workspace alone.
+  regions (:func:`safe_region`) around the previous plan, each obstacle
+  (static, and with ``safe_dynamic`` on moving ones at their forecast)
+  removing a half plane across one of ``Dims.safe_directions`` fixed
+  normals so that the system's disc plus ``obstacle_margin`` stays clear of
+  it; off, the workspace alone.
 * Kinematics (docs/model.md, "Kinematics"): θ4 and θ6 move at most
   ``wrist_rate_max · dt`` per step towards their exact values, θ5 is the
   approach direction's polar angle in the limited θ4's plane, and the
@@ -357,66 +359,86 @@ def rollout(x0, u, f, dt):
     return x0[None, :] + dt * np.cumsum(u + f, axis=0)
 
 
-def safe_boxes(p: dict, env: dict, centres, rho, goal, lim):
-    """Per-step boxes (lo, hi), each (N, 2), for the DVB centroid that keep the
-    system clear of the static obstacles (docs/model.md, "Static obstacles as
-    constraints"), within the square |x| ≤ ``lim`` per axis.
+def safe_normals(n_dirs: int) -> np.ndarray:
+    """The safe region's fixed unit normals (n_dirs, 2) at angles kπ/n_dirs:
+    row 0 the x axis, row n_dirs/2 exactly the y axis."""
+    out = np.array(
+        [[math.cos(k * math.pi / n_dirs), math.sin(k * math.pi / n_dirs)] for k in range(n_dirs)]
+    )
+    out[n_dirs // 2] = (0.0, 1.0)
+    return out
 
-    Box n is built around ``centres[n]`` (the previous plan at the time of
+
+def safe_region(p: dict, env: dict, centres, rho, goal, lim, n_dirs: int = 2):
+    """Per-step convex regions (lo, hi), each (N, n_dirs), for the DVB centroid
+    that keep the system clear of the obstacles (docs/model.md, "Static
+    obstacles as constraints"): region n is ``lo[n, a] ≤ e_a·x ≤ hi[n, a]``
+    along the fixed normals e_a (:func:`safe_normals`), within |x| ≤ ``lim``
+    along the two axes.
+
+    Region n is built around ``centres[n]`` (the previous plan at the time of
     the QP's state x_B(n+1)) for a system of radius ``rho[n]``. Every real
-    static obstacle, with its clearance ``R = rho[n] + radius + obstacle_margin``,
-    removes from the box a half plane along one world axis: the side of the
-    line ``S_a − R`` (obstacle on the + side of the centre along axis a) or
-    ``S_a + R`` (on the − side) that holds the obstacle; what remains is at
-    least R from the obstacle's centre along that axis, hence in the plane.
-    An axis qualifies if its line leaves the centre in the box (the centre is
-    at least R from the obstacle along it); of qualifying axes the one whose
-    line lets the centre get further along the straight way to ``goal`` is
-    used (the whole way if the line does not cross it; ties: x). If neither
-    axis qualifies, the line is drawn through the centre itself, across the
-    axis along which the centre is further from the obstacle. The centre is
-    thus always in the box, which is never empty. Returns (lo, hi,
-    centre_cut), the last (N,) True for the boxes that some obstacle cut at
-    their centre.
+    static obstacle, and with ``safe_dynamic`` on every moving one at its
+    constant-velocity forecast for the time (n+1)·dt, with its clearance
+    ``R = rho[n] + radius + obstacle_margin``, removes a half plane across
+    one normal e_a: the side of the line ``e_a·S − R`` (obstacle on the + side
+    of the centre along e_a) or ``e_a·S + R`` (on the − side) that holds the
+    obstacle; what remains is at least R from the obstacle's centre along
+    e_a, hence in the plane. A normal qualifies if its line leaves the
+    centre in the region (the centre is at least R from the obstacle along
+    it); of qualifying normals the one whose line lets the centre get
+    further along the straight way to ``goal`` is used (the whole way if the
+    line does not cross it; ties: the lower index, x first). If none
+    qualifies, the line is drawn through the centre itself, across the normal
+    along which the centre is further from the obstacle. The centre is thus
+    always in the region, which is never empty. Returns (lo, hi,
+    centre_cut), the last (N,) True for the regions that some obstacle cut
+    at their centre.
     """
     margin = p["obstacle_margin"]
-    obstacles = [
+    E = safe_normals(n_dirs)
+    static = [
         (env["static_c"][i], float(env["static_r"][i]))
         for i in range(len(env["static_r"]))
         if env["static_mask"][i]
     ]
+    moving = [
+        (env["dyn_p"][i], env["dyn_v"][i], float(env["dyn_r"][i]))
+        for i in range(len(env["dyn_r"]))
+        if env["dyn_mask"][i] and p["safe_dynamic"] > 0.5
+    ]
     N = centres.shape[0]
-    lo, hi = np.full((N, 2), -np.inf), np.full((N, 2), np.inf)
+    lo, hi = np.full((N, n_dirs), -np.inf), np.full((N, n_dirs), np.inf)
     centre_cut = np.zeros(N, bool)
     for n in range(N):
         c = centres[n]
+        t = (n + 1) * p["dt"]
+        obstacles = static + [(pos + t * vel, rad) for pos, vel, rad in moving]
         for S, rad in obstacles:
             R = rho[n] + rad + margin
-            options = []  # (qualifies, score, axis, obstacle on the + side, line)
-            for a in (0, 1):
-                gap = S[a] - c[a]
+            best = None  # (qualifies, score, normal, obstacle on the + side, line)
+            for a in range(n_dirs):
+                e = E[a]
+                gap = e @ S - e @ c
                 pos = gap > 0.0
-                line = S[a] - R if pos else S[a] + R
+                line = e @ S - R if pos else e @ S + R
                 if abs(gap) >= R:
-                    crosses = goal[a] > line if pos else goal[a] < line
-                    way = goal[a] - c[a]
-                    share = (line - c[a]) / (way if abs(way) > 1e-9 else 1e-9) if crosses else 1.0
-                    options.append((True, share, a, pos, line))
+                    crosses = e @ goal > line if pos else e @ goal < line
+                    way = e @ goal - e @ c
+                    share = (line - e @ c) / (way if abs(way) > 1e-9 else 1e-9) if crosses else 1.0
+                    option = (True, share, a, pos, line)
                 else:
-                    options.append((False, abs(gap), a, pos, c[a]))
-            ox, oy = options
-            if ox[0] and oy[0]:
-                _, _, a, pos, line = ox if ox[1] >= oy[1] else oy
-            elif ox[0] or oy[0]:
-                _, _, a, pos, line = ox if ox[0] else oy
-            else:  # the axis of larger separation
-                _, _, a, pos, line = ox if ox[1] >= oy[1] else oy
-                centre_cut[n] = True
+                    option = (False, abs(gap), a, pos, e @ c)
+                if best is None or option[:2] > best[:2]:
+                    best = option
+            qualifies, _, a, pos, line = best
+            centre_cut[n] |= not qualifies
             if pos:
                 hi[n, a] = min(hi[n, a], line)
             else:
                 lo[n, a] = max(lo[n, a], line)
-    lo, hi = np.maximum(lo, -lim), np.minimum(hi, lim)
+    for a in (0, n_dirs // 2):
+        lo[:, a], hi[:, a] = np.maximum(lo[:, a], -lim), np.minimum(hi[:, a], lim)
     return lo, np.maximum(hi, lo), centre_cut
 
 
@@ -937,9 +959,10 @@ def arm_poses(p: dict, geo: Geometry, x_B, psi, phi, x_k, theta_prev, mask, wris
     return grasp, theta, reachable, elbows, wrist_error
 
 
-def _zero_warms(K, n_dvb, n_f):
+def _zero_warms(K, n_dvb, n_f, safe_directions=2):
+    rows = (2 + safe_directions) * n_dvb
     return (
-        QPWarm(np.zeros(2 * n_dvb), np.zeros(4 * n_dvb), np.zeros(4 * n_dvb)),
+        QPWarm(np.zeros(2 * n_dvb), np.zeros(rows), np.zeros(rows)),
         QPWarm(np.zeros((K, 2 * n_f)), np.zeros((K, 4 * n_f)), np.zeros((K, 4 * n_f))),
     )
 
@@ -966,7 +989,7 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
         prev[k, 0] = -0.5 * math.pi if lateral >= 0.0 else 0.5 * math.pi
     _, theta, _, elbows, _ = arm_poses(p, geo, x_B0, psi0, 0.0, x_k, prev, mask)
     n_dvb, n_f = d.horizon + 1, d.formation_horizon + 1
-    dvb_warm, form_warm = _zero_warms(K, n_dvb, n_f)
+    dvb_warm, form_warm = _zero_warms(K, n_dvb, n_f, d.safe_directions)
     return State(
         x_B=x_B0,
         psi_B=np.float64(psi0),
@@ -1067,16 +1090,33 @@ def reference_step(params: Params, env: Env, state: State, roll=None, box=None, 
     ws_lim = p["workspace"] - geo.r_max
     centres = np.vstack([x_plan[1:], x_plan[-1:]])
     rho = np.maximum(0.5 * np.hypot(geo.l_B, fl["w"][1:]), p["arm_reach_fields"] * r_arm)
-    box_lo, box_hi, centre_cut = safe_boxes(p, e, centres, rho, x_T, ws_lim)
+    D = d.safe_directions
+    box_lo, box_hi, centre_cut = safe_region(p, e, centres, rho, x_T, ws_lim, D)
     if p["safe_box"] > 0.5:
         states = (box_lo, box_hi)
     else:
-        states = (np.full((H + 1, 2), -ws_lim), np.full((H + 1, 2), ws_lim))
+        lim = np.full(D, np.inf)
+        lim[[0, D // 2]] = ws_lim
+        states = (np.tile(-lim, (H + 1, 1)), np.tile(lim, (H + 1, 1)))
     own_states = states
     if box is not None:
         states = (_np(box[0]), _np(box[1]))
+    axes = [0, D // 2]
+    others = [a for a in range(D) if a not in axes]
+    rows = None
+    if others:  # the diagonal normals: half-plane rows on x_B(n+1)
+        normals = np.tile(safe_normals(D)[others], (H + 1, 1, 1))
+        rows = (normals, states[0][:, others], states[1][:, others])
     u_B, dvb_status = mpc_solve(
-        dt, p["dvb_w_u"], p["dvb_w_x"], x_B, ref, fl["f"], (u_lo, u_hi), states
+        dt,
+        p["dvb_w_u"],
+        p["dvb_w_x"],
+        x_B,
+        ref,
+        fl["f"],
+        (u_lo, u_hi),
+        (states[0][:, axes], states[1][:, axes]),
+        rows,
     )
     u_B = np.clip(u_B, u_lo, u_hi)
     x_qp = np.vstack([x_B, rollout(x_B, u_B, fl["f"], dt)])  # x_B(0..H+1)
@@ -1187,7 +1227,7 @@ def reference_step(params: Params, env: Env, state: State, roll=None, box=None, 
         p["wrist_rate_max"] * dt,
     )
 
-    dvb_warm, form_warm = _zero_warms(K, H + 1, n_f)
+    dvb_warm, form_warm = _zero_warms(K, H + 1, n_f, d.safe_directions)
     new_state = State(
         x_B=x_B_new,
         psi_B=np.float64(psi_new),

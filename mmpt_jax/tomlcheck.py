@@ -170,7 +170,8 @@ def read_toml(path: str | Path, what: str) -> dict:
 # --- planner tables ---------------------------------------------------------------
 
 DIMS_KEYS = tuple(
-    "horizon payload_horizon formation_horizon dvb_iters formation_iters roll_iters".split()
+    "horizon payload_horizon formation_horizon dvb_iters formation_iters roll_iters"
+    " safe_directions".split()
 )
 SET_ELSEWHERE = {
     "k_max": "set by system.robots",
@@ -195,7 +196,10 @@ def parameter(k: str, v: Any, key: str) -> float:
 
 def dimension(k: str, v: Any, key: str) -> int:
     """A static dimension (horizon, iteration count) within ``Dims.LIMITS``."""
-    return integer(v, key, minimum=1, maximum=Dims.LIMITS[k])
+    n = integer(v, key, minimum=1, maximum=Dims.LIMITS[k])
+    if k == "safe_directions" and n % 2:
+        fail(key, f"must be even (2 = a box, 4 = an octagon), got {n}")
+    return n
 
 
 def planner_table(v: Any) -> dict[str, float]:

@@ -118,12 +118,17 @@ def test_shrink_from_the_obstacle_field_ignores_the_approach_force():
 # --- static obstacles as constraints ---------------------------------------------------
 
 
-def test_safe_boxes_keep_the_inflated_obstacles_out():
-    """Brute force: every point of every box keeps the inflated distance from
-    every obstacle whose cut kept the centre; every box contains its centre;
-    in a gate the obstacles cut sideways, leaving the way through open."""
+@pytest.mark.parametrize("n_dirs", [2, 4, 8])
+def test_safe_regions_keep_the_inflated_obstacles_out(n_dirs):
+    """Brute force: every point of every region keeps the inflated distance
+    from every obstacle whose cut kept the centre; every region contains its
+    centre; in a gate the obstacles cut sideways, leaving the way through open."""
     rng = np.random.default_rng(3)
     p = Params().as_arrays()
+    tested = 0  # sampled points inside a region
+    E = np.asarray(dvb.safe_normals(n_dirs))
+    np.testing.assert_allclose(np.linalg.norm(E, axis=1), 1.0, atol=1e-6)
+    np.testing.assert_array_equal(E[[0, n_dirs // 2]], [[1.0, 0.0], [0.0, 1.0]])
     for trial in range(30):
         M = 4
         c = rng.uniform(-6, 6, (M, 2))
@@ -136,22 +141,50 @@ def test_safe_boxes_keep_the_inflated_obstacles_out():
         )
         centres = jnp.asarray(rng.uniform(-3, 3, (5, 2)), jnp.float32)
         rho = jnp.full(5, 1.6, jnp.float32)
-        lo, hi = dvb.safe_boxes(p, env, centres, rho, env.target, -28.0, 28.0)
+        lo, hi = dvb.safe_region(p, env, centres, rho, env.target, -28.0, 28.0, n_dirs)
         lo, hi, cen = np.asarray(lo), np.asarray(hi), np.asarray(centres)
-        assert np.all(lo <= cen + 1e-6) and np.all(cen <= hi + 1e-6)
+        assert lo.shape == hi.shape == (5, n_dirs)
+        assert np.all(lo <= cen @ E.T + 1e-6) and np.all(cen @ E.T <= hi + 1e-6)
+        ax = [0, n_dirs // 2]
         for n in range(5):
             R = 1.6 + r + 0.1
-            kept = np.abs(c - cen[n]).max(axis=1) >= R  # some axis keeps the centre
-            u = rng.uniform(size=(400, 2))
-            pts = lo[n] + u * np.minimum(hi[n] - lo[n], 100.0)
-            d = np.linalg.norm(pts[:, None, :] - c[None], axis=-1)
+            kept = np.abs((c - cen[n]) @ E.T).max(axis=1) >= R  # some normal keeps the centre
+            # points around the centre (within the axes' bounds), those inside kept
+            u = rng.uniform(-6.0, 6.0, size=(2000, 2))
+            pts = np.clip(cen[n] + u, lo[n, ax], hi[n, ax])
+            proj = pts @ E.T
+            inside = np.all((proj >= lo[n] - 1e-6) & (proj <= hi[n] + 1e-6), axis=1)
+            d = np.linalg.norm(pts[inside, None, :] - c[None], axis=-1)
+            tested += int(inside.sum())
             assert np.all(d[:, kept] >= R[kept] - 1e-4), trial
+    assert tested >= 30 * 5 * 100, tested
     gate = make_env(Params().dims, (20.0, 0.0), 6, static=[((10.0, 3.0), 0.6), ((10.0, -3.0), 0.6)])
-    lo, hi = dvb.safe_boxes(
-        p, gate, jnp.array([[7.0, 0.0]]), jnp.array([1.6]), gate.target, -28, 28
+    lo, hi = dvb.safe_region(
+        p, gate, jnp.array([[7.0, 0.0]]), jnp.array([1.6]), gate.target, -28, 28, n_dirs
     )
-    np.testing.assert_allclose(np.asarray(hi)[0], [28.0, 3.0 - 2.3], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(lo)[0], [-28.0, -3.0 + 2.3], atol=1e-5)
+    y = n_dirs // 2
+    np.testing.assert_allclose(np.asarray(hi)[0, [0, y]], [28.0, 3.0 - 2.3], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(lo)[0, [0, y]], [-28.0, -3.0 + 2.3], atol=1e-5)
+
+
+def test_octagon_lets_the_dvb_slide_past_a_corner():
+    """Where an obstacle lies ahead and to the side, within its clearance of
+    the centre across the path but not along it, a box can only cut across
+    the way to the goal (the centre then stops at the cut, as on the paper
+    run's gate); the octagon cuts along a diagonal and leaves a way on."""
+    p = Params().as_arrays()
+    env = make_env(Params().dims, (13.4, 0.0), 6, static=[((10.0, 3.0), 0.6)])
+    c, rho = jnp.array([[7.65, 1.4]]), jnp.array([1.6])
+    box_lo, box_hi = (
+        np.asarray(b)[0] for b in dvb.safe_region(p, env, c, rho, env.target, -28, 28, 2)
+    )
+    assert box_hi[0] == pytest.approx(10.0 - 2.3, abs=1e-5)  # x ≤ 7.7: across the way
+    lo, hi = (np.asarray(b)[0] for b in dvb.safe_region(p, env, c, rho, env.target, -28, 28, 4))
+    assert hi[0] == pytest.approx(28.0) and np.isfinite(hi[1])  # the diagonal (1, 1)/√2 cuts
+    s = 0.5**0.5
+    ahead = np.array([9.0, 0.5])  # 1.35 m further on, clear of the obstacle
+    assert np.linalg.norm(ahead - [10.0, 3.0]) >= 2.3
+    assert s * (ahead[0] + ahead[1]) <= hi[1]
 
 
 # --- the wrist rate limit --------------------------------------------------------------

@@ -195,7 +195,11 @@ def _wrapdiff(a, b):
 
 
 def _diff(a, b):
-    return np.abs(np.asarray(a, float) - np.asarray(b, float))
+    """|a − b|, 0 where both are the same infinity (an unbounded side of a
+    safe region), NaN where either is NaN."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isinf(a) & (a == b), 0.0, np.abs(a - b))
 
 
 class Compare:
@@ -468,7 +472,7 @@ def _plan_boxes(params, env, state, w):
     x_plan = state.plan_x_B.at[0].set(state.x_B)
     r_arm = dvb.arm_reach(params, state.x_B, state.elbows, env.robot_mask)
     lo, hi = dvb.plan_boxes(params, sys, env, x_plan, w, r_arm)
-    shape = (params.dims.horizon + 1, 2)
+    shape = (params.dims.horizon + 1, params.dims.safe_directions)
     return jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape)
 
 
@@ -607,6 +611,43 @@ def test_option_matches_reference(params, option, value, name, start, effect_key
     )
     assert effect >= OPTION_EFFECT * effect_tol, (option, effect_key, effect)
     assert _step._cache_size() <= max(compiled, 1), "an option's value recompiled the step"
+
+
+def test_octagonal_safe_region_with_moving_obstacles_matches_reference():
+    """safe_box on with an octagon (Dims.safe_directions = 4: the diagonal
+    normals become half-plane rows of the DVB QP) and the moving obstacles'
+    forecasts in it (safe_dynamic), against the reference step by step on
+    "gap" (a gate and a moving obstacle), where the diagonal cuts bind."""
+    params = (
+        Params()
+        .with_dims(safe_directions=4)
+        .with_overrides(safe_box=1.0, safe_dynamic=1.0)
+        .as_arrays()
+    )
+    desc, x0, psi0 = SCENARIOS["gap"]
+    env = _env(params, desc)
+    state = _init(params, env, jnp.asarray(x0), psi0)
+    cmp, diagonal, moving = Compare(), 0, 0
+    steps = 30
+    for i in range(steps):
+        new, rec = _step(params, env, state)
+        rr = compare_step(cmp, i, params, env, state, new, rec)
+        lo, hi = np.asarray(rec.dvb.box_lo), np.asarray(rec.dvb.box_hi)
+        assert lo.shape == (params.dims.horizon + 1, 4)
+        diagonal += int(np.isfinite(lo[:, [1, 3]]).any() or np.isfinite(hi[:, [1, 3]]).any())
+        # the moving obstacle's cut: gone when the reference leaves it out
+        off = reference.reference_step(
+            params.with_overrides(safe_dynamic=jnp.float32(0.0)), env, state
+        )[1]
+        moving += int(
+            _diff(rr["box_lo"], off["box_lo"]).max() > 1e-3
+            or _diff(rr["box_hi"], off["box_hi"]).max() > 1e-3
+        )
+        state = new
+    cmp.finish(min_samples=5)
+    assert not cmp.fail, f"{len(cmp.fail)} mismatches, e.g.\n" + "\n".join(cmp.fail[:15])
+    assert diagonal >= 5, diagonal
+    assert moving >= 5, moving
 
 
 # A one-sided change of one parameter by a few per cent, and the quantity
@@ -756,32 +797,48 @@ def test_formation_admm_converges_where_osqp_does(params):
 
 
 def _box_inputs(params, rng, n):
-    """n random safe-box rows around 3 static obstacles (and one padded)."""
+    """n random safe-region rows around 3 static obstacles (and one padded)
+    and 2 moving ones (which count where ``safe_dynamic`` is on)."""
     static = [((rng.uniform(-4, 4), rng.uniform(-4, 4)), rng.uniform(0.3, 1.0)) for _ in range(3)]
-    env = make_env(params.dims, (rng.uniform(-8, 8), rng.uniform(-8, 8)), 4, static, [])
+    moving = [
+        (
+            (rng.uniform(-4, 4), rng.uniform(-4, 4)),
+            tuple(rng.uniform(-1, 1, 2)),
+            rng.uniform(0.3, 0.5),
+        )
+        for _ in range(2)
+    ]
+    env = make_env(params.dims, (rng.uniform(-8, 8), rng.uniform(-8, 8)), 4, static, moving)
     centres = rng.uniform(-6.0, 6.0, (n, 2))
     rho = rng.uniform(1.5, 2.5, n)
     return env, centres, rho
 
 
-_safe_boxes = jax.jit(dvb.safe_boxes)
+_safe_region = jax.jit(dvb.safe_region, static_argnames="n_dirs")
+# (normals, moving obstacles too): the paper-sized box, an octagon with the
+# moving obstacles' forecasts (docs/model.md, "Static obstacles as constraints")
+REGION_CASES = [(2, False), (4, True)]
 
 
-def _compare_boxes(params, rng, centre_cut: bool):
-    """dvb.safe_boxes against reference.safe_boxes on random rows, on the rows
+def _compare_boxes(params, rng, centre_cut: bool, n_dirs: int = 2, moving: bool = False):
+    """dvb.safe_region against reference.safe_region on random rows, on the rows
     that some obstacle cuts at their centre or on the others; returns the
     largest difference and the number of such rows."""
+    params = params.with_overrides(safe_dynamic=jnp.float32(1.0 if moving else 0.0))
     pp = reference._p(params)
     err, count, n = 0.0, 0, 64
     lim = 20.0
+    keys = ("static_c", "static_r", "dyn_p", "dyn_v", "dyn_r")
     for _ in range(12):
         env, centres, rho = _box_inputs(params, rng, n)
-        e = {k: np.asarray(getattr(env, k), float) for k in ("static_c", "static_r")}
-        e["static_mask"] = np.asarray(env.static_mask)
+        e = {k: np.asarray(getattr(env, k), float) for k in keys}
+        e["static_mask"], e["dyn_mask"] = np.asarray(env.static_mask), np.asarray(env.dyn_mask)
         goal = np.asarray(env.target, float)
-        lo_r, hi_r, cut = reference.safe_boxes(pp, e, centres, rho, goal, lim)
+        lo_r, hi_r, cut = reference.safe_region(pp, e, centres, rho, goal, lim, n_dirs)
         f32 = lambda x: jnp.asarray(x, jnp.float32)
-        lo_j, hi_j = _safe_boxes(params, env, f32(centres), f32(rho), env.target, -lim, lim)
+        lo_j, hi_j = _safe_region(
+            params, env, f32(centres), f32(rho), env.target, -lim, lim, n_dirs=n_dirs
+        )
         rows = cut if centre_cut else ~cut
         for a, b in ((lo_j, lo_r), (hi_j, hi_r)):
             if rows.any():
@@ -790,20 +847,22 @@ def _compare_boxes(params, rng, centre_cut: bool):
     return err, count
 
 
-def test_safe_boxes_match_reference(params):
-    """dvb.safe_boxes (safe_box) against the reference's, every real obstacle
-    cutting along the axis that keeps the centre (docs/model.md, "Static
+@pytest.mark.parametrize("n_dirs,moving", REGION_CASES)
+def test_safe_regions_match_reference(params, n_dirs, moving):
+    """dvb.safe_region (safe_box) against the reference's, every real obstacle
+    cutting across the normal that keeps the centre (docs/model.md, "Static
     obstacles as constraints"), on random rows."""
-    err, count = _compare_boxes(params, np.random.default_rng(5), centre_cut=False)
+    err, count = _compare_boxes(params, np.random.default_rng(5), False, n_dirs, moving)
     assert count >= 300, count
     assert err <= TOL_GEOM, err
 
 
-def test_safe_boxes_cut_at_the_centre_match_reference(params):
-    """The same where an obstacle is within its clearance of the box's centre
-    along both axes: the box is cut at the centre across the axis of larger
-    separation (dvb.safe_boxes's docstring, the reference)."""
-    err, count = _compare_boxes(params, np.random.default_rng(5), centre_cut=True)
+@pytest.mark.parametrize("n_dirs,moving", REGION_CASES)
+def test_safe_regions_cut_at_the_centre_match_reference(params, n_dirs, moving):
+    """The same where an obstacle is within its clearance of the region's
+    centre along every normal: the region is cut at the centre across the
+    normal of larger separation (dvb.safe_region's docstring, the reference)."""
+    err, count = _compare_boxes(params, np.random.default_rng(5), True, n_dirs, moving)
     assert count >= 20, count
     assert err <= TOL_GEOM, err
 
