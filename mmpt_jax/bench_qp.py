@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax import outdir
+from mmpt_jax import clitext, outdir
 from mmpt_jax.atomic import write_text_atomic
 from mmpt_jax.benchtools import machine
 
@@ -751,7 +751,7 @@ def _ill_conditioned(count: int, settings, quick: bool) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     """``mmpt bench qp [--quick] [--out DIR]``."""
-    parser = argparse.ArgumentParser(prog="mmpt bench qp", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="mmpt bench qp", description=clitext.description(__doc__))
     parser.add_argument("--quick", action="store_true", help="small sizes, a smoke run")
     parser.add_argument("--out", default="results", help="output folder (default results/)")
     args = parser.parse_args(argv)

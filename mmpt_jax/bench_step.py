@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax import outdir
+from mmpt_jax import clitext, outdir
 from mmpt_jax.atomic import write_text_atomic
 from mmpt_jax.benchtools import machine, markdown_table, use_host_devices
 from mmpt_jax.tomlcheck import int_argument
@@ -378,7 +378,7 @@ def markdown(rep: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="mmpt bench step", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="mmpt bench step", description=clitext.description(__doc__))
     ap.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     ap.add_argument(
         "--calls", type=int_argument(1, 1_000_000), default=1000, help="latency samples"

@@ -14,7 +14,27 @@ class UsageError(Exception):
     """A problem with the user's input: printed as one line, exit status 2."""
 
 
+BENCHMARKS = {
+    "qp": "our batched ADMM against OSQP on the planner's QP families",
+    "step": "the planning step's speed: latency, batched throughput, scaling",
+}
+
+
+def _bench_help() -> str:
+    rows = "\n".join(f"  {k:6s}{v}" for k, v in BENCHMARKS.items())
+    return (
+        "usage: mmpt bench {qp,step} [options]\n\nbenchmarks, each printing ratios "
+        f"against a baseline run in the same process:\n{rows}\n\n"
+        "run 'mmpt bench qp --help' or 'mmpt bench step --help' for their options"
+    )
+
+
 def _bench(args: argparse.Namespace, rest: list[str]) -> int:
+    if args.what is None:
+        if any(a in ("-h", "--help") for a in rest):
+            print(_bench_help())
+            return 0
+        raise UsageError("bench: choose a benchmark, qp or step (mmpt bench --help)")
     if args.what == "qp":
         from mmpt_jax import bench_qp
 
@@ -68,12 +88,24 @@ SUBCOMMANDS = {
 }
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mmpt_jax")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        from mmpt_jax import __version__
+
+        return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mmpt",
         description="Batch planner for multi-mobile-manipulator payload transport "
         "(Tallamraju et al., CASE 2019), in JAX.",
     )
+    p.add_argument("--version", action="version", version=f"mmpt {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
     b = sub.add_parser(
         "bench",
@@ -81,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
         "run 'mmpt bench qp --help' for options",
         add_help=False,
     )
-    b.add_argument("what", choices=["qp", "step"])
+    b.add_argument("what", nargs="?", choices=list(BENCHMARKS))
     b.set_defaults(func=_bench)
     for name, (func, text) in SUBCOMMANDS.items():
         s = sub.add_parser(

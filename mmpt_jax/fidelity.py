@@ -39,6 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mmpt_jax import clitext
 from mmpt_jax.atomic import write_text_atomic
 from mmpt_jax.metrics import CLEARANCE_KEYS
 
@@ -945,7 +946,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="mmpt fidelity", description=__doc__.split("\n\n")[0])
+    ap = _Parser(prog="mmpt fidelity", description=clitext.description(__doc__))
     ap.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="an 'mmpt simulate' folder")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"page (default {DEFAULT_OUT})")
     ap.add_argument(

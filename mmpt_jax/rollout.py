@@ -101,7 +101,7 @@ def _batch_axes(params_batched: bool):
 class Runner:
     """Compiled closed-loop runs, chunked so that progress can be reported.
 
-    ``run(init, keys, steps, records, progress, emit)`` runs one environment (init
+    ``run(init, keys, steps, records, progress, emit, phase)`` runs one environment (init
     unbatched, ``keys`` one key) or a batch (init with a leading axis B, ``keys``
     (B,)). Parameters may be shared (unbatched) or per environment. A batch is
     split over all local devices when B divides evenly, one program per
@@ -141,6 +141,7 @@ class Runner:
         records=False,
         progress: Callable | None = None,
         emit: Callable | None = None,
+        phase: Callable[[str], None] | None = None,
     ):
         params, env0, w, x_B0, psi_B0 = init
         batched = jnp.ndim(psi_B0) == 1
@@ -162,7 +163,11 @@ class Runner:
             leaves, treedef = jax.tree_util.tree_flatten(args)
             sig = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
             key = (batched, params_batched, n, records, emit, sig)
+            if phase is not None:  # say so while a program compiles (a progress bar's note)
+                phase("compiling" if key not in self._compiled else "")
             program = self._program(key, args, n, records, emit)
+            if phase is not None:
+                phase("")
             (state, w), trace = program(*args)
             traces.append(jax.device_get(trace))
             done += n

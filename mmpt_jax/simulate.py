@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmpt_jax import outdir, tomlcheck
+from mmpt_jax import clitext, outdir, tomlcheck
 from mmpt_jax.atomic import atomic_path, write_text_atomic
 from mmpt_jax.benchtools import use_host_devices
 from mmpt_jax.tomlcheck import int_argument
@@ -46,7 +46,7 @@ class SimulateError(Exception):
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="mmpt simulate", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="mmpt simulate", description=clitext.description(__doc__))
     ap.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
     ap.add_argument(
         "--steps",
@@ -258,7 +258,9 @@ def run(args: argparse.Namespace) -> dict:
         keys = jax.random.key(seed)
     runner = rollout.Runner(chunk=min(100, steps))
     with tqdm(total=steps, desc=f"{sc.name}", unit="step", file=sys.stderr) as bar:
-        trace = runner.run(init, keys, steps, records=not batched, progress=bar.update)
+        trace = runner.run(
+            init, keys, steps, records=not batched, progress=bar.update, phase=bar.set_postfix_str
+        )
     take0 = (lambda t: jax.tree_util.tree_map(lambda x: x[0], t)) if batched else (lambda t: t)
     params0 = (
         init.params if not (batched and jax.numpy.ndim(init.params.dt) == 1) else take0(init.params)

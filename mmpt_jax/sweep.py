@@ -73,7 +73,7 @@ from typing import Any
 
 import numpy as np
 
-from mmpt_jax import outdir, scenarios, tomlcheck
+from mmpt_jax import clitext, outdir, scenarios, tomlcheck
 from mmpt_jax.atomic import atomic_path, write_text_atomic
 from mmpt_jax.benchtools import use_host_devices
 from mmpt_jax.params import Dims, Params
@@ -617,7 +617,9 @@ def is_finished(out: Path, cid: str, digest: str) -> bool:
         return False
 
 
-def run_cell(sw, cell, scs, padding, runner, out: Path, progress=None, timing=True) -> dict:
+def run_cell(
+    sw, cell, scs, padding, runner, out: Path, progress=None, timing=True, phase=None
+) -> dict:
     """Run one cell's batch, write its three files (the .json last); its metadata."""
     import jax
 
@@ -626,7 +628,7 @@ def run_cell(sw, cell, scs, padding, runner, out: Path, progress=None, timing=Tr
     keys = jax.vmap(jax.random.key)(np.array([sc.seed for sc in scs], np.uint32))
     before = runner.compile_s
     t0 = time.perf_counter()
-    trace = runner.run(init, keys, sw.steps, progress=progress, emit=_emit)
+    trace = runner.run(init, keys, sw.steps, progress=progress, emit=_emit, phase=phase)
     compile_s = runner.compile_s - before
     run_s = time.perf_counter() - t0 - compile_s
     cols = cell_table(trace, scs, init)
@@ -747,7 +749,9 @@ def run(sw: Sweep, out: Path, resume: bool = False, timing: bool = True, build_r
         for n, i in enumerate(todo):
             cell = cells[i]
             bar.set_description(f"{sw.name} cell {n + 1}/{len(todo)} {cell['label']}")
-            meta = run_cell(sw, cell, all_scs[i], padding, runner, out, bar.update, timing)
+            meta = run_cell(
+                sw, cell, all_scs[i], padding, runner, out, bar.update, timing, bar.set_postfix_str
+            )
             metas.append(meta)
             bar.write(_cell_line(meta))
     written = []
@@ -773,7 +777,7 @@ def _cell_line(m: dict) -> str:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="mmpt sweep", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="mmpt sweep", description=clitext.description(__doc__))
     ap.add_argument("sweep", help="the sweep file (TOML)")
     ap.add_argument("--out", type=Path, help="output folder (default results/sweeps/<name>)")
     ap.add_argument("--resume", action="store_true", help="skip the cells already finished")

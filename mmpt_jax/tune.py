@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from mmpt_jax import outdir, paramfile, scenarios, tomlcheck
+from mmpt_jax import clitext, outdir, paramfile, scenarios, tomlcheck
 from mmpt_jax.atomic import write_text_atomic
 from mmpt_jax.benchtools import use_host_devices
 from mmpt_jax.tomlcheck import ScenarioError, choice, fail, integer, number, table
@@ -389,6 +389,8 @@ def train(prob: Problem, progress: bool = True) -> dict:
     )
     for it in bar:
         args = (theta, prob.params, prob.batch, prob.keys, prob.weights)
+        if it == 1:
+            bar.set_postfix_str("compiling")
         t0 = time.perf_counter()
         loss, grad = tune_grad.loss_and_grad(*args, prob.space, cfg.steps)
         loss = float(loss)
@@ -530,7 +532,7 @@ class NonFiniteLoss(TuneError):
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="mmpt tune", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="mmpt tune", description=clitext.description(__doc__))
     ap.add_argument("config", help="tuning config (TOML), e.g. sweeps/tune_default.toml")
     ap.add_argument("--out", type=Path, help="output folder (default results/tune/<name>)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -41,6 +41,7 @@ def test_bad_scenario_files_are_refused_in_one_line(path, capsys):
         ["simulate", "--scenario", "does-not-exist.toml"],
         ["simulate", "--jitter", "nan"],
         ["bench", "nothing"],
+        ["bench"],
     ],
 )
 def test_bad_arguments_exit_2_without_traceback(args, capsys):
@@ -56,6 +57,39 @@ def test_bad_arguments_exit_2_without_traceback(args, capsys):
 def test_console_entry_point_runs():
     r = run_cli("--help")
     assert r.returncode == 0 and "simulate" in r.stdout
+
+
+def _main_out(args, capsys) -> tuple[int, str]:
+    try:
+        code = cli.main(args)
+    except SystemExit as e:  # argparse's --help and --version
+        code = e.code
+    return code, capsys.readouterr().out
+
+
+def test_version(capsys):
+    from mmpt_jax import __version__
+
+    code, out = _main_out(["--version"], capsys)
+    assert code == 0 and out.strip() == f"mmpt {__version__}"
+
+
+HELP = [
+    ["--help"],
+    ["bench", "--help"],
+    ["bench", "qp", "--help"],
+    ["bench", "step", "--help"],
+    *([name, "--help"] for name in cli.SUBCOMMANDS),
+]
+
+
+@pytest.mark.parametrize("args", HELP, ids=[" ".join(a) for a in HELP])
+def test_help_is_plain_text(args, capsys):
+    """Every --help exits 0 and shows no reStructuredText markup."""
+    code, out = _main_out(args, capsys)
+    assert code == 0 and out.startswith("usage:"), (code, out[:200])
+    for markup in ("``", ":mod:", ":func:", ":class:", ":meth:"):
+        assert markup not in out, (markup, out)
 
 
 def test_short_simulation_writes_summary_and_trajectory(tmp_path, capsys):
