@@ -30,7 +30,7 @@ import numpy as np
 
 from mmpt_jax import clitext, outdir
 from mmpt_jax.atomic import write_text_atomic
-from mmpt_jax.benchtools import machine, markdown_table, use_host_devices
+from mmpt_jax.benchtools import default_devices, machine, markdown_table, use_host_devices
 from mmpt_jax.tomlcheck import int_argument
 
 
@@ -386,8 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--devices",
         type=int_argument(1, 1024),
-        default=2,
-        help="host devices to split batches over",
+        default=default_devices(),
+        help=f"host devices to split batches over (default: the cores, {default_devices()} here)",
     )
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
     ap.add_argument("--latency-worker", type=int, metavar="CPU", help=argparse.SUPPRESS)

@@ -16,6 +16,15 @@ from pathlib import Path
 import numpy as np
 
 
+def default_devices() -> int:
+    """Host devices to split a batch over by default: the cores this process
+    may run on (``os.sched_getaffinity`` where the platform has it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def use_host_devices(n: int = 2) -> bool:
     """Ask XLA for ``n`` host (CPU) devices, if no backend has started yet.
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from mmpt_jax import clitext, outdir, tomlcheck
 from mmpt_jax.atomic import atomic_path, write_text_atomic
-from mmpt_jax.benchtools import use_host_devices
+from mmpt_jax.benchtools import default_devices, use_host_devices
 from mmpt_jax.tomlcheck import int_argument
 
 # Every file `mmpt simulate` writes (plots.plot_all's pictures and animation included).
@@ -306,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
             "mmpt simulate: error: --jitter must be a finite non-negative number", file=sys.stderr
         )
         return 2
-    use_host_devices(2)
+    use_host_devices(default_devices())
     try:
         run(args)
     except SimulateError as e:

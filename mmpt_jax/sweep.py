@@ -75,7 +75,7 @@ import numpy as np
 
 from mmpt_jax import clitext, outdir, scenarios, tomlcheck
 from mmpt_jax.atomic import atomic_path, write_text_atomic
-from mmpt_jax.benchtools import use_host_devices
+from mmpt_jax.benchtools import default_devices, use_host_devices
 from mmpt_jax.params import Dims, Params
 from mmpt_jax.scenarios import Scenario
 from mmpt_jax.tomlcheck import DIMS_KEYS, ScenarioError, fail
@@ -785,8 +785,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--devices",
         type=tomlcheck.int_argument(1, 1024),
-        default=2,
-        help="host (CPU) devices to shard each batch over (default 2; ignored on GPU)",
+        default=default_devices(),
+        help="host (CPU) devices to shard each batch over (default: the cores, "
+        f"{default_devices()} here; ignored on GPU)",
     )
     ap.add_argument(
         "--cache-dir",

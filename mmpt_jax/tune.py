@@ -65,7 +65,7 @@ import numpy as np
 
 from mmpt_jax import clitext, outdir, paramfile, scenarios, tomlcheck
 from mmpt_jax.atomic import write_text_atomic
-from mmpt_jax.benchtools import use_host_devices
+from mmpt_jax.benchtools import default_devices, use_host_devices
 from mmpt_jax.tomlcheck import ScenarioError, choice, fail, integer, number, table
 
 SEED_STRIDE, SPLIT_STRIDE = 1_000_000, 100_000
@@ -623,7 +623,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    use_host_devices(2)
+    use_host_devices(default_devices())
     try:
         run(args)
     except TuneError as e:
