@@ -37,11 +37,13 @@ from mmpt_jax.report_data import (
     ReportError,
     Sweep,
     WorstCase,
+    baseline_cell,
     cell_label,
     cell_table,
     load,
     number,
     overall_worst,
+    paired_table,
     rank_worst,
     read_worst,
     worst_env,
@@ -81,7 +83,7 @@ def worst_cases(sweep: Sweep, worst: pd.DataFrame, gallery_dir: Path) -> list[Wo
 # --- build and CLI ---------------------------------------------------------------------------
 
 
-def build(out_dir: Path) -> list[Path]:
+def build(out_dir: Path, baseline: str | None = None) -> list[Path]:
     """Rebuild ``report.md``, ``plots/*.png`` and ``gallery/*.png`` in
     ``out_dir`` from its stored files alone; returns the paths written
     (report.md first). Raises :class:`ReportError` for a directory that is
@@ -91,9 +93,11 @@ def build(out_dir: Path) -> list[Path]:
     out_dir = Path(out_dir)
     sweep = load(out_dir)
     table = cell_table(sweep)
+    base = baseline_cell(sweep, baseline)
+    paired = paired_table(sweep, base) if base is not None else None
     cases = worst_cases(sweep, overall_worst(sweep), out_dir / "gallery")
     figures = report_plots.axis_plots(table, sweep.axes, out_dir / "plots") if len(table) else []
-    write_text_atomic(out_dir / "report.md", markdown(sweep, table, cases, figures))
+    write_text_atomic(out_dir / "report.md", markdown(sweep, table, cases, figures, paired, base))
     return [out_dir / "report.md", *figures, *(c.path for c in cases if c.path is not None)]
 
 
@@ -102,6 +106,12 @@ def parser() -> argparse.ArgumentParser:
         prog="mmpt report", description="Rebuild a sweep's report.md and plots from its cells."
     )
     ap.add_argument("dir", type=Path, help="the sweep directory (holds sweep.json and cells/)")
+    ap.add_argument(
+        "--baseline",
+        metavar="CELL",
+        help="the cell the paired comparisons are against (default: the sweep file's "
+        "[report] baseline, else the first cell)",
+    )
     return ap
 
 
@@ -109,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     """``mmpt report DIR``: exit 0 and list the files, or one line on stderr and exit 2."""
     args = parser().parse_args(argv)
     try:
-        written = build(args.dir)
+        written = build(args.dir, args.baseline)
     except ReportError as e:
         print(f"mmpt report: error: {e}", file=sys.stderr)
         return 2

@@ -313,6 +313,64 @@ def cell_table(sweep: Sweep) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+# --- paired comparisons against a baseline cell ----------------------------------
+
+
+def baseline_cell(sweep: Sweep, override: str | None = None) -> str | None:
+    """The cell the others are compared with: ``override`` (``mmpt report
+    --baseline``), else the sweep file's ``[report] baseline``, else the first
+    finished cell; None when it has not finished (or nothing has).
+    :class:`ReportError` for a name that is no cell of the sweep."""
+    report = sweep.meta.get("report")
+    chosen = override or (report.get("baseline") if isinstance(report, dict) else None)
+    ids = [c["id"] for c in sweep.cells]
+    if chosen is not None:
+        if chosen not in ids:
+            raise ReportError(
+                f"baseline {chosen!r}: no such cell (cells {ids[0]} … {ids[-1]})"
+                if ids
+                else f"baseline {chosen!r}: the sweep has no cells"
+            )
+        return chosen if chosen in sweep.frames else None
+    return sweep.finished[0]["id"] if sweep.finished else None
+
+
+def _paired(frame: pd.DataFrame, base: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The rows of two cells on the same environments (matched by seed)."""
+    seeds = np.intersect1d(column(frame, "seed"), column(base, "seed"))
+    pick = lambda f: f.set_index(f["seed"].astype(float)).loc[seeds]
+    return pick(frame), pick(base)
+
+
+def paired_table(sweep: Sweep, baseline: str) -> pd.DataFrame:
+    """One row per other finished cell: ``pairs`` (environments in both, by
+    seed), the success difference (cell − baseline, a share) with its BCa
+    interval, McNemar's ``gained``/``lost``/``p`` and the Holm-adjusted
+    ``p_holm`` over the cells, and the mean differences of the minimum
+    clearance and the tracking error with BCa intervals (:mod:`mmpt_jax.stats`)."""
+    base = sweep.frames[baseline]
+    rows = []
+    for c in sweep.finished:
+        if c["id"] == baseline:
+            continue
+        a, b = _paired(sweep.frames[c["id"]], base)
+        out = {"cell": c["id"], "label": cell_label(c), "pairs": len(a)}
+        sa, sb = column(a, "success") > 0, column(b, "success") > 0
+        d = stats.paired_difference(sa, sb, CONFIDENCE, RESAMPLES, BOOT_SEED)
+        out["d_success"], out["d_success_lo"], out["d_success_hi"] = d
+        out["gained"], out["lost"], out["p"] = stats.mcnemar(sa, sb)
+        for key, name in (("d_clear", "min_clearance"), ("d_track", "tracking_error_mean")):
+            d = stats.paired_difference(
+                column(a, name), column(b, name), CONFIDENCE, RESAMPLES, BOOT_SEED
+            )
+            out[key], out[f"{key}_lo"], out[f"{key}_hi"] = d
+        rows.append(out)
+    table = pd.DataFrame(rows)
+    if len(table):
+        table["p_holm"] = stats.holm(table["p"].to_numpy(float))
+    return table
+
+
 def cell_label(cell: dict) -> str:
     """The cell's label from sweep.json, else ``axis=value, …``."""
     if isinstance(cell.get("label"), str) and cell["label"]:

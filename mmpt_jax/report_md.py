@@ -36,6 +36,8 @@ from mmpt_jax.report_data import (
 )
 from mmpt_jax.report_plots import value_text
 
+SIGNIFICANCE = 0.05  # a paired difference in success counts as significant below this (Holm)
+
 # --- formatting -------------------------------------------------------------------------------
 
 
@@ -416,14 +418,130 @@ def _case_text(c: WorstCase, dir_text: str) -> list[str]:
     ]
 
 
-def markdown(sweep: Sweep, table: pd.DataFrame, cases: list[WorstCase], figures: list[Path]) -> str:
-    """The whole report.md."""
+def _pp(est: float, lo: float, hi: float) -> str:
+    """A difference of shares in percentage points: ``+3.1 [0.8, 5.5]``."""
+    if np.isnan(est):
+        return "–"
+    return f"{100 * est:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
+def _dm(est: float, lo: float, hi: float) -> str:
+    """A difference of lengths in metres: ``-0.031 [-0.052, -0.010]``."""
+    if np.isnan(est):
+        return "–"
+    return f"{est:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+
+
+def _p_text(p: float) -> str:
+    return "–" if np.isnan(p) else (f"{p:.2g}" if p < 0.01 else f"{p:.2f}")
+
+
+def _excludes_zero(r: dict, key: str) -> bool:
+    return bool(r[f"{key}_lo"] > 0 or r[f"{key}_hi"] < 0)
+
+
+def paired_sentences(paired: pd.DataFrame, base_label: str) -> list[str]:
+    """In plain words: which cells differ from the baseline, and how."""
+    if not len(paired):
+        return []
+    recs = paired.to_dict("records")
+    sig = [r for r in recs if r["p_holm"] < SIGNIFICANCE]
+    if sig:
+        parts = [
+            f"`{r['cell']}` ({r['label']}) {'more' if r['d_success'] > 0 else 'less'} often, "
+            f"{_pp(*(r[k] for k in ('d_success', 'd_success_lo', 'd_success_hi')))} points "
+            f"(p = {_p_text(r['p_holm'])})"
+            for r in sig
+        ]
+        out = [
+            f"Success differs significantly from the baseline ({base_label}) in "
+            f"{len(sig)} of {len(recs)} cells: " + "; ".join(parts) + "."
+        ]
+    else:
+        best = min(recs, key=lambda r: r["p_holm"])
+        out = [
+            f"No cell's success differs significantly from the baseline ({base_label}): "
+            f"the smallest Holm-adjusted McNemar p is {_p_text(best['p_holm'])} "
+            f"(`{best['cell']}`, {best['label']})."
+        ]
+    for key, what, unit in (
+        ("d_clear", "minimum clearance", "m"),
+        ("d_track", "tracking error", "m"),
+    ):
+        moved = [r for r in recs if not np.isnan(r[key]) and _excludes_zero(r, key)]
+        if moved:
+            up = [f"`{r['cell']}` ({r[key]:+.3f} {unit})" for r in moved if r[key] > 0]
+            down = [f"`{r['cell']}` ({r[key]:+.3f} {unit})" for r in moved if r[key] < 0]
+            bits = ([f"larger in {', '.join(up)}"] if up else []) + (
+                [f"smaller in {', '.join(down)}"] if down else []
+            )
+            out.append(
+                f"The mean {what} is {' and '.join(bits)} (95 % intervals that exclude 0, "
+                "not adjusted for the number of cells)."
+            )
+        else:
+            out.append(
+                f"No cell's mean {what} differs from the baseline's (every 95 % interval "
+                "contains 0)."
+            )
+    return out
+
+
+def _paired_section(paired: pd.DataFrame, baseline: str, base_label: str) -> list[str]:
+    rows = []
+    for r in paired.to_dict("records"):
+        rows.append(
+            {
+                "cell": f"`{r['cell']}`",
+                "values": r["label"].replace("|", "\\|"),
+                "pairs": str(r["pairs"]),
+                "success Δ (points)": _pp(r["d_success"], r["d_success_lo"], r["d_success_hi"]),
+                "gained / lost": f"{r['gained']} / {r['lost']}",
+                "McNemar p (Holm)": f"{_p_text(r['p'])} ({_p_text(r['p_holm'])})",
+                "clearance Δ (m)": _dm(r["d_clear"], r["d_clear_lo"], r["d_clear_hi"]),
+                "tracking Δ (m)": _dm(r["d_track"], r["d_track_lo"], r["d_track_hi"]),
+            }
+        )
+    cols = [(h, h) for h in rows[0]] if rows else []
+    return [
+        "## Paired comparisons",
+        "",
+        f"Every cell against the baseline `{baseline}` ({base_label}) on the same environments "
+        "(matched by seed): the difference in success (cell − baseline, percentage points) "
+        f"with its {100 * CONFIDENCE:g} % BCa bootstrap interval ({RESAMPLES} resamples, seed "
+        f"{BOOT_SEED}), the environments that succeed only in the cell (gained) or only in the "
+        "baseline (lost), the exact McNemar p-value on those and the same adjusted by Holm's "
+        "method over the cells, and the mean differences of the minimum clearance and the "
+        "tracking error with BCa intervals over the pairs where both are finite. Choose the "
+        'baseline with `[report] baseline = "c003"` in the sweep file or '
+        "`mmpt report DIR --baseline c003`.",
+        "",
+        *paired_sentences(paired, base_label),
+        "",
+        markdown_table(rows, cols),
+        "",
+    ]
+
+
+def markdown(
+    sweep: Sweep,
+    table: pd.DataFrame,
+    cases: list[WorstCase],
+    figures: list[Path],
+    paired: pd.DataFrame | None = None,
+    baseline: str | None = None,
+) -> str:
+    """The whole report.md (``paired``: :func:`mmpt_jax.report_data.paired_table`
+    against ``baseline``, shown where there are two cells to compare)."""
     dir_text = display_dir(sweep.out_dir)
     out = _header(sweep, dir_text) + ["", "## Findings", ""]
     out += [f"* {s}" for s in findings(sweep, table)] + [""]
     if not len(table):
         return "\n".join(out).rstrip("\n") + "\n"
     out += ["## Overview", "", _overview(sweep, table), ""]
+    if paired is not None and len(paired):
+        base_label = next(c for c in sweep.cells if c["id"] == baseline)
+        out += _paired_section(paired, baseline, cell_label(base_label))
     out += ["## Details", "", "### Collisions by type (% of environments with ≥ 1 step)", ""]
     out += [_collisions(sweep, table), ""]
     out += [

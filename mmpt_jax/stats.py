@@ -1,5 +1,6 @@
-"""Interval estimates for the sweep reports: Wilson score intervals for rates
-and percentile-bootstrap intervals for everything else.
+"""Interval estimates for the sweep reports: Wilson score intervals for rates,
+percentile-bootstrap intervals for everything else, and paired comparisons
+of two cells on the same environments.
 
 Legend. A cell of a sweep runs ``n`` independent random environments; a
 *rate* is ``k / n`` with ``k`` the environments that show some event
@@ -20,8 +21,18 @@ keeps, so a caller can report how many there were (the reports do). A
 diverged environment is not lost from the safety numbers: it is never a
 success (see the sweep's ``success`` column).
 
-Everything is NumPy and deterministic: a bootstrap with a fixed ``seed``
-returns the same interval, bit for bit, on every run.
+Paired comparisons. The cells of a sweep run the same environments (the
+same seed for environment e in every cell), so two cells are compared on
+their per-environment differences: :func:`paired_difference` gives the mean
+difference with a BCa bootstrap interval (``scipy.stats.bootstrap`` with
+``paired=True``; Efron & Tibshirani 1993, §14.3), and :func:`mcnemar` the
+exact McNemar test of a change in a rate (``scipy.stats.binomtest`` on the
+discordant pairs: under "no change" each is equally likely to go either
+way). :func:`holm` adjusts a family of p-values (Holm 1979), so that "a
+significant difference" in a report with many cells keeps its meaning.
+
+Everything is deterministic: a bootstrap with a fixed ``seed`` returns the
+same interval, bit for bit, on every run.
 """
 
 from __future__ import annotations
@@ -32,6 +43,7 @@ from statistics import NormalDist
 from typing import NamedTuple
 
 import numpy as np
+import scipy.stats
 
 # A bootstrap never materialises more than this many resampled values at once.
 _CHUNK_ELEMENTS = 1 << 22
@@ -53,7 +65,8 @@ def _z(confidence: float) -> float:
 
 
 def wilson(k, n, confidence: float = 0.95) -> Interval:
-    """Wilson score interval of the rate ``k / n``.
+    """Wilson score interval of the rate ``k / n`` (``scipy.stats.binomtest``'s
+    ``proportion_ci(method="wilson")``).
 
     With ``z = z_{1−α/2}`` the interval is
 
@@ -62,26 +75,26 @@ def wilson(k, n, confidence: float = 0.95) -> Interval:
 
     the set of rates ``p`` whose score test ``|k/n − p| ≤ z sqrt(p(1−p)/n)``
     does not reject. The ends are exact at the extremes: ``lo = 0`` for
-    ``k = 0`` and ``hi = 1`` for ``k = n`` (the formula gives them up to
-    rounding). ``k`` and ``n`` broadcast like NumPy arrays; where ``n = 0``
-    every field is NaN (no environment, no estimate). Scalars in, floats out.
+    ``k = 0`` and ``hi = 1`` for ``k = n``. ``k`` and ``n`` broadcast like
+    NumPy arrays; where ``n = 0`` every field is NaN (no environment, no
+    estimate). Scalars in, floats out.
 
     Raises ``ValueError`` for ``k < 0``, ``k > n``, ``n < 0`` or a confidence
     outside (0, 1).
     """
-    z = _z(confidence)
+    _z(confidence)
     k_arr, n_arr = np.broadcast_arrays(np.asarray(k, float), np.asarray(n, float))
     if np.any(n_arr < 0) or np.any(k_arr < 0) or np.any(k_arr > n_arr):
         raise ValueError(f"need 0 <= k <= n, got k={k!r}, n={n!r}")
-    empty = n_arr == 0
-    n_safe = np.where(empty, 1.0, n_arr)
-    z2 = z * z
-    centre = (k_arr + 0.5 * z2) / (n_safe + z2)
-    half = z / (n_safe + z2) * np.sqrt(k_arr * (n_safe - k_arr) / n_safe + 0.25 * z2)
-    lo = np.where(k_arr == 0, 0.0, np.clip(centre - half, 0.0, 1.0))
-    hi = np.where(k_arr == n_arr, 1.0, np.clip(centre + half, 0.0, 1.0))
-    p = k_arr / n_safe
-    p, lo, hi = (np.where(empty, np.nan, x) for x in (p, lo, hi))
+    p, lo, hi = (np.full(k_arr.shape, np.nan) for _ in range(3))
+    for i in np.ndindex(k_arr.shape):
+        ki, ni = int(k_arr[i]), int(n_arr[i])
+        if ni == 0:
+            continue
+        ci = scipy.stats.binomtest(ki, ni).proportion_ci(confidence, method="wilson")
+        p[i] = ki / ni
+        lo[i] = 0.0 if ki == 0 else min(max(ci.low, 0.0), 1.0)
+        hi[i] = 1.0 if ki == ni else min(max(ci.high, 0.0), 1.0)
     if p.ndim == 0:
         return Interval(float(p), float(lo), float(hi))
     return Interval(p, lo, hi)
@@ -165,3 +178,102 @@ def bootstrap_ci(
     alpha = 1.0 - confidence
     lo, hi = np.percentile(boot, [100 * alpha / 2, 100 * (1 - alpha / 2)])
     return Interval(estimate, float(lo), float(hi))
+
+
+# --- paired comparisons: two cells on the same environments ----------------------
+
+
+class PairedTest(NamedTuple):
+    """McNemar's exact test of a rate on paired environments: ``gained`` (the
+    event in the cell, not in the baseline), ``lost`` (the other way), and the
+    two-sided p-value."""
+
+    gained: int
+    lost: int
+    p: float
+
+
+def paired_difference(
+    cell,
+    baseline,
+    confidence: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> Interval:
+    """Mean of ``cell − baseline`` over the pairs where both are finite, with
+    its BCa bootstrap interval (``scipy.stats.bootstrap``, ``paired=True``,
+    ``resamples`` resamples, ``numpy.random.default_rng(seed)``).
+
+    With no finite pair the answer is NaN; where every difference is the same
+    (a constant has no spread to resample) the interval collapses onto it.
+    """
+    _z(confidence)
+    a, b = np.asarray(cell, float).ravel(), np.asarray(baseline, float).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples differ in size: {a.size} and {b.size}")
+    keep = np.isfinite(a) & np.isfinite(b)
+    d = a[keep] - b[keep]
+    if d.size == 0:
+        return Interval(np.nan, np.nan, np.nan)
+    estimate = float(np.mean(d))
+    if np.all(d == d[0]):
+        return Interval(estimate, estimate, estimate)
+    res = scipy.stats.bootstrap(
+        (a[keep], b[keep]),
+        lambda x, y, axis: np.mean(x - y, axis=axis),
+        paired=True,
+        vectorized=True,
+        confidence_level=confidence,
+        n_resamples=resamples,
+        method="BCa",
+        rng=np.random.default_rng(seed),
+    )
+    lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    if not (np.isfinite(lo) and np.isfinite(hi)):  # BCa undefined: percentile instead
+        res = scipy.stats.bootstrap(
+            (a[keep], b[keep]),
+            lambda x, y, axis: np.mean(x - y, axis=axis),
+            paired=True,
+            vectorized=True,
+            confidence_level=confidence,
+            n_resamples=resamples,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return Interval(estimate, lo, hi)
+
+
+def mcnemar(cell, baseline) -> PairedTest:
+    """McNemar's exact test that an event (1/0 per environment) is as likely in
+    ``cell`` as in ``baseline`` on the same environments: the discordant pairs
+    are binomial(gained + lost, 1/2) under the null (``scipy.stats.binomtest``,
+    two-sided). No discordant pair: p = 1. NaN entries (unknown) are left out."""
+    a, b = np.asarray(cell, float).ravel(), np.asarray(baseline, float).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples differ in size: {a.size} and {b.size}")
+    keep = ~(np.isnan(a) | np.isnan(b))
+    a, b = a[keep] > 0, b[keep] > 0
+    gained, lost = int(np.sum(a & ~b)), int(np.sum(~a & b))
+    if gained + lost == 0:
+        return PairedTest(0, 0, 1.0)
+    p = scipy.stats.binomtest(gained, gained + lost, 0.5).pvalue
+    return PairedTest(gained, lost, float(p))
+
+
+def holm(p_values) -> np.ndarray:
+    """Holm's step-down adjustment of a family of p-values (NaN entries are
+    left out and stay NaN): the adjusted p of the i-th smallest of m is
+    ``max_{j ≤ i} min(1, (m − j + 1) p_(j))``."""
+    p = np.asarray(p_values, float)
+    out = np.full(p.shape, np.nan)
+    idx = np.flatnonzero(~np.isnan(p))
+    m = idx.size
+    if m == 0:
+        return out
+    order = idx[np.argsort(p[idx], kind="stable")]
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out

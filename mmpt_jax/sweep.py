@@ -127,6 +127,8 @@ class Sweep:
     latency_samples: int = 200
     throughput_repeats: int = 3
     variants: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)
+    # how the report reads the results (not in the hash: it changes no result)
+    report: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def cells(self) -> list[dict[str, Any]]:
         """Every cell: ``{"id", "values", "label"}`` in grid order."""
@@ -253,7 +255,7 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
     """A :class:`Sweep` from a parsed TOML document (``source``: the file)."""
     top = (
         "name base environments steps seed payload_length_per_column "
-        "random grid planner timing variants".split()
+        "random grid planner timing variants report".split()
     )
     tomlcheck.table(data, "", top, ("base", "environments", "steps", "grid"))
     name = tomlcheck.name(data.get("name", Path(source).stem))
@@ -317,6 +319,15 @@ def parse(data: dict, source: str, params_file: str | None = None) -> Sweep:
         ),
         variants=variants,
     )
+    report = tomlcheck.table(data.get("report", {}), "report", ("baseline",))
+    if "baseline" in report:
+        ids = [c["id"] for c in sw.cells()]
+        if report["baseline"] not in ids:
+            fail(
+                "report.baseline",
+                f"must name a cell ({ids[0]} … {ids[-1]}), got {report['baseline']!r}",
+            )
+        sw = dataclasses.replace(sw, report={"baseline": report["baseline"]})
     for cell in sw.cells():  # every cell must make a valid scenario
         try:
             cell_base(sw, cell["values"])
@@ -658,14 +669,18 @@ def run_cell(
 
 
 def sweep_json(sw: Sweep, padding: dict[str, int]) -> dict:
-    return sw.canonical() | {
-        "source": sw.source,
-        "hash": sw.digest(),
-        "base": sw.base.name,
-        "dt": float(sw.base.dt),
-        "padding": padding,
-        "cells": sw.cells(),
-    }
+    return (
+        sw.canonical()
+        | {
+            "source": sw.source,
+            "hash": sw.digest(),
+            "base": sw.base.name,
+            "dt": float(sw.base.dt),
+            "padding": padding,
+            "cells": sw.cells(),
+        }
+        | ({"report": sw.report} if sw.report else {})
+    )
 
 
 def check_out(out: Path, sw: Sweep, resume: bool) -> None:

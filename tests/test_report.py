@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import re
 
 import numpy as np
@@ -389,3 +390,74 @@ def test_bad_directory_is_one_line_and_exit_2(tmp_path, capsys, spoil, message):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("mmpt report: error: "), err
     assert message in err and "Traceback" not in err
+
+
+# --- paired comparisons against the baseline ------------------------------------------------
+
+
+def _mcnemar_p(gained: int, lost: int) -> float:
+    n, k = gained + lost, min(gained, lost)
+    return 1.0 if n == 0 else min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
+
+
+def test_paired_comparisons_recomputed(built):
+    """Every other cell against the first (the default baseline), matched by
+    seed: gained / lost and the exact McNemar p recomputed by hand, Holm's
+    adjustment over the cells, the success difference's estimate."""
+    out, frames, cells = built
+    md = (out / "report.md").read_text()
+    assert "## Paired comparisons" in md and "against the baseline `c000`" in md
+    base = frames["c000"].set_index("seed")
+    others = [c for c in cells if c["id"] in frames and c["id"] != "c000"]
+    raw = {}
+    for c in others:
+        f = frames[c["id"]].set_index("seed").loc[base.index]
+        a, b = f["success"].to_numpy() > 0, base["success"].to_numpy() > 0
+        gained, lost = int(np.sum(a & ~b)), int(np.sum(~a & b))
+        raw[c["id"]] = (gained, lost, _mcnemar_p(gained, lost), 100 * (a.mean() - b.mean()))
+    order = sorted(raw, key=lambda k: raw[k][2])
+    holm, running = {}, 0.0
+    for rank, cid in enumerate(order):
+        running = max(running, min(1.0, (len(order) - rank) * raw[cid][2]))
+        holm[cid] = running
+    for cid, (gained, lost, p, diff) in raw.items():
+        row = _row(md, "## Paired comparisons", cid)
+        assert f"| {ENVS} | {diff:+.1f} [" in row, row
+        assert f"| {gained} / {lost} |" in row, row
+        p_text = lambda x: f"{x:.2g}" if x < 0.01 else f"{x:.2f}"
+        assert f"| {p_text(p)} ({p_text(holm[cid])}) |" in row, row
+
+
+def _set_success(d, cid: str, success):
+    path = d / "cells" / f"{cid}.csv"
+    frame = pd.read_csv(path)
+    frame["success"] = np.asarray(success, int)
+    frame.to_csv(path, index=False)
+
+
+def test_paired_significance_in_plain_words_and_the_baseline_choice(tmp_path, capsys):
+    """A cell that succeeds where the baseline fails in most environments is
+    named as significantly better; the baseline comes from sweep.json's
+    ``report`` table or ``--baseline``; an unknown baseline is one line, exit 2."""
+    d = tmp_path / "sweep"
+    write_sweep(d, axes={"robots": [2, 4, 6]}, missing=())
+    half = np.arange(ENVS) % 2
+    _set_success(d, "c000", half * 0)  # fails everywhere
+    _set_success(d, "c001", np.ones(ENVS))  # succeeds everywhere: 20 gained
+    _set_success(d, "c002", half)  # 10 gained
+    assert report.main([str(d)]) == 0
+    md = (d / "report.md").read_text()
+    assert "Success differs significantly from the baseline (robots=2)" in md
+    assert "`c001` (robots=4) more often, +100.0 [+100.0, +100.0] points" in md
+    meta = json.loads((d / "sweep.json").read_text())
+    (d / "sweep.json").write_text(json.dumps(meta | {"report": {"baseline": "c001"}}))
+    assert report.main([str(d)]) == 0
+    md = (d / "report.md").read_text()
+    assert "against the baseline `c001` (robots=4)" in md
+    assert "`c000` (robots=2) less often" in md
+    assert report.main([str(d), "--baseline", "c002"]) == 0
+    assert "against the baseline `c002` (robots=6)" in (d / "report.md").read_text()
+    capsys.readouterr()
+    assert report.main([str(d), "--baseline", "c999"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "baseline 'c999': no such cell" in err

@@ -155,3 +155,69 @@ def test_bootstrap_edge_cases():
     assert tuple(stats.bootstrap_ci(np.full(30, -0.5), stats.p5)) == (-0.5, -0.5, -0.5)
     with pytest.raises(ValueError, match="resamples"):
         stats.bootstrap_ci([1.0, 2.0], resamples=0)
+
+
+# --- paired comparisons ---------------------------------------------------------------
+
+
+def test_paired_difference_agrees_with_normal_theory_and_beats_unpaired():
+    """Large n: the BCa interval of the mean difference is close to the
+    normal-theory one (mean ± z·sd/√n of the differences); on strongly
+    correlated pairs it is far narrower than the unpaired interval."""
+    rng = np.random.default_rng(1)
+    base = rng.normal(0.5, 1.0, 2000)
+    cell = base + 0.1 + rng.normal(0.0, 0.05, 2000)
+    est, lo, hi = stats.paired_difference(cell, base)
+    d = cell - base
+    half = Z95 * d.std(ddof=1) / math.sqrt(d.size)
+    assert est == pytest.approx(d.mean())
+    assert lo == pytest.approx(d.mean() - half, abs=0.15 * half)
+    assert hi == pytest.approx(d.mean() + half, abs=0.15 * half)
+    unpaired = Z95 * math.sqrt(cell.var(ddof=1) / cell.size + base.var(ddof=1) / base.size)
+    assert hi - lo < 0.1 * 2 * unpaired
+
+
+def test_paired_difference_drops_nonfinite_pairs_and_collapses_on_a_constant():
+    a = np.array([1.0, 2.0, np.nan, 4.0, np.inf])
+    b = np.array([0.0, 1.0, 5.0, 3.0, 1.0])
+    assert tuple(stats.paired_difference(a, b)) == (1.0, 1.0, 1.0)
+    assert all(math.isnan(x) for x in stats.paired_difference([np.nan], [1.0]))
+    with pytest.raises(ValueError):
+        stats.paired_difference([1.0, 2.0], [1.0])
+
+
+def test_paired_difference_is_deterministic():
+    rng = np.random.default_rng(2)
+    a, b = rng.random(50), rng.random(50)
+    assert stats.paired_difference(a, b, seed=3) == stats.paired_difference(a, b, seed=3)
+
+
+def _mcnemar_by_hand(gained: int, lost: int) -> float:
+    """Two-sided exact binomial p-value of min(gained, lost) of gained + lost at 1/2."""
+    n, k = gained + lost, min(gained, lost)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2.0 * tail)
+
+
+@pytest.mark.parametrize("gained,lost", [(28, 14), (0, 9), (5, 5), (1, 0), (40, 2)])
+def test_mcnemar_exact_by_hand(gained, lost):
+    # environments: `gained` with the event only in the cell, `lost` only in the
+    # baseline, 30 with it in both and 20 in neither (concordant: ignored)
+    cell = [1] * gained + [0] * lost + [1] * 30 + [0] * 20
+    base = [0] * gained + [1] * lost + [1] * 30 + [0] * 20
+    t = stats.mcnemar(cell, base)
+    assert (t.gained, t.lost) == (gained, lost)
+    assert t.p == pytest.approx(_mcnemar_by_hand(gained, lost), rel=1e-9)
+
+
+def test_mcnemar_without_discordant_pairs_and_with_unknowns():
+    assert stats.mcnemar([1, 0, 1], [1, 0, 1]) == (0, 0, 1.0)
+    t = stats.mcnemar([1, np.nan, 1, 1], [0, 0, 0, np.nan])
+    assert (t.gained, t.lost) == (2, 0)
+
+
+def test_holm_by_hand():
+    p = [0.01, 0.04, 0.03, np.nan, 0.5]
+    # m = 4: 0.01·4 = 0.04, 0.03·3 = 0.09, 0.04·2 = 0.08 → 0.09 (monotone), 0.5·1
+    np.testing.assert_allclose(stats.holm(p), [0.04, 0.09, 0.09, np.nan, 0.5])
+    assert stats.holm([]).size == 0

@@ -77,6 +77,11 @@ BAD = {
         "variants.a.k_s: must be in [0, 10]",
     ),
     "variants_without_axis": ("[variants]\na = {}\n[grid]\nrobots = [2]\n", "no 'variant' axis"),
+    "unknown_baseline": (
+        '[report]\nbaseline = "c007"\n[grid]\nrobots = [2, 4]\n',
+        "report.baseline: must name a cell (c000 … c001), got 'c007'",
+    ),
+    "report_key": ('[report]\nbase = "c000"\n[grid]\nrobots = [2]\n', "report.base: unknown key"),
 }
 HEAD = 'base = "paper"\nenvironments = 2\nsteps = 5\n'
 
@@ -114,6 +119,19 @@ def test_folder_of_another_sweep_is_refused(tmp_path, capsys):
     sweep.prepare_out(out, a, resume=True)  # the same sweep: fine
     with pytest.raises(sweep.SweepError, match="holds a different sweep"):
         sweep.prepare_out(out, b, resume=True)
+
+
+def test_report_baseline_is_stored_outside_the_hash(tmp_path):
+    """``[report] baseline`` reaches sweep.json (for mmpt report) but not the
+    hash: choosing another baseline changes no result."""
+    body = HEAD + "[grid]\nrobots = [2, 4]\n"
+    plain = sweep.load(write(tmp_path, body))
+    (tmp_path / "b").mkdir()
+    chosen = sweep.load(write(tmp_path / "b", body + '[report]\nbaseline = "c001"\n'))
+    assert chosen.report == {"baseline": "c001"} and plain.report == {}
+    assert chosen.digest() == plain.digest()
+    assert sweep.sweep_json(chosen, {})["report"] == {"baseline": "c001"}
+    assert "report" not in sweep.sweep_json(plain, {})
 
 
 def test_variants_set_each_cells_planner(tmp_path):
