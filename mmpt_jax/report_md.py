@@ -433,7 +433,7 @@ def _dm(est: float, lo: float, hi: float) -> str:
 
 
 def _p_text(p: float) -> str:
-    return "–" if np.isnan(p) else (f"{p:.2g}" if p < 0.01 else f"{p:.2f}")
+    return "–" if np.isnan(p) else (f"{p:.2g}" if p < 0.1 else f"{p:.2f}")
 
 
 def _excludes_zero(r: dict, key: str) -> bool:

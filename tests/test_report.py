@@ -424,7 +424,7 @@ def test_paired_comparisons_recomputed(built):
         row = _row(md, "## Paired comparisons", cid)
         assert f"| {ENVS} | {diff:+.1f} [" in row, row
         assert f"| {gained} / {lost} |" in row, row
-        p_text = lambda x: f"{x:.2g}" if x < 0.01 else f"{x:.2f}"
+        p_text = lambda x: f"{x:.2g}" if x < 0.1 else f"{x:.2f}"
         assert f"| {p_text(p)} ({p_text(holm[cid])}) |" in row, row
 
 
