@@ -47,6 +47,7 @@ from mmpt_jax.report_data import (
     rank_worst,
     read_worst,
     worst_env,
+    write_tidy,
 )
 from mmpt_jax.report_md import markdown
 
@@ -98,7 +99,13 @@ def build(out_dir: Path, baseline: str | None = None) -> list[Path]:
     cases = worst_cases(sweep, overall_worst(sweep), out_dir / "gallery")
     figures = report_plots.axis_plots(table, sweep.axes, out_dir / "plots") if len(table) else []
     write_text_atomic(out_dir / "report.md", markdown(sweep, table, cases, figures, paired, base))
-    return [out_dir / "report.md", *figures, *(c.path for c in cases if c.path is not None)]
+    tidy = write_tidy(out_dir)
+    return [
+        out_dir / "report.md",
+        *figures,
+        *(c.path for c in cases if c.path is not None),
+        *([tidy] if tidy else []),
+    ]
 
 
 def parser() -> argparse.ArgumentParser:

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from mmpt_jax import stats
+from mmpt_jax.atomic import atomic_path
 from mmpt_jax.metrics import CLEARANCE_KEYS
 from mmpt_jax.report_plots import value_text
 from mmpt_jax.sweep import FORMAT, cell_files
@@ -154,6 +155,11 @@ def _read_csv(path: Path) -> pd.DataFrame:
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ReportError(f"{path}: unreadable CSV ({first})") from None
+    return _check_frame(frame, path)
+
+
+def _check_frame(frame: pd.DataFrame, path: Path) -> pd.DataFrame:
+    """A cell's rows with the required columns, numeric where they must be."""
     lacking = [c for c in REQUIRED if c not in frame.columns]
     if lacking:
         raise ReportError(f"{path}: missing column(s) {', '.join(lacking)}")
@@ -184,7 +190,7 @@ def load(out_dir: Path) -> Sweep:
             f"{meta_path}: not written by mmpt sweep (format {meta.get('format')!r}, "
             f"expected {FORMAT!r})"
         )
-    frames, timing = {}, {}
+    timing = {}
     for c in cells:
         csv, npz, meta_path_c = cell_files(out_dir, c["id"])
         if not (csv.is_file() and npz.is_file() and meta_path_c.is_file()):
@@ -194,9 +200,70 @@ def load(out_dir: Path) -> Sweep:
             raise ReportError(f"{meta_path_c}: expected a JSON object")
         if cell_meta.get("hash") != meta.get("hash"):
             continue  # left over from another sweep (sweep.is_finished's rule)
-        frames[c["id"]] = _read_csv(csv)
         timing[c["id"]] = cell_meta
+    frames = _tidy_frames(out_dir, list(timing))
+    if frames is None:  # no table, or not of exactly these cells: the cells' CSVs
+        frames = {cid: _read_csv(cell_files(out_dir, cid)[0]) for cid in timing}
     return Sweep(out_dir, meta, axes, cells, frames, timing)
+
+
+# --- results.parquet: one tidy table -------------------------------------------------------
+
+TIDY = "results.parquet"
+
+
+def tidy_table(sweep: Sweep) -> pd.DataFrame:
+    """One row per environment and finished cell: ``cell``, ``label``, every
+    axis value (named after its axis; ``axis.<name>`` where the cell's CSV
+    already has a column of that name with other values), then the cell's
+    CSV columns (docs/model.md, "Sweeps")."""
+    parts = []
+    for c in sweep.finished:
+        frame = sweep.frames[c["id"]]
+        front = {"cell": c["id"], "label": cell_label(c)}
+        for a, v in c["values"].items():
+            same = a in frame.columns and bool((frame[a] == v).all())
+            if not same:
+                front["axis." + a if a in frame.columns else a] = v
+        extra = pd.DataFrame({k: [v] * len(frame) for k, v in front.items()}, index=frame.index)
+        parts.append(
+            pd.concat([extra, frame.drop(columns=[k for k in front if k in frame])], axis=1)
+        )
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+
+
+def write_tidy(out_dir: Path) -> Path | None:
+    """(Re)write ``out_dir/results.parquet`` atomically from the stored cells;
+    None (and no file) while no cell has finished."""
+    out_dir = Path(out_dir)
+    table = tidy_table(load(out_dir))
+    path = out_dir / TIDY
+    if not len(table):
+        return None
+    with atomic_path(path) as tmp:
+        table.to_parquet(tmp, index=False)
+    return path
+
+
+def _tidy_frames(out_dir: Path, ids: list[str]) -> dict[str, pd.DataFrame] | None:
+    """The cells' rows from results.parquet where it holds exactly the
+    finished cells ``ids`` (it is rewritten after every cell; a run stopped
+    in between leaves it one cell behind), else None."""
+    path = out_dir / TIDY
+    if not ids or not path.is_file():
+        return None
+    try:
+        table = pd.read_parquet(path)
+    except Exception:  # noqa: BLE001 - any unreadable table: fall back to the CSVs
+        return None
+    if "cell" not in table.columns or set(table["cell"].astype(str)) != set(ids):
+        return None
+    return {
+        cid: _check_frame(
+            rows.drop(columns=["cell", "label"], errors="ignore").reset_index(drop=True), path
+        )
+        for cid, rows in table.groupby(table["cell"].astype(str), sort=False)
+    }
 
 
 # --- per-cell statistics -----------------------------------------------------------------

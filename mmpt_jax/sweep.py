@@ -741,7 +741,7 @@ def run(sw: Sweep, out: Path, resume: bool = False, timing: bool = True, build_r
     """Run every unfinished cell of ``sw`` into ``out``; returns the cells' metadata."""
     from tqdm import tqdm
 
-    from mmpt_jax import rollout
+    from mmpt_jax import report_data, rollout  # report_data reads sweep's folder format
 
     prepare_out(out, sw, resume)
     cells = sw.cells()
@@ -768,6 +768,7 @@ def run(sw: Sweep, out: Path, resume: bool = False, timing: bool = True, build_r
                 sw, cell, all_scs[i], padding, runner, out, bar.update, timing, bar.set_postfix_str
             )
             metas.append(meta)
+            report_data.write_tidy(out)  # results.parquet: every finished cell so far
             bar.write(_cell_line(meta))
     written = []
     if build_report:

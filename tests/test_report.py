@@ -300,7 +300,8 @@ def test_single_axis_sweep_and_byte_identical_rebuild(tmp_path):
     assert {p: p.read_bytes() for p in written} == first
     kinds = ("rates", "clearance", "tracking", "timing")
     assert [p.name for p in written[1:5]] == [f"{kind}_robots.png" for kind in kinds]
-    for p in written[1:]:
+    assert written[-1].name == "results.parquet"
+    for p in written[1:-1]:
         _check_png(p)
     md = (tmp_path / "report.md").read_text()
     assert "cells: 4 of 4 finished" in md and "missing" not in md
@@ -461,3 +462,48 @@ def test_paired_significance_in_plain_words_and_the_baseline_choice(tmp_path, ca
     assert report.main([str(d), "--baseline", "c999"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "baseline 'c999': no such cell" in err
+
+
+# --- results.parquet ------------------------------------------------------------------------
+
+
+def test_tidy_table_holds_every_environment_of_every_finished_cell(built):
+    out, frames, cells = built
+    table = pd.read_parquet(out / "results.parquet")
+    assert len(table) == ENVS * len(frames)
+    # axis values up front, except where the cell's CSV has the column already (robots)
+    assert list(table.columns[:3]) == ["cell", "label", "static_density"]
+    assert "robots" in table.columns
+    for c in cells:
+        rows = table[table["cell"] == c["id"]]
+        if c["id"] not in frames:
+            assert rows.empty
+            continue
+        assert (rows["static_density"] == c["values"]["static_density"]).all()
+        assert (rows["label"] == c["label"]).all()
+        csv = frames[c["id"]]
+        for col in ("env", "seed", "success", "min_clearance", "tracking_error_mean"):
+            np.testing.assert_array_equal(rows[col].to_numpy(), csv[col].to_numpy())
+    # the README's one-liner
+    by_robots = table.groupby("robots")["success"].mean()
+    assert set(by_robots.index) == set(AXES["robots"])
+
+
+def test_report_reads_the_tidy_table_and_falls_back_to_the_cells(tmp_path):
+    """mmpt report takes the cells' rows from results.parquet where it holds
+    exactly the finished cells, else from the cells' CSVs."""
+    d = tmp_path / "sweep"
+    write_sweep(d, axes={"robots": [2, 4]}, missing=())
+    assert report.main([str(d)]) == 0
+    md = (d / "report.md").read_text()
+    table = pd.read_parquet(d / "results.parquet")
+    table.loc[table["cell"] == "c001", "success"] = 1  # only the table says so
+    table.to_parquet(d / "results.parquet", index=False)
+    assert report.main([str(d)]) == 0
+    assert f"| `c001` | robots=4 | {ENVS} | 100.0 [" in (d / "report.md").read_text()
+    table[table["cell"] == "c000"].to_parquet(d / "results.parquet", index=False)  # a cell behind
+    assert report.main([str(d)]) == 0
+    assert (d / "report.md").read_text() == md  # from the CSVs again
+    (d / "results.parquet").write_bytes(b"not parquet")
+    assert report.main([str(d)]) == 0
+    assert (d / "report.md").read_text() == md

@@ -368,6 +368,10 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, ahead):
     out = r["killed"]
     assert not [p for p in out.rglob("*") if atomic.temp_target(p.name)], "temporary files left"
     assert _cells(out) == _cells(full)
+    # the tidy table of the killed-and-resumed run holds every cell, as the full run's
+    ta, tb = (pd.read_parquet(d / "results.parquet") for d in (out, full))
+    assert len(ta) == 3 * 4 and set(ta["cell"]) == {"c000", "c001", "c002"}
+    pd.testing.assert_frame_equal(ta, tb)
     for c in ("c000", "c001", "c002"):
         a = np.load(out / "cells" / f"{c}.worst.npz")
         b = np.load(full / "cells" / f"{c}.worst.npz")
