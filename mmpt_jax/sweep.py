@@ -737,8 +737,31 @@ def enable_cache(path: str | None) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def run(sw: Sweep, out: Path, resume: bool = False, timing: bool = True, build_report=True):
-    """Run every unfinished cell of ``sw`` into ``out``; returns the cells' metadata."""
+def shard_cells(n_cells: int, shard: tuple[int, int]) -> list[int]:
+    """The cell indices of shard ``(i, n)``: every n-th cell from the i-th (a
+    round robin, so that each shard gets cells from the whole grid)."""
+    i, n = shard
+    return list(range(i, n_cells, n))
+
+
+def error_path(out: Path, cid: str) -> Path:
+    """Where a cell that failed records why (``--keep-going``)."""
+    return out / "cells" / f"{cid}.error.json"
+
+
+def run(
+    sw: Sweep,
+    out: Path,
+    resume: bool = False,
+    timing: bool = True,
+    build_report=True,
+    shard: tuple[int, int] = (0, 1),
+    keep_going: bool = False,
+):
+    """Run the unfinished cells of ``sw`` (of ``shard``'s share) into ``out``;
+    returns the cells' metadata, the files of the report (built once every
+    cell of the sweep has finished) and the cells that failed (``keep_going``:
+    each recorded in ``cells/<id>.error.json``, the others go on)."""
     from tqdm import tqdm
 
     from mmpt_jax import report_data, rollout  # report_data reads sweep's folder format
@@ -753,29 +776,63 @@ def run(sw: Sweep, out: Path, resume: bool = False, timing: bool = True, build_r
     remove_leftovers(out)
     write_text_atomic(out / "sweep.json", json.dumps(sweep_json(sw, padding), indent=2))
     digest = sw.digest()
-    todo = [i for i, c in enumerate(cells) if not (resume and is_finished(out, c["id"], digest))]
-    skipped = len(cells) - len(todo)
+    mine = shard_cells(len(cells), shard)
+    todo = [i for i in mine if not (resume and is_finished(out, cells[i]["id"], digest))]
+    skipped = len(mine) - len(todo)
+    if shard[1] > 1:
+        print(f"{sw.name}: shard {shard[0]}/{shard[1]}, {len(mine)} of {len(cells)} cells")
     if skipped:
-        print(f"{sw.name}: resuming, {skipped} of {len(cells)} cells already finished")
+        print(f"{sw.name}: resuming, {skipped} of {len(mine)} cells already finished")
     runner = rollout.Runner(chunk=min(50, sw.steps))
-    metas = []
+    metas, failed = [], []
     total = len(todo) * sw.steps
     with tqdm(total=total, unit="step", desc=sw.name, file=sys.stderr, smoothing=0.1) as bar:
         for n, i in enumerate(todo):
             cell = cells[i]
             bar.set_description(f"{sw.name} cell {n + 1}/{len(todo)} {cell['label']}")
-            meta = run_cell(
-                sw, cell, all_scs[i], padding, runner, out, bar.update, timing, bar.set_postfix_str
-            )
+            done = bar.n
+            try:
+                meta = run_cell(
+                    sw, cell, all_scs[i], padding, runner, out, bar.update, timing,
+                    bar.set_postfix_str,
+                )  # fmt: skip
+            except Exception as e:  # noqa: BLE001 - recorded, and the next cell runs
+                if not keep_going:
+                    raise
+                failed.append(cell["id"])
+                _record_failure(out, cell, e)
+                bar.update(done + sw.steps - bar.n)
+                bar.write(f"  {cell['id']} {cell['label']}: FAILED ({type(e).__name__}: {e})")
+                continue
+            error_path(out, cell["id"]).unlink(missing_ok=True)
             metas.append(meta)
             report_data.write_tidy(out)  # results.parquet: every finished cell so far
             bar.write(_cell_line(meta))
     written = []
-    if build_report:
+    complete = all(is_finished(out, c["id"], digest) for c in cells)
+    if build_report and complete:
         from mmpt_jax import report
 
         written = report.build(out)
-    return metas, written
+    elif build_report:
+        left = sum(not is_finished(out, c["id"], digest) for c in cells)
+        print(f"{sw.name}: {left} of {len(cells)} cells not finished; run "
+              f"'mmpt report {out}' once they are")  # fmt: skip
+    return metas, written, failed
+
+
+def _record_failure(out: Path, cell: dict, e: BaseException) -> None:
+    """``cells/<id>.error.json``: the cell, the exception and its traceback."""
+    import traceback
+
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    record = {
+        "id": cell["id"],
+        "label": cell["label"],
+        "error": f"{type(e).__name__}: {e}",
+        "traceback": traceback.format_exception(e),
+    }
+    write_text_atomic(error_path(out, cell["id"]), json.dumps(record, indent=2))
 
 
 def _cell_line(m: dict) -> str:
@@ -812,7 +869,43 @@ def parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--no-timing", action="store_true", help="skip the per-cell timing")
     ap.add_argument("--no-report", action="store_true", help="do not build report.md")
+    ap.add_argument(
+        "--shard",
+        type=_shard_argument,
+        help="I/N: run only shard I of N (every N-th cell from the I-th) into a folder "
+        "the shards share; default $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT where set",
+    )
+    ap.add_argument(
+        "--keep-going",
+        action="store_true",
+        help="go on past a failing cell (recorded in cells/<id>.error.json); exit status 1",
+    )
     return ap
+
+
+def _shard_argument(text: str) -> tuple[int, int]:
+    i, sep, n = text.partition("/")
+    try:
+        i, n = int(i), int(n)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be I/N, got {text!r}") from None
+    if not sep or n < 1 or n > 100_000 or not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"must be I/N with 0 <= I < N <= 100000, got {text!r}")
+    return i, n
+
+
+def _default_shard() -> tuple[int, int]:
+    """SLURM's job-array task (``SLURM_ARRAY_TASK_ID`` of ``SLURM_ARRAY_TASK_COUNT``,
+    counted from ``SLURM_ARRAY_TASK_MIN``), else the whole sweep."""
+    env = os.environ
+    if "SLURM_ARRAY_TASK_ID" not in env or "SLURM_ARRAY_TASK_COUNT" not in env:
+        return 0, 1
+    try:
+        first = int(env.get("SLURM_ARRAY_TASK_MIN", 0))
+        text = f"{int(env['SLURM_ARRAY_TASK_ID']) - first}/{env['SLURM_ARRAY_TASK_COUNT']}"
+        return _shard_argument(text)
+    except (ValueError, argparse.ArgumentTypeError) as e:
+        raise SweepError(f"SLURM_ARRAY_TASK_ID/COUNT do not make a shard: {e}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -823,8 +916,11 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("results") / "sweeps" / sw.name
         check_out(out, sw, args.resume)  # before any work
         enable_cache(args.cache_dir)
+        shard = args.shard or _default_shard()
         t0 = time.perf_counter()
-        metas, written = run(sw, out, args.resume, not args.no_timing, not args.no_report)
+        metas, written, failed = run(
+            sw, out, args.resume, not args.no_timing, not args.no_report, shard, args.keep_going
+        )
     except (ScenarioError, SweepError) as e:
         print(f"mmpt sweep: error: {e}", file=sys.stderr)
         return 2
@@ -836,6 +932,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     for p in written:
         print(f"  wrote {p}")
+    if failed:
+        print(
+            f"mmpt sweep: {len(failed)} cell(s) failed: {', '.join(failed)} "
+            f"(see {out / 'cells'}/<id>.error.json)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

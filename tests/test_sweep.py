@@ -313,6 +313,20 @@ def _sweep_runs(tmp: Path) -> dict:
         r[f"{name}_rc"], r[f"{name}_log"] = _finish(proc, tmp / f"{name}.log")
     if r["full_rc"] != 0:
         return r
+    # a job array of two shards into one folder, side by side: one by --shard,
+    # one by SLURM's variables; then the report of the whole
+    shared = r["sharded"] = tmp / "sharded"
+    slurm = _env() | {"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "2"}
+    shards = [
+        _start(_cmd(path, shared, r["cache"], "--shard", "0/2"), tmp / "shard0.log"),
+        subprocess.Popen(
+            _cmd(path, shared, r["cache"]),
+            stdout=(tmp / "shard1.log").open("w"),
+            stderr=subprocess.STDOUT,
+            env=slurm,
+        ),
+    ]
+    r["shard_rc"] = [_finish(p, tmp / f"shard{i}.log") for i, p in enumerate(shards)]
     out = r["killed"] = tmp / "killed"
     quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
     proc = subprocess.Popen(_cmd(path, out, r["cache"]), **quiet)
@@ -399,6 +413,75 @@ def test_sharded_and_unsharded_runs_agree(tiny, ahead):
         )
         for c in ("min_clearance", "tracking_error_mean", "r_B.min", "max_joint_speed"):
             np.testing.assert_allclose(a[c], b[c], rtol=1e-4, atol=1e-4, err_msg=c)
+
+
+def test_job_array_shards_make_the_unsharded_sweep(tiny, ahead, capsys):
+    """Two shards (--shard 0/2, and SLURM_ARRAY_TASK_ID=1 of 2) run their
+    share of the cells into one folder; their union is the unsharded run, and
+    mmpt report builds the whole report from it."""
+    _, full, _ = tiny
+    r = ahead(_sweep_runs)
+    for rc, log in r["shard_rc"]:
+        assert rc == 0, log
+    logs = [log for _, log in r["shard_rc"]]
+    assert "shard 0/2, 2 of 3 cells" in logs[0] and "shard 1/2, 1 of 3 cells" in logs[1]
+    shared = r["sharded"]
+    assert _cells(shared) == _cells(full)
+    assert cli.main(["report", str(shared)]) == 0
+    capsys.readouterr()
+    assert "cells: 3 of 3 finished" in (shared / "report.md").read_text()
+    ta, tb = (pd.read_parquet(d / "results.parquet") for d in (shared, full))
+    pd.testing.assert_frame_equal(ta, tb)
+
+
+@pytest.mark.parametrize("text", ["2/2", "-1/2", "1", "a/b", "0/0"])
+def test_bad_shard_is_one_line(text, tmp_path, capsys):
+    path = write(tmp_path, HEAD + "[grid]\nrobots = [2]\n")
+    try:
+        code = cli.main(["sweep", str(path), "--out", str(tmp_path / "o"), "--shard", text])
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2 and "--shard" in err and "Traceback" not in err
+
+
+def test_keep_going_records_a_failing_cell_and_goes_on(tmp_path, monkeypatch, capsys):
+    """--keep-going: a cell that raises is recorded in cells/<id>.error.json,
+    the other cells run, the exit status is 1, and no report is built for an
+    incomplete sweep; without it the error stops the sweep; a later run that
+    finishes the cell removes its record."""
+    path = write(tmp_path, HEAD + "[grid]\nrobots = [2, 4, 6]\n")
+    sw = sweep.load(path)
+    out = tmp_path / "out"
+
+    def fake(sw_, cell, scs, padding, runner, out_, progress=None, timing=True, phase=None):
+        if cell["id"] == "c001" and fail["now"]:
+            raise RuntimeError("XLA ran out of memory (simulated)")
+        csv, npz, meta = sweep.cell_files(out_, cell["id"])
+        csv.parent.mkdir(parents=True, exist_ok=True)
+        csv.write_text("env,seed\n")
+        npz.write_bytes(b"")
+        meta.write_text(json.dumps({"hash": sw_.digest()}))
+        return {"id": cell["id"], "label": cell["label"], "compile_s": 0.0, "run_s": 0.0,
+                "success_rate": 1.0, "env_steps_per_s": 0.0}  # fmt: skip
+
+    fail = {"now": True}
+    monkeypatch.setattr(sweep, "run_cell", fake)
+    from mmpt_jax import report_data
+
+    monkeypatch.setattr(report_data, "write_tidy", lambda out_: None)
+    with pytest.raises(RuntimeError, match="simulated"):
+        sweep.run(sw, out, timing=False)
+    metas, written, failed = sweep.run(sw, out, timing=False, keep_going=True)
+    assert failed == ["c001"] and [m["id"] for m in metas] == ["c000", "c002"] and written == []
+    record = json.loads(sweep.error_path(out, "c001").read_text())
+    assert record["error"] == "RuntimeError: XLA ran out of memory (simulated)"
+    assert "Traceback" in "".join(record["traceback"])
+    assert "1 of 3 cells not finished" in capsys.readouterr().out
+    fail["now"] = False
+    metas, _, failed = sweep.run(sw, out, resume=True, timing=False, build_report=False)
+    assert failed == [] and [m["id"] for m in metas] == ["c001"]
+    assert not sweep.error_path(out, "c001").exists()
 
 
 def test_replay_reproduces_the_stored_environment(tiny, tmp_path, capsys):
