@@ -1,5 +1,5 @@
-"""``mmpt sweep SWEEP.toml [--out DIR] [--resume]``: the planner over a grid of
-settings, each cell a vmapped batch of randomised environments.
+"""``mmpt sweep SWEEP.toml [--out DIR] [--resume] [--shard I/N] [--keep-going]``: the
+planner over a grid of settings, each cell a vmapped batch of randomised environments.
 
 The sweep file (every key checked; anything wrong is one line and exit 2)::
 
@@ -32,6 +32,9 @@ The sweep file (every key checked; anything wrong is one line and exit 2)::
     latency_samples = 200         # single-environment planning-step calls per cell
     throughput_repeats = 3        # timed calls of the vmapped step per cell
 
+    [report]                      # optional; not in the hash (it changes no result)
+    baseline = "c002"             # the cell the report's paired comparisons are against
+
 Environment ``e`` of every cell has the scenario seed ``seed·10⁶ + e`` (and the
 rollout key ``jax.random.key`` of it), so cells differ only in their setting:
 comparisons between cells are paired. All cells are padded to common shapes
@@ -45,7 +48,14 @@ The output folder (default ``results/sweeps/<name>``)::
     cells/<id>.csv        one row per environment (sweep.COLUMNS: metrics, solver health)
     cells/<id>.worst.npz  compact trajectories of the cell's five worst environments
     cells/<id>.json       timing and metadata, written last: the cell is finished
+    cells/<id>.error.json why the cell failed (``--keep-going``; removed once it finishes)
+    results.parquet       one row per environment and finished cell (report_data.tidy_table)
     report.md, plots/, gallery/   (mmpt_jax.report, rebuilt by ``mmpt report DIR``)
+
+``--shard I/N`` runs every N-th cell from the I-th (default: SLURM's
+``SLURM_ARRAY_TASK_ID`` of ``SLURM_ARRAY_TASK_COUNT`` where set) into a folder
+the shards share; the report is built by the shard that finds every cell
+finished, or by ``mmpt report DIR`` afterwards.
 
 Every file is written to a temporary name, flushed to disk and renamed
 (:mod:`mmpt_jax.atomic`), so a run killed at any moment loses at most the cell
