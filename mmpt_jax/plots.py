@@ -20,7 +20,8 @@ Pictures (all with the Agg renderer, no display, no pyplot state):
 * :func:`time_series` — Fig. 5: DVB x, y, yaw, r_B, payload roll and rate;
 * :func:`robot_series` — Fig. 6: base positions, controls (with the limits in
   force), joint angles, joint speeds and the elbow field;
-* :func:`animation` — the top view over time (GIF, and MP4 with ffmpeg);
+* :func:`animation` — the top view over time (a GIF of at most 100 frames, and an MP4 of
+  every step in real time where an ffmpeg is found: imageio-ffmpeg's, else the PATH's);
 * :func:`plot_all` — all of them into one folder, each file written atomically.
 
 The time series and the robot series shade the phases τ1, τ2, τ3 of
@@ -1081,6 +1082,21 @@ class _TopFrame:
         )
 
 
+def ffmpeg_exe() -> str | None:
+    """An ffmpeg binary: imageio-ffmpeg's (the ``video`` extra ships one in its
+    wheel), else one on the PATH, else None (then no MP4 is written)."""
+    try:
+        import imageio_ffmpeg
+
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except (ImportError, RuntimeError):
+        return shutil.which("ffmpeg")
+
+
+def _ffmpeg_rc(exe: str | None) -> dict:
+    return {"animation.ffmpeg_path": exe} if exe else {}
+
+
 def animation(
     trace,
     env0,
@@ -1092,19 +1108,25 @@ def animation(
     follow: float | None = 7.5,
     mp4: bool = True,
 ) -> list[Path]:
-    """The top view over time as a GIF at ``path``, and an MP4 beside it when
-    ffmpeg is installed. At most ``max_frames`` frames, evenly subsampled; the
-    camera follows the DVB in a ``2 follow`` m window (``None``: whole scene)."""
+    """The top view over time as a GIF at ``path`` (at most ``max_frames``
+    frames, evenly subsampled, ``fps`` frames a second), and beside it an MP4
+    of every step in real time (1/dt frames a second) where an ffmpeg is found
+    (:func:`ffmpeg_exe`), so that a stall can be stepped through frame by
+    frame. The camera follows the DVB in a ``2 follow`` m window (``None``:
+    the whole scene)."""
     sc = _as_scene(trace, env0, params, sys)
     path = Path(path)
-    frames = np.unique(np.linspace(0, sc.T - 1, min(max_frames, sc.T)).round().astype(int))
+    gif_frames = np.unique(np.linspace(0, sc.T - 1, min(max_frames, sc.T)).round().astype(int))
     (x0, x1), (y0, y1) = _view_limits(sc)
     aspect = 1.0 if follow else (y1 - y0) / max(x1 - x0, 1e-6)
-    writers = [(path, mpl_animation.PillowWriter(fps=fps))]
-    if mp4 and shutil.which("ffmpeg"):
-        writers.append(
-            (path.with_suffix(".mp4"), mpl_animation.FFMpegWriter(fps=fps, bitrate=1800))
+    writers = [(path, mpl_animation.PillowWriter(fps=fps), gif_frames)]
+    exe = ffmpeg_exe() if mp4 else None
+    if exe:
+        rate = max(1, round(1.0 / float(sc.const["dt"])))
+        mp4_writer = mpl_animation.FFMpegWriter(
+            fps=rate, codec="libx264", bitrate=1800, extra_args=["-pix_fmt", "yuv420p"]
         )
+        writers.append((path.with_suffix(".mp4"), mp4_writer, np.arange(sc.T)))
     out = []
     with matplotlib.rc_context(STYLE):
         fig = Figure(figsize=(6.4, max(3.0, 5.6 * aspect) + 0.8), dpi=100)
@@ -1113,8 +1135,8 @@ def animation(
         ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", aspect="equal")
         ax.set_title(f"Closed loop, K = {sc.K} robots (top view)")
         artists = _TopFrame(ax, sc, robot_colours(sc.K))
-        for target, writer in writers:
-            with atomic_path(target) as tmp:
+        for target, writer, frames in writers:
+            with atomic_path(target) as tmp, matplotlib.rc_context(_ffmpeg_rc(exe)):
                 with writer.saving(fig, str(tmp), dpi=100):
                     for i in frames:
                         artists.update(int(i))

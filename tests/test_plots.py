@@ -4,6 +4,8 @@ K = 4 team padded to six robot slots and to spare obstacle slots."""
 from __future__ import annotations
 
 import dataclasses
+import re
+import subprocess
 from pathlib import Path
 
 import jax
@@ -71,6 +73,15 @@ def test_plot_all_writes_every_file(run, tmp_path):
     _check_image(out / "animation.gif", "GIF", 20_000)
     with Image.open(out / "animation.gif") as im:
         assert im.n_frames == STEPS
+    # the MP4 (imageio-ffmpeg's binary, the test extra installs it): every step,
+    # in real time (1/dt frames a second)
+    assert "animation.mp4" in names
+    info = subprocess.run(
+        [plots.ffmpeg_exe(), "-i", str(out / "animation.mp4")], capture_output=True, text=True
+    ).stderr
+    assert "h264" in info and " 10 fps" in info, info
+    duration = re.search(r"Duration: (\d+):(\d+):([\d.]+)", info)
+    assert float(duration.group(3)) == pytest.approx(STEPS * 0.1, abs=0.05), info
     # written atomically: nothing is left at a temporary name
     assert sorted(p.name for p in out.iterdir()) == sorted(names)
 
