@@ -1123,8 +1123,10 @@ def animation(
     exe = ffmpeg_exe() if mp4 else None
     if exe:
         rate = max(1, round(1.0 / float(sc.const["dt"])))
+        # constant quality (crf 30: flat colours and thin lines compress well),
+        # a few MB for the paper run's 800 steps
         mp4_writer = mpl_animation.FFMpegWriter(
-            fps=rate, codec="libx264", bitrate=1800, extra_args=["-pix_fmt", "yuv420p"]
+            fps=rate, codec="libx264", extra_args=["-pix_fmt", "yuv420p", "-crf", "30"]
         )
         writers.append((path.with_suffix(".mp4"), mp4_writer, np.arange(sc.T)))
     out = []
