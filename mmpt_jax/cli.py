@@ -135,6 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mmpt: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (`mmpt report DIR | head`): no traceback
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
