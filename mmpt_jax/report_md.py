@@ -487,22 +487,17 @@ def paired_sentences(paired: pd.DataFrame, base_label: str) -> list[str]:
     return out
 
 
-def _paired_section(paired: pd.DataFrame, baseline: str, base_label: str) -> list[str]:
-    rows = []
-    for r in paired.to_dict("records"):
-        rows.append(
-            {
-                "cell": f"`{r['cell']}`",
-                "values": r["label"].replace("|", "\\|"),
-                "pairs": str(r["pairs"]),
-                "success Δ (points)": _pp(r["d_success"], r["d_success_lo"], r["d_success_hi"]),
-                "gained / lost": f"{r['gained']} / {r['lost']}",
-                "McNemar p (Holm)": f"{_p_text(r['p'])} ({_p_text(r['p_holm'])})",
-                "clearance Δ (m)": _dm(r["d_clear"], r["d_clear_lo"], r["d_clear_hi"]),
-                "tracking Δ (m)": _dm(r["d_track"], r["d_track_lo"], r["d_track_hi"]),
-            }
-        )
-    cols = [(h, h) for h in rows[0]] if rows else []
+def _paired_section(
+    sweep: Sweep, paired: pd.DataFrame, baseline: str, base_label: str
+) -> list[str]:
+    table = _rows(sweep, paired, {
+        "pairs": lambda r: str(r["pairs"]),
+        "success Δ (points)": lambda r: _pp(*_ci(r, "d_success")),
+        "gained / lost": lambda r: f"{r['gained']} / {r['lost']}",
+        "McNemar p (Holm)": lambda r: f"{_p_text(r['p'])} ({_p_text(r['p_holm'])})",
+        "clearance Δ (m)": lambda r: _dm(*_ci(r, "d_clear")),
+        "tracking Δ (m)": lambda r: _dm(*_ci(r, "d_track")),
+    })  # fmt: skip
     return [
         "## Paired comparisons",
         "",
@@ -518,7 +513,7 @@ def _paired_section(paired: pd.DataFrame, baseline: str, base_label: str) -> lis
         "",
         *paired_sentences(paired, base_label),
         "",
-        markdown_table(rows, cols),
+        table,
         "",
     ]
 
@@ -541,7 +536,7 @@ def markdown(
     out += ["## Overview", "", _overview(sweep, table), ""]
     if paired is not None and len(paired):
         base_label = next(c for c in sweep.cells if c["id"] == baseline)
-        out += _paired_section(paired, baseline, cell_label(base_label))
+        out += _paired_section(sweep, paired, baseline, cell_label(base_label))
     out += ["## Details", "", "### Collisions by type (% of environments with ≥ 1 step)", ""]
     out += [_collisions(sweep, table), ""]
     out += [

@@ -218,29 +218,21 @@ def paired_difference(
     estimate = float(np.mean(d))
     if np.all(d == d[0]):
         return Interval(estimate, estimate, estimate)
-    res = scipy.stats.bootstrap(
-        (a[keep], b[keep]),
-        lambda x, y, axis: np.mean(x - y, axis=axis),
-        paired=True,
-        vectorized=True,
-        confidence_level=confidence,
-        n_resamples=resamples,
-        method="BCa",
-        rng=np.random.default_rng(seed),
-    )
-    lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
-    if not (np.isfinite(lo) and np.isfinite(hi)):  # BCa undefined: percentile instead
-        res = scipy.stats.bootstrap(
-            (a[keep], b[keep]),
-            lambda x, y, axis: np.mean(x - y, axis=axis),
-            paired=True,
+    # resampling the pairs is resampling their differences; BCa, and where its
+    # correction is undefined (a near-constant sample) the percentile interval
+    for method in ("BCa", "percentile"):
+        ci = scipy.stats.bootstrap(
+            (d,),
+            np.mean,
             vectorized=True,
             confidence_level=confidence,
             n_resamples=resamples,
-            method="percentile",
+            method=method,
             rng=np.random.default_rng(seed),
-        )
-        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+        ).confidence_interval
+        lo, hi = float(ci.low), float(ci.high)
+        if np.isfinite(lo) and np.isfinite(hi):
+            break
     return Interval(estimate, lo, hi)
 
 
