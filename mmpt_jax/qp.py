@@ -55,6 +55,7 @@ POLISH_REFINE = 3  # iterative-refinement passes of the polishing step
 POLISH_UNROLLED_N = 16  # up to this n the polishing step's substitutions are written out
 KKT_REFINE = 3  # iterative-refinement passes of the implicit gradient's KKT solve
 SMALL_BATCH = 64  # up to this many instances the loop is unrolled 4× (latency)
+MAX_INLINE_STEPS = 8  # iterations between two checks written out, not looped
 
 Array = jax.Array
 
@@ -543,17 +544,52 @@ def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
         fired = jnp.where((fired == 0) & ~conv, cert, fired).astype(jnp.int32)
         return hit, conv, fired, replace(mark, x=it.x, y=it.y, Ax=it.Ax)
 
-    def stepper(carry, k, step, unpack):
-        ab, watch = carry
-        ab = step(ab)
-        if checked:
-            at = (k % s.check_every == 0) | (k == s.iters)
-            idle = lambda: watch[:1] + (watch[1] & False,) + watch[2:]
-            watch = lax.cond(at, lambda: check(unpack(*ab), k, watch), idle)
-        return (ab, watch), None
+    unroll = _unroll(batch)
+    ce = s.check_every
+
+    def steps(ab, n: int, step):
+        """``n`` (static) iterations; a few unrolled, more in a loop."""
+        if n <= MAX_INLINE_STEPS:
+            for _ in range(n):
+                ab = step(ab)
+            return ab
+        return lax.fori_loop(0, n, lambda _, c: step(c), ab, unroll=unroll)
+
+    def iterations(ab, watch, first: int, last: int, step, unpack):
+        """Iterations ``k = first … last`` (static), checked after every k that
+        is a multiple of ``check_every``: a partial interval to the first such
+        k, whole intervals in a loop (one check in the program per stage, not
+        one per unrolled iteration), then the iterations after the last."""
+        if not checked:
+            ks = jnp.arange(first, last + 1, dtype=jnp.int32)
+            ab, _ = lax.scan(lambda c, _: (step(c), None), ab, ks, unroll=unroll)
+            return ab, watch
+        k = first
+        head_end = min(-(-k // ce) * ce, last)  # the first multiple of ce ≥ k, within range
+        if (k - 1) % ce and k <= last:
+            ab = steps(ab, head_end - k + 1, step)
+            if head_end % ce == 0:
+                watch = check(unpack(*ab), jnp.int32(head_end), watch)
+            k = head_end + 1
+        n_whole = (last - k + 1) // ce
+        if n_whole:
+
+            def interval(carry, k_end):
+                ab, watch = carry
+                ab = steps(ab, ce, step)
+                return (ab, check(unpack(*ab), k_end, watch)), None
+
+            ends = jnp.arange(k + ce - 1, k + n_whole * ce, ce, dtype=jnp.int32)
+            (ab, watch), _ = lax.scan(interval, (ab, watch), ends)
+            k += n_whole * ce
+        if k <= last:
+            ab = steps(ab, last - k + 1, step)
+        return ab, watch
 
     # Each stage runs its iterations from the previous stage's (x, z, y),
     # re-expressed for its own ρ; a fixed point of ADMM is one for every ρ.
+    # The last iteration (k = iters) is run apart: its iterate and the one
+    # before it are what the termination and dual-infeasibility tests read.
     state = (it0.x, it0.z, it0.y)
     watch = (it0.hit, it0.conv, jnp.zeros_like(it0.hit), it0)
     k = 1
@@ -561,21 +597,18 @@ def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
     for i, ((step, to_carry, from_carry, unpack), length) in enumerate(
         zip(kits, lengths, strict=True)
     ):
-        run = lambda c, kk, step=step, unpack=unpack: stepper(c, kk, step, unpack)
         final = i == len(kits) - 1
-        ks = jnp.arange(k, k + length - (1 if final else 0), dtype=jnp.int32)
-        # unchecked, the watch stays out of the loop's carry
-        inside = watch if checked else ()
-        carry, _ = lax.scan(run, (to_carry(state), inside), ks, unroll=_unroll(batch))
+        last = k + length - (2 if final else 1)
+        ab, watch = iterations(to_carry(state), watch, k, last, step, unpack)
         k += length
-        watch = carry[1] if checked else watch
         if not final:
-            state = from_carry(carry[0])
+            state = from_carry(ab)
             continue
-        (last, inside), _ = run(carry, jnp.int32(s.iters))
-        watch = inside if checked else watch
-        prev_it = unpack(*carry[0])
-        last_it = replace(unpack(*last), hit=watch[0], conv=watch[1])
+        prev_it = unpack(*ab)
+        ab = step(ab)
+        if checked:
+            watch = check(unpack(*ab), jnp.int32(s.iters), watch)
+        last_it = replace(unpack(*ab), hit=watch[0], conv=watch[1])
     return _finish(qp, sc, s, q_s, last_it, prev_it, x_box, not checked, fired=watch[2])
 
 

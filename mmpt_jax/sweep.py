@@ -1,5 +1,6 @@
-"""``mmpt sweep SWEEP.toml [--out DIR] [--resume] [--shard I/N] [--keep-going]``: the
-planner over a grid of settings, each cell a vmapped batch of randomised environments.
+"""``mmpt sweep SWEEP.toml [--out DIR] [--resume] [--shard I/N] [--keep-going]
+[--executor ray [--ray-address ADDR]]``: the planner over a grid of settings, each
+cell a vmapped batch of randomised environments.
 
 The sweep file (every key checked; anything wrong is one line and exit 2)::
 
@@ -55,7 +56,9 @@ The output folder (default ``results/sweeps/<name>``)::
 ``--shard I/N`` runs every N-th cell from the I-th (default: SLURM's
 ``SLURM_ARRAY_TASK_ID`` of ``SLURM_ARRAY_TASK_COUNT`` where set) into a folder
 the shards share; the report is built by the shard that finds every cell
-finished, or by ``mmpt report DIR`` afterwards.
+finished, or by ``mmpt report DIR`` afterwards. ``--executor ray`` runs each cell
+as a Ray task, on a local Ray instance or an existing cluster (``--ray-address``),
+with the same files and results (:mod:`mmpt_jax.sweep_ray`).
 
 Every file is written to a temporary name, flushed to disk and renamed
 (:mod:`mmpt_jax.atomic`), so a run killed at any moment loses at most the cell
@@ -767,14 +770,21 @@ def run(
     build_report=True,
     shard: tuple[int, int] = (0, 1),
     keep_going: bool = False,
+    executor: str = "local",
+    ray_options=None,
+    devices: int | None = None,
+    cache_dir: str | None = None,
 ):
     """Run the unfinished cells of ``sw`` (of ``shard``'s share) into ``out``;
     returns the cells' metadata, the files of the report (built once every
     cell of the sweep has finished) and the cells that failed (``keep_going``:
-    each recorded in ``cells/<id>.error.json``, the others go on)."""
-    from tqdm import tqdm
+    each recorded in ``cells/<id>.error.json``, the others go on).
 
-    from mmpt_jax import report_data, rollout  # report_data reads sweep's folder format
+    ``executor``: ``"local"`` runs the cells one after another in this process;
+    ``"ray"`` runs them as Ray tasks (:mod:`mmpt_jax.sweep_ray`, with
+    ``ray_options``, ``devices`` host devices per cell and the compilation
+    cache ``cache_dir``); the files are the same."""
+    from mmpt_jax import report_data  # it reads sweep's folder format
 
     prepare_out(out, sw, resume)
     cells = sw.cells()
@@ -793,31 +803,29 @@ def run(
         print(f"{sw.name}: shard {shard[0]}/{shard[1]}, {len(mine)} of {len(cells)} cells")
     if skipped:
         print(f"{sw.name}: resuming, {skipped} of {len(mine)} cells already finished")
-    runner = rollout.Runner(chunk=min(50, sw.steps))
     metas, failed = [], []
-    total = len(todo) * sw.steps
-    with tqdm(total=total, unit="step", desc=sw.name, file=sys.stderr, smoothing=0.1) as bar:
-        for n, i in enumerate(todo):
-            cell = cells[i]
-            bar.set_description(f"{sw.name} cell {n + 1}/{len(todo)} {cell['label']}")
-            done = bar.n
-            try:
-                meta = run_cell(
-                    sw, cell, all_scs[i], padding, runner, out, bar.update, timing,
-                    bar.set_postfix_str,
-                )  # fmt: skip
-            except Exception as e:  # noqa: BLE001 - recorded, and the next cell runs
-                if not keep_going:
-                    raise
-                failed.append(cell["id"])
-                _record_failure(out, cell, e)
-                bar.update(done + sw.steps - bar.n)
-                bar.write(f"  {cell['id']} {cell['label']}: FAILED ({type(e).__name__}: {e})")
-                continue
-            error_path(out, cell["id"]).unlink(missing_ok=True)
-            metas.append(meta)
-            report_data.write_tidy(out)  # results.parquet: every finished cell so far
-            bar.write(_cell_line(meta))
+
+    def finished(meta: dict) -> None:
+        error_path(out, meta["id"]).unlink(missing_ok=True)
+        metas.append(meta)
+        report_data.write_tidy(out)  # results.parquet: every finished cell so far
+
+    def failure(cell: dict, e: BaseException) -> None:
+        failed.append(cell["id"])
+        _record_failure(out, cell, e)
+
+    if executor == "ray":
+        from mmpt_jax import sweep_ray
+
+        sweep_ray.run_cells(
+            sw, [cells[i] for i in todo], padding, out, timing=timing,
+            devices=devices or default_devices(), cache_dir=cache_dir,
+            options=ray_options or sweep_ray.RayOptions(), keep_going=keep_going,
+            finished=finished, failed=failure,
+        )  # fmt: skip
+    else:
+        _run_local(sw, [(cells[i], all_scs[i]) for i in todo], padding, out, timing,
+                   keep_going, finished, failure)  # fmt: skip
     written = []
     complete = all(is_finished(out, c["id"], digest) for c in cells)
     if build_report and complete:
@@ -829,6 +837,34 @@ def run(
         print(f"{sw.name}: {left} of {len(cells)} cells not finished; run "
               f"'mmpt report {out}' once they are")  # fmt: skip
     return metas, written, failed
+
+
+def _run_local(sw, todo, padding, out, timing, keep_going, finished, failure) -> None:
+    """The local executor: the cells ``todo`` (``(cell, scenarios)`` pairs) one
+    after another in this process, sharing one :class:`rollout.Runner`."""
+    from tqdm import tqdm
+
+    from mmpt_jax import rollout
+
+    runner = rollout.Runner(chunk=min(50, sw.steps))
+    total = len(todo) * sw.steps
+    with tqdm(total=total, unit="step", desc=sw.name, file=sys.stderr, smoothing=0.1) as bar:
+        for n, (cell, scs) in enumerate(todo):
+            bar.set_description(f"{sw.name} cell {n + 1}/{len(todo)} {cell['label']}")
+            done = bar.n
+            try:
+                meta = run_cell(
+                    sw, cell, scs, padding, runner, out, bar.update, timing, bar.set_postfix_str
+                )
+            except Exception as e:  # noqa: BLE001 - recorded; with keep_going the next cell runs
+                failure(cell, e)
+                if not keep_going:
+                    raise
+                bar.update(done + sw.steps - bar.n)
+                bar.write(f"  {cell['id']} {cell['label']}: FAILED ({type(e).__name__}: {e})")
+                continue
+            finished(meta)
+            bar.write(cell_line(meta))
 
 
 def _record_failure(out: Path, cell: dict, e: BaseException) -> None:
@@ -845,7 +881,7 @@ def _record_failure(out: Path, cell: dict, e: BaseException) -> None:
     write_text_atomic(error_path(out, cell["id"]), json.dumps(record, indent=2))
 
 
-def _cell_line(m: dict) -> str:
+def cell_line(m: dict) -> str:
     line = (
         f"  {m['id']} {m['label']}: success {100 * m['success_rate']:.1f} %, "
         f"run {m['run_s']:.1f} s ({m['env_steps_per_s']:.0f} env-steps/s), "
@@ -890,7 +926,46 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="go on past a failing cell (recorded in cells/<id>.error.json); exit status 1",
     )
+    ray = ap.add_argument_group("Ray (--executor ray; the ray extra: pip install 'mmpt_jax[ray]')")
+    ap.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        default="local",
+        help="local: the cells one after another in this process (default); "
+        "ray: each cell a Ray task, on a local instance or --ray-address",
+    )
+    ray.add_argument("--ray-address", help="an existing Ray cluster (default: start a local one)")
+    ray.add_argument(
+        "--ray-cpus",
+        type=tomlcheck.int_argument(1, 100_000),
+        help="CPUs of the local Ray instance (default: all cores)",
+    )
+    ray.add_argument(
+        "--cpus-per-cell",
+        type=_resource_argument,
+        help="CPUs each cell's task asks for (default: --devices)",
+    )
+    ray.add_argument(
+        "--gpus-per-cell", type=_resource_argument, default=0.0,
+        help="GPUs each cell's task asks for (default 0)",
+    )  # fmt: skip
+    ray.add_argument(
+        "--retries",
+        type=tomlcheck.int_argument(0, 100),
+        default=3,
+        help="times a cell is retried when its worker dies (default 3)",
+    )
     return ap
+
+
+def _resource_argument(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not 0 <= value <= 10_000:
+        raise argparse.ArgumentTypeError(f"must be in [0, 10000], got {text!r}")
+    return value
 
 
 def _shard_argument(text: str) -> tuple[int, int]:
@@ -902,6 +977,34 @@ def _shard_argument(text: str) -> tuple[int, int]:
     if not sep or n < 1 or n > 100_000 or not 0 <= i < n:
         raise argparse.ArgumentTypeError(f"must be I/N with 0 <= I < N <= 100000, got {text!r}")
     return i, n
+
+
+def _ray_options(args):
+    """The Ray options of the arguments (None for the local executor); a Ray
+    option without ``--executor ray``, or Ray not installed, is a SweepError."""
+    given = [
+        flag
+        for flag, value in (
+            ("--ray-address", args.ray_address),
+            ("--ray-cpus", args.ray_cpus),
+            ("--cpus-per-cell", args.cpus_per_cell),
+            ("--gpus-per-cell", args.gpus_per_cell or None),
+        )
+        if value is not None
+    ]
+    if args.executor != "ray":
+        if given:
+            raise SweepError(f"{given[0]} needs --executor ray")
+        return None
+    if args.ray_address and args.ray_cpus:
+        raise SweepError("--ray-cpus sizes a local Ray instance; not with --ray-address")
+    try:
+        import ray  # noqa: F401 - only whether it is installed
+    except ImportError:
+        raise SweepError("--executor ray needs Ray: pip install 'mmpt_jax[ray]'") from None
+    from mmpt_jax import sweep_ray
+
+    return sweep_ray.options_from_args(args)
 
 
 def _default_shard() -> tuple[int, int]:
@@ -925,12 +1028,15 @@ def main(argv: list[str] | None = None) -> int:
         sw = load(args.sweep, args.params)
         out = args.out or Path("results") / "sweeps" / sw.name
         check_out(out, sw, args.resume)  # before any work
-        enable_cache(args.cache_dir)
+        ray_options = _ray_options(args)
+        if args.executor == "local":
+            enable_cache(args.cache_dir)
         shard = args.shard or _default_shard()
         t0 = time.perf_counter()
         metas, written, failed = run(
-            sw, out, args.resume, not args.no_timing, not args.no_report, shard, args.keep_going
-        )
+            sw, out, args.resume, not args.no_timing, not args.no_report, shard, args.keep_going,
+            args.executor, ray_options, args.devices, args.cache_dir,
+        )  # fmt: skip
     except (ScenarioError, SweepError) as e:
         print(f"mmpt sweep: error: {e}", file=sys.stderr)
         return 2

@@ -1,5 +1,6 @@
 """``mmpt sweep``: validation in one line, the per-environment table, resume after
-SIGKILL equal to an uninterrupted run, sharded equal to unsharded, replay."""
+SIGKILL equal to an uninterrupted run, sharded equal to unsharded, the Ray
+executor equal to the local one, replay."""
 
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ static_density = 0.5
 dynamic_count = 5
 dynamic_speed = 0.4
 [grid]
-robots = [2, 4, 6]
+robots = [2, 6]
+k_s = [0.05, 0.1]
 [planner]
 horizon = 6
 payload_horizon = 3
@@ -294,12 +296,16 @@ def _sweep_runs(tmp: Path) -> dict:
 
     * ``full``: uninterrupted on two host devices (compilation cache ``cache``),
       side by side with ``one``: uninterrupted on one device;
+    * ``sharded``: two shards side by side into one folder (``--shard 0/2``, and
+      SLURM's variables for 1 of 2);
     * ``killed``: the same sweep as ``full`` killed with SIGKILL as soon as its
       first cell is written (``first_done``, ``finished_at_kill``: between two
       cells), then run with ``--resume`` and killed again in the middle of a cell,
       as soon as its progress bar names the cell it has started (``mid_started``,
       ``finished_at_mid_kill``), then, with the temporary file of a write killed
-      half-way planted in ``cells/``, run with ``--resume`` to the end.
+      half-way planted in ``cells/``, run with ``--resume`` to the end by the Ray
+      executor (a local instance with two workers);
+    * ``ray``: the whole sweep through the Ray executor, two workers.
 
     An AHEAD setup: tests/conftest.py starts it in a process of its own while earlier
     modules' tests run."""
@@ -327,6 +333,10 @@ def _sweep_runs(tmp: Path) -> dict:
         ),
     ]
     r["shard_rc"] = [_finish(p, tmp / f"shard{i}.log") for i, p in enumerate(shards)]
+    ray = ("--executor", "ray", "--ray-cpus", "2", "--cpus-per-cell", "1")  # two workers
+    r["ray"] = tmp / "ray"
+    proc = _start(_cmd(path, r["ray"], r["cache"], *ray), tmp / "ray.log")
+    r["ray_rc"], r["ray_log"] = _finish(proc, tmp / "ray.log")
     out = r["killed"] = tmp / "killed"
     quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
     proc = subprocess.Popen(_cmd(path, out, r["cache"]), **quiet)
@@ -337,11 +347,9 @@ def _sweep_runs(tmp: Path) -> dict:
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     r["first_done"] = first.exists()
-    r["finished_at_kill"] = [
-        c for c in ("c000", "c001", "c002") if (out / "cells" / f"{c}.json").exists()
-    ]
+    r["finished_at_kill"] = [c for c in CELLS if (out / "cells" / f"{c}.json").exists()]
     mid = _start(_cmd(path, out, r["cache"], "--resume"), tmp / "mid.log")
-    marker = f" cell 1/{3 - len(r['finished_at_kill'])} "  # its first cell has started
+    marker = f" cell 1/{len(CELLS) - len(r['finished_at_kill'])} "  # its first cell has started
     deadline = time.monotonic() + 300
     while mid.poll() is None and time.monotonic() < deadline:
         if marker in (tmp / "mid.log").read_text(errors="replace"):
@@ -350,17 +358,16 @@ def _sweep_runs(tmp: Path) -> dict:
     os.kill(mid.pid, signal.SIGKILL)
     mid.wait()
     r["mid_started"] = marker in (tmp / "mid.log").read_text(errors="replace")
-    r["finished_at_mid_kill"] = [
-        c for c in ("c000", "c001", "c002") if (out / "cells" / f"{c}.json").exists()
-    ]
+    r["finished_at_mid_kill"] = [c for c in CELLS if (out / "cells" / f"{c}.json").exists()]
     half = atomic.temp_name(out / "cells" / "c002.csv")  # a write killed half-way
     half.write_text("env,seed\n0,")
-    resume = _start(_cmd(path, out, r["cache"], "--resume"), tmp / "resume.log")
+    resume = _start(_cmd(path, out, r["cache"], "--resume", *ray), tmp / "resume.log")
     r["resume_rc"], r["resume_log"] = _finish(resume, tmp / "resume.log")
     return r
 
 
 AHEAD = (_sweep_runs,)
+CELLS = ("c000", "c001", "c002", "c003")  # TINY's
 
 
 @pytest.fixture(scope="module")
@@ -375,7 +382,7 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, ahead):
     _, full, _ = tiny
     r = ahead(_sweep_runs)
     assert r["first_done"], "the sweep never finished its first cell"
-    assert len(r["finished_at_kill"]) < 3, "killed too late: every cell had finished"
+    assert len(r["finished_at_kill"]) < len(CELLS), "killed too late: every cell had finished"
     assert r["mid_started"], "the resumed run never started a cell"
     assert r["finished_at_mid_kill"] == r["finished_at_kill"], "killed too late: the cell finished"
     assert r["resume_rc"] == 0, r["resume_log"]
@@ -384,9 +391,9 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(tiny, ahead):
     assert _cells(out) == _cells(full)
     # the tidy table of the killed-and-resumed run holds every cell, as the full run's
     ta, tb = (pd.read_parquet(d / "results.parquet") for d in (out, full))
-    assert len(ta) == 3 * 4 and set(ta["cell"]) == {"c000", "c001", "c002"}
+    assert len(ta) == 4 * 4 and set(ta["cell"]) == set(CELLS)
     pd.testing.assert_frame_equal(ta, tb)
-    for c in ("c000", "c001", "c002"):
+    for c in CELLS:
         a = np.load(out / "cells" / f"{c}.worst.npz")
         b = np.load(full / "cells" / f"{c}.worst.npz")
         assert sorted(a.files) == sorted(b.files)
@@ -424,14 +431,102 @@ def test_job_array_shards_make_the_unsharded_sweep(tiny, ahead, capsys):
     for rc, log in r["shard_rc"]:
         assert rc == 0, log
     logs = [log for _, log in r["shard_rc"]]
-    assert "shard 0/2, 2 of 3 cells" in logs[0] and "shard 1/2, 1 of 3 cells" in logs[1]
+    assert "shard 0/2, 2 of 4 cells" in logs[0] and "shard 1/2, 2 of 4 cells" in logs[1]
     shared = r["sharded"]
     assert _cells(shared) == _cells(full)
     assert cli.main(["report", str(shared)]) == 0
     capsys.readouterr()
-    assert "cells: 3 of 3 finished" in (shared / "report.md").read_text()
+    assert "cells: 4 of 4 finished" in (shared / "report.md").read_text()
     ta, tb = (pd.read_parquet(d / "results.parquet") for d in (shared, full))
     pd.testing.assert_frame_equal(ta, tb)
+
+
+def test_ray_executor_gives_the_local_executors_results(tiny, ahead):
+    """The four-cell sweep through a local Ray instance with two workers: the
+    same per-environment tables and worst trajectories, byte for byte, the same
+    tidy table and report, and a folder resumed by Ray after two kills of the
+    local executor likewise (the ``killed`` run)."""
+    _, full, _ = tiny
+    r = ahead(_sweep_runs)
+    assert r["ray_rc"] == 0, r["ray_log"]
+    assert "4 cells in" in r["ray_log"]
+    ray = r["ray"]
+    assert _cells(ray) == _cells(full) and len(_cells(full)) == 4
+    for c in CELLS:
+        a, b = (d / "cells" / f"{c}.worst.npz" for d in (ray, full))
+        assert a.read_bytes() == b.read_bytes()
+        meta = json.loads((ray / "cells" / f"{c}.json").read_text())
+        assert meta["devices"] == json.loads((full / "cells" / f"{c}.json").read_text())["devices"]
+    ta, tb = (pd.read_parquet(d / "results.parquet") for d in (ray, full))
+    pd.testing.assert_frame_equal(ta, tb)
+    assert "resuming" in r["resume_log"] and r["resume_rc"] == 0, r["resume_log"]
+
+
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray starting its processes
+def test_ray_retries_a_dead_worker_and_records_a_failing_cell(tmp_path):
+    """A task whose worker dies is retried (``--retries``); a cell that raises
+    is recorded in cells/<id>.error.json and, with ``keep_going``, the others
+    finish; without retries the dead worker's cell is recorded too."""
+    ray = pytest.importorskip("ray")
+    from mmpt_jax import sweep_ray
+
+    path = write(tmp_path, HEAD + "[grid]\nrobots = [2, 4, 6, 8]\n")
+    sw = sweep.load(path)
+
+    def flaky(sw_, cell, padding, timing, devices, scratch):
+        if cell["id"] == "c001":
+            raise RuntimeError("XLA ran out of memory (simulated)")
+        tried = Path(scratch) / f"{cell['id']}.tried"
+        if cell["id"] == "c002" and not tried.exists():
+            tried.touch()
+            os._exit(1)  # the worker process dies
+        meta = {"id": cell["id"], "label": cell["label"], "compile_s": 0.0, "run_s": 1.0,
+                "success_rate": 1.0, "env_steps_per_s": 0.0, "hash": sw_.digest()}  # fmt: skip
+        return meta, {"csv": b"env,seed\n", "worst.npz": b"", "json": json.dumps(meta).encode()}
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        for retries, out in ((1, tmp_path / "retried"), (0, tmp_path / "not_retried")):
+            done, failed = [], {}
+            sweep_ray.run_cells(
+                sw, sw.cells(), {}, out, timing=False, devices=1, cache_dir=str(out.parent),
+                options=sweep_ray.RayOptions(retries=retries), keep_going=True,
+                finished=lambda m, done=done: done.append(m["id"]),
+                failed=lambda c, e, failed=failed: failed.setdefault(c["id"], e), task=flaky,
+            )  # fmt: skip
+            (out.parent / "c002.tried").unlink()
+            assert sorted(failed) == (["c001"] if retries else ["c001", "c002"])
+            assert isinstance(failed["c001"], RuntimeError) and "simulated" in str(failed["c001"])
+            assert sorted(done) == sorted(set(CELLS) - set(failed))
+            for c in done:
+                assert sweep.is_finished(out, c, sw.digest())
+        with pytest.raises(RuntimeError, match="simulated"):  # without keep_going
+            sweep_ray.run_cells(
+                sw, sw.cells()[:2], {}, tmp_path / "stop", timing=False, devices=1,
+                cache_dir=str(tmp_path), options=sweep_ray.RayOptions(), keep_going=False,
+                finished=lambda m: None, failed=lambda c, e: None, task=flaky,
+            )  # fmt: skip
+    finally:
+        ray.shutdown()
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--ray-address", "auto"], "--ray-address needs --executor ray"),
+        (["--cpus-per-cell", "2"], "--cpus-per-cell needs --executor ray"),
+        (
+            ["--executor", "ray", "--ray-address", "x:1", "--ray-cpus", "2"],
+            "--ray-cpus sizes a local Ray instance",
+        ),
+    ],
+)
+def test_ray_options_without_ray_are_one_line(flags, message, tmp_path, capsys):
+    path = write(tmp_path, HEAD + "[grid]\nrobots = [2]\n")
+    code = cli.main(["sweep", str(path), "--out", str(tmp_path / "o"), *flags])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("text", ["2/2", "-1/2", "1", "a/b", "0/0"])
