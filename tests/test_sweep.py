@@ -156,7 +156,9 @@ def test_variants_set_each_cells_planner(tmp_path):
 
 
 def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
-    text = TINY.replace("robots = [2, 4, 6]", "robots = [2, 4]\nstatic_density = [0.0, 2.0]")
+    text = TINY.replace(
+        "robots = [2, 6]\nk_s = [0.05, 0.1]", "robots = [2, 4]\nstatic_density = [0.0, 2.0]"
+    )
     sw = sweep.load(write(tmp_path, text))
     cells = sw.cells()
     assert [c["label"] for c in cells] == [
@@ -639,11 +641,12 @@ def test_replay_of_a_damaged_folder_is_one_line(tiny, tmp_path, capsys, damage):
 
 def test_params_file_reaches_every_cell_and_the_hash(tmp_path):
     path = write(tmp_path, TINY)
-    params = write(tmp_path, "[planner]\nk_s = 0.07\n", "p.toml")
+    params = write(tmp_path, "[planner]\nk_e = 0.02\nk_s = 0.3\n", "p.toml")
     plain, tuned = sweep.load(path), sweep.load(path, str(params))
     assert tuned.digest() != plain.digest()
-    for cell in tuned.cells():
-        assert sweep.environment(tuned, cell["values"], 0).planner["k_s"] == 0.07
+    for cell in tuned.cells():  # the file's values, but the grid's k_s in each cell
+        planner = sweep.environment(tuned, cell["values"], 0).planner
+        assert planner["k_e"] == 0.02 and planner["k_s"] == cell["values"]["k_s"]
     bad = write(tmp_path, "[planner]\nk_s = -1.0\n", "bad.toml")
     with pytest.raises(sweep.ScenarioError, match="planner.k_s: must be in \\[0, 10\\]"):
         sweep.load(path, str(bad))
