@@ -525,10 +525,7 @@ def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
     l_s, u_s = sc.E * qp.l, sc.E * qp.u
     it0 = _initial(sc, *warm, batch, s.iters)
     checked = s.check_every < s.iters  # else: tested once, after the loop
-    kits = [
-        (_reduced_kit if s.reduced else _full_kit)(sc, Kinv, rho_vec, q_s, l_s, u_s, it0, s)
-        for rho_vec, Kinv in stages
-    ]
+    kit = _reduced_kit if s.reduced else _full_kit
 
     def check(it: _Iterate, k, watch):
         """OSQP's check_termination every ``check_every`` iterations and at the
@@ -555,23 +552,23 @@ def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
             return ab
         return lax.fori_loop(0, n, lambda _, c: step(c), ab, unroll=unroll)
 
-    def iterations(ab, watch, first: int, last: int, step, unpack):
-        """Iterations ``k = first … last`` (static), checked after every k that
-        is a multiple of ``check_every``: a partial interval to the first such
-        k, whole intervals in a loop (one check in the program per stage, not
-        one per unrolled iteration), then the iterations after the last."""
+    def iterations(ab, watch, first, count: int, step, unpack):
+        """``count`` iterations from ``k = first``, checked after every k that is
+        a multiple of ``check_every``: a partial interval to the first such k,
+        whole intervals in a loop (one check in the program, not one per
+        unrolled iteration), then the iterations after the last. A traced
+        ``first`` (a stage of the stage loop) starts an interval."""
         if not checked:
-            ks = jnp.arange(first, last + 1, dtype=jnp.int32)
-            ab, _ = lax.scan(lambda c, _: (step(c), None), ab, ks, unroll=unroll)
+            ab, _ = lax.scan(lambda c, _: (step(c), None), ab, None, count, unroll=unroll)
             return ab, watch
-        k = first
-        head_end = min(-(-k // ce) * ce, last)  # the first multiple of ce ≥ k, within range
-        if (k - 1) % ce and k <= last:
-            ab = steps(ab, head_end - k + 1, step)
-            if head_end % ce == 0:
-                watch = check(unpack(*ab), jnp.int32(head_end), watch)
-            k = head_end + 1
-        n_whole = (last - k + 1) // ce
+        k, left = first, count
+        if isinstance(first, int) and (first - 1) % ce:
+            n = min(-(-first // ce) * ce - first + 1, count)
+            ab = steps(ab, n, step)
+            if (first + n - 1) % ce == 0:
+                watch = check(unpack(*ab), jnp.int32(first + n - 1), watch)
+            k, left = first + n, count - n
+        n_whole = left // ce
         if n_whole:
 
             def interval(carry, k_end):
@@ -579,36 +576,51 @@ def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
                 ab = steps(ab, ce, step)
                 return (ab, check(unpack(*ab), k_end, watch)), None
 
-            ends = jnp.arange(k + ce - 1, k + n_whole * ce, ce, dtype=jnp.int32)
+            ends = k + ce - 1 + ce * jnp.arange(n_whole, dtype=jnp.int32)
             (ab, watch), _ = lax.scan(interval, (ab, watch), ends)
-            k += n_whole * ce
-        if k <= last:
-            ab = steps(ab, last - k + 1, step)
+            k, left = k + n_whole * ce, left - n_whole * ce
+        if left:
+            ab = steps(ab, left, step)
         return ab, watch
 
-    # Each stage runs its iterations from the previous stage's (x, z, y),
-    # re-expressed for its own ρ; a fixed point of ADMM is one for every ρ.
+    def stage(state, watch, rho_vec, Kinv, first, count):
+        """One ρ stage from ``(x, z, y)``, re-expressed for its own ρ."""
+        step, to_carry, from_carry, unpack = kit(sc, Kinv, rho_vec, q_s, l_s, u_s, it0, s)
+        ab, watch = iterations(to_carry(state), watch, first, count, step, unpack)
+        return from_carry(ab), watch
+
+    # Each stage runs its iterations from the previous stage's (x, z, y); a
+    # fixed point of ADMM is one for every ρ. The stages before the last, of
+    # equal length, run in one loop over the stages where their intervals line
+    # up (one copy of the iteration in the program instead of one per stage).
     # The last iteration (k = iters) is run apart: its iterate and the one
     # before it are what the termination and dual-infeasibility tests read.
     state = (it0.x, it0.z, it0.y)
     watch = (it0.hit, it0.conv, jnp.zeros_like(it0.hit), it0)
-    k = 1
     lengths = _stage_lengths(s)
-    for i, ((step, to_carry, from_carry, unpack), length) in enumerate(
-        zip(kits, lengths, strict=True)
-    ):
-        final = i == len(kits) - 1
-        last = k + length - (2 if final else 1)
-        ab, watch = iterations(to_carry(state), watch, k, last, step, unpack)
-        k += length
-        if not final:
-            state = from_carry(ab)
-            continue
-        prev_it = unpack(*ab)
-        ab = step(ab)
-        if checked:
-            watch = check(unpack(*ab), jnp.int32(s.iters), watch)
-        last_it = replace(unpack(*ab), hit=watch[0], conv=watch[1])
+    base = lengths[0]
+    looped = len(stages) - 1 if len(stages) > 2 and (not checked or base % ce == 0) else 0
+    if looped:
+        rhos = jnp.stack([r for r, _ in stages[:looped]])
+        Kinvs = jnp.stack([K for _, K in stages[:looped]])
+
+        def one_stage(i, carry):
+            (x, z, y), watch = stage(*carry, rhos[i], Kinvs[i], 1 + i * base, base)
+            return (carry[0][0] if x is None else x, z, y), watch  # reduced: no x carried
+
+        state, watch = lax.fori_loop(0, looped, one_stage, (state, watch))
+    k = 1 + looped * base
+    for rho_vec, Kinv in stages[looped:-1]:
+        state, watch = stage(state, watch, rho_vec, Kinv, k, base)
+        k += base
+    rho_vec, Kinv = stages[-1]
+    step, to_carry, from_carry, unpack = kit(sc, Kinv, rho_vec, q_s, l_s, u_s, it0, s)
+    ab, watch = iterations(to_carry(state), watch, k, s.iters - k, step, unpack)
+    prev_it = unpack(*ab)
+    ab = step(ab)
+    if checked:
+        watch = check(unpack(*ab), jnp.int32(s.iters), watch)
+    last_it = replace(unpack(*ab), hit=watch[0], conv=watch[1])
     return _finish(qp, sc, s, q_s, last_it, prev_it, x_box, not checked, fired=watch[2])
 
 

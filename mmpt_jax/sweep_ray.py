@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import tempfile
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -93,6 +94,8 @@ def run_cells(
 
     started = not ray.is_initialized()
     if started:
+        # Ray starts its processes by fork + exec, which JAX's fork warning cannot tell apart.
+        warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
         ray.init(
             address=options.address,
             num_cpus=None if options.address else options.cpus,
