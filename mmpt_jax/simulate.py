@@ -80,6 +80,12 @@ def parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--no-pictures", action="store_true", help="skip the pictures")
     ap.add_argument("--no-animation", action="store_true", help="skip the GIF/MP4")
+    ap.add_argument(
+        "--rerun",
+        type=Path,
+        metavar="FILE.rrd",
+        help="also write the run as a Rerun recording (the rerun extra; 'rerun FILE.rrd' opens it)",
+    )
     return ap
 
 
@@ -242,6 +248,7 @@ def run(args: argparse.Namespace) -> dict:
     default_out = Path("results") / ("replay" if replay else "simulate") / sc.name
     out = args.out or default_out
     check_out(out)
+    check_rerun(args.rerun)
     batched = args.batch > 1
     if batched:
         scs = variants(sc, args.batch, seed, args.jitter)
@@ -282,21 +289,41 @@ def run(args: argparse.Namespace) -> dict:
     arrays |= flatten("metrics", trace.metrics) | flatten("record", trace.record)
     _save_npz(out / "trajectory.npz", arrays)
     written = [out / "summary.json", out / "trajectory.npz"]
-    if not args.no_pictures:
-        from mmpt_jax import plots
-
+    if not args.no_pictures or args.rerun:
         sys0 = system.make_system(params0, env0.robot_mask)
         if batched:  # pictures of environment 0 need its record: rerun it alone
             init0 = scenarios.to_arrays(scs[0])
             single = rollout.Runner(chunk=min(100, steps)).run(init0, keys[0], steps, records=True)
+    if not args.no_pictures:
+        from mmpt_jax import plots
+
         written += plots.plot_all(single, env0, params0, sys0, out, animate=not args.no_animation)
+    if args.rerun:
+        from mmpt_jax import rerun_export
+
+        rerun_export.write(single, env0, params0, sys0, args.rerun, name=sc.name)
     outdir.remove_stale(out, OUTPUTS, keep=[p.name for p in written])
     print(summary_line(sc.name, summary))
     if stored is not None:
         print(_stored_line(stored))
-    for p in written:
+    for p in written + ([args.rerun] if args.rerun else []):
         print(f"  wrote {p}")
     return summary
+
+
+def check_rerun(path: Path | None) -> None:
+    """Refuse (SimulateError) a ``--rerun`` file that is not ``*.rrd`` in a
+    folder, or Rerun not installed; before any work."""
+    if path is None:
+        return
+    if path.suffix != ".rrd":
+        raise SimulateError(f"--rerun {path}: must name a .rrd file")
+    if path.is_dir() or (path.parent.exists() and not path.parent.is_dir()):
+        raise SimulateError(f"--rerun {path}: not a file in a folder")
+    try:
+        import rerun  # noqa: F401 - only whether it is installed
+    except ImportError:
+        raise SimulateError("--rerun needs Rerun: pip install 'mmpt_jax[rerun]'") from None
 
 
 def main(argv: list[str] | None = None) -> int:

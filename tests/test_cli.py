@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 
 from mmpt_jax import cli
+from mmpt_jax.metrics import CLEARANCE_KEYS
 
 HERE = Path(__file__).parent
 BAD = sorted((HERE / "scenarios" / "bad").glob("*.toml"))
@@ -40,6 +43,8 @@ def test_bad_scenario_files_are_refused_in_one_line(path, capsys):
         ["simulate", "--batch", "-1"],
         ["simulate", "--scenario", "does-not-exist.toml"],
         ["simulate", "--jitter", "nan"],
+        ["simulate", "--rerun", "run.txt"],  # not .rrd
+        ["simulate", "--rerun", "README.md/run.rrd"],  # in a file, not a folder
         ["bench", "nothing"],
         ["bench"],
     ],
@@ -92,6 +97,25 @@ def test_help_is_plain_text(args, capsys):
         assert markup not in out, (markup, out)
 
 
+def _check_recording(rrd: Path, steps: int) -> None:
+    """The Rerun recording is valid (``rerun rrd verify``) and holds every
+    entity, each time series with one row per step (``rerun rrd print``)."""
+    rerun = [sys.executable, "-m", "rerun", "rrd"]
+    env = dict(os.environ, RERUN_ANALYTICS="false")
+    done = subprocess.run([*rerun, "verify", str(rrd)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    text = subprocess.run([*rerun, "print", str(rrd)], capture_output=True, text=True, env=env)
+    found = re.findall(r"with (\d+) rows .* - (/\S+) - data columns", text.stdout)
+    rows = {entity: n for n, entity in found}
+    timed = ["world/target", "world/dynamic_obstacles", "world/system/dvb", "world/system/plan",
+             "world/system/payload", "world/robots/bases", "world/robots/arms", "series/r_B",
+             "series/roll_phi", "series/joint_speed_max", "series/target_distance",
+             *(f"series/clearance/{k}" for k in CLEARANCE_KEYS)]  # fmt: skip
+    for entity in timed:
+        assert rows.get(f"/{entity}") == str(steps), (entity, text.stdout[-2000:])
+    assert rows.get("/world/static_obstacles") == "1"
+
+
 def test_short_simulation_writes_summary_and_trajectory(tmp_path, capsys):
     out = tmp_path / "run"
     # an earlier run with pictures left these: this one (--no-pictures) removes them,
@@ -103,10 +127,13 @@ def test_short_simulation_writes_summary_and_trajectory(tmp_path, capsys):
     # tests/cli_run.toml: the static sizes of tests/test_plots.py's run, and as
     # many steps, so the two share one compiled closed-loop program
     scenario = str(HERE / "cli_run.toml")
+    rrd = tmp_path / "run.rrd"
     code = cli.main(
-        ["simulate", "--scenario", scenario, "--steps", "40", "--out", str(out), "--no-pictures"]
-    )
+        ["simulate", "--scenario", scenario, "--steps", "40", "--out", str(out), "--no-pictures",
+         "--rerun", str(rrd)]
+    )  # fmt: skip
     assert code == 0
+    _check_recording(rrd, steps=40)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["robots"] == 6 and summary["steps"] == 40
     for key in ("collisions", "min_clearance", "qp_status", "plan_time_ms", "r_B"):
