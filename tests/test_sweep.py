@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -305,9 +306,9 @@ def _sweep_runs(tmp: Path) -> dict:
       cells), then run with ``--resume`` and killed again in the middle of a cell,
       as soon as its progress bar names the cell it has started (``mid_started``,
       ``finished_at_mid_kill``), then, with the temporary file of a write killed
-      half-way planted in ``cells/``, run with ``--resume`` to the end by the Ray
-      executor (a local instance with two workers);
-    * ``ray``: the whole sweep through the Ray executor, two workers.
+      half-way planted in ``cells/``, run with ``--resume`` to the end;
+    * ``ray``: the first cell of ``full`` copied into a new folder, the rest run
+      with ``--resume`` by the Ray executor (a local instance, two workers).
 
     An AHEAD setup: tests/conftest.py starts it in a process of its own while earlier
     modules' tests run."""
@@ -335,9 +336,15 @@ def _sweep_runs(tmp: Path) -> dict:
         ),
     ]
     r["shard_rc"] = [_finish(p, tmp / f"shard{i}.log") for i, p in enumerate(shards)]
-    ray = ("--executor", "ray", "--ray-cpus", "2", "--cpus-per-cell", "1")  # two workers
-    r["ray"] = tmp / "ray"
-    proc = _start(_cmd(path, r["ray"], r["cache"], *ray), tmp / "ray.log")
+    # the Ray executor (a local instance, two workers) resuming a folder in which
+    # the local executor finished the first cell
+    ray = r["ray"] = tmp / "ray"
+    (ray / "cells").mkdir(parents=True)
+    shutil.copy(r["full"] / "sweep.json", ray)
+    for f in sweep.cell_files(r["full"], "c000"):
+        shutil.copy(f, ray / "cells")
+    flags = ("--resume", "--executor", "ray", "--ray-cpus", "2", "--cpus-per-cell", "1")
+    proc = _start(_cmd(path, ray, r["cache"], *flags), tmp / "ray.log")
     r["ray_rc"], r["ray_log"] = _finish(proc, tmp / "ray.log")
     out = r["killed"] = tmp / "killed"
     quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
@@ -363,7 +370,7 @@ def _sweep_runs(tmp: Path) -> dict:
     r["finished_at_mid_kill"] = [c for c in CELLS if (out / "cells" / f"{c}.json").exists()]
     half = atomic.temp_name(out / "cells" / "c002.csv")  # a write killed half-way
     half.write_text("env,seed\n0,")
-    resume = _start(_cmd(path, out, r["cache"], "--resume", *ray), tmp / "resume.log")
+    resume = _start(_cmd(path, out, r["cache"], "--resume"), tmp / "resume.log")
     r["resume_rc"], r["resume_log"] = _finish(resume, tmp / "resume.log")
     return r
 
@@ -444,14 +451,15 @@ def test_job_array_shards_make_the_unsharded_sweep(tiny, ahead, capsys):
 
 
 def test_ray_executor_gives_the_local_executors_results(tiny, ahead):
-    """The four-cell sweep through a local Ray instance with two workers: the
-    same per-environment tables and worst trajectories, byte for byte, the same
-    tidy table and report, and a folder resumed by Ray after two kills of the
-    local executor likewise (the ``killed`` run)."""
+    """The four-cell sweep through a local Ray instance with two workers,
+    resuming a folder whose first cell the local executor finished: the same
+    per-environment tables and worst trajectories, byte for byte, and the same
+    tidy table as the local executor's uninterrupted run."""
     _, full, _ = tiny
     r = ahead(_sweep_runs)
     assert r["ray_rc"] == 0, r["ray_log"]
-    assert "4 cells in" in r["ray_log"]
+    assert "resuming, 1 of 4 cells already finished" in r["ray_log"]
+    assert "3 cells in" in r["ray_log"]
     ray = r["ray"]
     assert _cells(ray) == _cells(full) and len(_cells(full)) == 4
     for c in CELLS:
@@ -461,7 +469,6 @@ def test_ray_executor_gives_the_local_executors_results(tiny, ahead):
         assert meta["devices"] == json.loads((full / "cells" / f"{c}.json").read_text())["devices"]
     ta, tb = (pd.read_parquet(d / "results.parquet") for d in (ray, full))
     pd.testing.assert_frame_equal(ta, tb)
-    assert "resuming" in r["resume_log"] and r["resume_rc"] == 0, r["resume_log"]
 
 
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray starting its processes
@@ -624,8 +631,6 @@ def _edit_json(path: Path, change) -> None:
 def test_replay_of_a_damaged_folder_is_one_line(tiny, tmp_path, capsys, damage):
     """A corrupt cell file or CSV, or a sweep.json missing keys: one line naming
     the file, exit status 2, nothing written (the check runs before any work)."""
-    import shutil
-
     _, full, _ = tiny
     folder = tmp_path / "damaged"
     shutil.copytree(full, folder)
