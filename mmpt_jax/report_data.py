@@ -14,8 +14,9 @@ refused, so ``mmpt report`` never writes into or removes from another folder.
 :func:`load` reads them (and nothing else) into a :class:`Sweep`, refusing a
 missing, foreign or corrupt directory with a one-line :class:`ReportError`;
 :func:`cell_table` turns each finished cell into one row of statistics:
-rates with Wilson 95 % intervals, clearance median and 5th percentile and
-mean tracking error with percentile-bootstrap 95 % intervals
+rates with Wilson 95 % intervals, clearance median and mean tracking error
+with percentile-bootstrap 95 % intervals, the clearance's 5th percentile with
+a distribution-free 95 % interval (order statistics, ``stats.quantile_ci``)
 (:mod:`mmpt_jax.stats`), limit usage, solver health and the cell's timing;
 :func:`rank_worst` orders environments from worst to best.
 """
@@ -303,7 +304,8 @@ def _safety(frame: pd.DataFrame, out: dict):
     clearance = column(frame, "min_clearance")
     out["clear_finite"] = int(np.isfinite(clearance).sum())
     _boot(out, "clear_med", clearance, stats.median)
-    _boot(out, "clear_p5", clearance, stats.p5)
+    est, lo, hi = stats.quantile_ci(clearance, 0.05, CONFIDENCE)  # distribution-free
+    out["clear_p5"], out["clear_p5_lo"], out["clear_p5_hi"] = est, lo, hi
     _boot(out, "track", column(frame, "tracking_error_mean"), stats.mean)
     _rate(out, "lost", _nan_events(frame, "target_lost_fraction"))
     _rate(out, "ik", _nan_events(frame, "ik_unreachable_steps"))

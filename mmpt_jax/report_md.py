@@ -128,9 +128,12 @@ def _header(sweep: Sweep, dir_text: str) -> list[str]:
         f"* cells: {cells}",
         "",
         f"Rates are shares of environments with {100 * CONFIDENCE:g} % Wilson score intervals; "
-        f"clearance and tracking statistics carry {100 * CONFIDENCE:g} % percentile-bootstrap "
-        f"intervals ({RESAMPLES} resamples, seed {BOOT_SEED}) over the environments where the "
-        f"value is finite; both are written `estimate [low, high]`. "
+        f"the clearance median and the tracking error carry {100 * CONFIDENCE:g} % "
+        f"percentile-bootstrap intervals ({RESAMPLES} resamples, seed {BOOT_SEED}), the "
+        f"clearance's 5th percentile a distribution-free {100 * CONFIDENCE:g} % interval "
+        f"(two order statistics, `scipy.stats.quantile_test`; −∞ where the sample is too "
+        f"small to bound it), over the environments where the value is finite; all are "
+        f"written `estimate [low, high]`. "
         f"Rebuild with `mmpt report {dir_text}`.",
     ]
 

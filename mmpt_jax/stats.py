@@ -8,10 +8,14 @@ Legend. A cell of a sweep runs ``n`` independent random environments; a
 Wilson score interval (Wilson 1927; Newcombe 1998, method 3), which, unlike
 the normal approximation, stays inside [0, 1] and keeps its coverage at
 ``k = 0`` and ``k = n``, the two cases a safety sweep meets most. A
-*statistic* of a per-environment quantity (median or 5th percentile of the
-minimum clearance, mean tracking error) gets a percentile bootstrap interval
-(Efron & Tibshirani 1993, §13.3): resample the environments with
-replacement, recompute, take the ``α/2`` and ``1 − α/2`` quantiles.
+*statistic* of a per-environment quantity (median of the minimum clearance,
+mean tracking error) gets a percentile bootstrap interval (Efron &
+Tibshirani 1993, §13.3): resample the environments with replacement,
+recompute, take the ``α/2`` and ``1 − α/2`` quantiles. A low quantile (the
+clearance's 5th percentile) gets a distribution-free interval instead
+(:func:`quantile_ci`: two order statistics whose binomial coverage is at least
+the confidence; Conover 1999, §3.2): the bootstrap of a tail quantile only
+resamples the few smallest values and covers too little.
 
 Non-finite values. A per-environment minimum clearance is ``+inf`` where the
 environment has nothing of that kind to collide with, and NaN where the
@@ -178,6 +182,32 @@ def bootstrap_ci(
     alpha = 1.0 - confidence
     lo, hi = np.percentile(boot, [100 * alpha / 2, 100 * (1 - alpha / 2)])
     return Interval(estimate, float(lo), float(hi))
+
+
+def quantile_ci(values, p: float = 0.05, confidence: float = 0.95) -> Interval:
+    """The ``p``-quantile of the finite ``values`` with a distribution-free interval.
+
+    The estimate is :func:`numpy.percentile` at ``100 p`` (as :func:`p5`); the
+    interval is the one of ``scipy.stats.quantile_test`` (two order statistics
+    whose binomial coverage is at least ``confidence``, whatever the
+    distribution), which a percentile bootstrap of a tail quantile does not
+    give. An end that the sample is too small to bound (no order statistic
+    reaches the coverage) is ``−∞`` below and ``+∞`` above; with no finite
+    value the answer is ``(nan, nan, nan)``.
+    """
+    _z(confidence)  # validates confidence
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"p must be in (0, 1), got {p!r}")
+    x = finite(values)
+    if x.size == 0:
+        return Interval(np.nan, np.nan, np.nan)
+    estimate = float(np.percentile(x, 100.0 * p))
+    if np.all(x == x[0]):
+        return Interval(estimate, estimate, estimate)
+    ci = scipy.stats.quantile_test(x, q=estimate, p=p).confidence_interval(confidence)
+    lo = -np.inf if np.isnan(ci.low) else float(ci.low)
+    hi = np.inf if np.isnan(ci.high) else float(ci.high)
+    return Interval(estimate, lo, hi)
 
 
 # --- paired comparisons: two cells on the same environments ----------------------

@@ -221,3 +221,33 @@ def test_holm_by_hand():
     # m = 4: 0.01·4 = 0.04, 0.03·3 = 0.09, 0.04·2 = 0.08 → 0.09 (monotone), 0.5·1
     np.testing.assert_allclose(stats.holm(p), [0.04, 0.09, 0.09, np.nan, 0.5])
     assert stats.holm([]).size == 0
+
+
+def test_quantile_interval_is_two_order_statistics_with_binomial_coverage():
+    """quantile_ci's ends are order statistics x_(r) ≤ x_(s) whose coverage
+    P(r ≤ B < s), B ~ Binomial(n, p), is at least the confidence (checked with
+    scipy.stats.binom directly), and a simulation covers the true 5th
+    percentile of a normal at least that often."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=128)
+    est, lo, hi = stats.quantile_ci(x, 0.05, 0.95)
+    assert est == pytest.approx(np.percentile(x, 5.0))
+    xs = np.sort(x)
+    r, s = int(np.flatnonzero(xs == lo)[0]) + 1, int(np.flatnonzero(xs == hi)[0]) + 1
+    assert r < s
+    coverage = sps.binom.cdf(s - 1, 128, 0.05) - sps.binom.cdf(r - 1, 128, 0.05)
+    assert coverage >= 0.95 - 1e-12
+    truth = sps.norm.ppf(0.05)
+    ends = [stats.quantile_ci(rng.normal(size=128))[1:] for _ in range(400)]
+    hits = [lo <= truth <= hi for lo, hi in ends]
+    assert np.mean(hits) >= 0.93  # ≥ 0.95 in expectation; 400 draws
+
+
+def test_quantile_interval_edge_cases():
+    lo_only = stats.quantile_ci(np.arange(20.0), 0.05, 0.95)  # too few to bound it below
+    assert lo_only.lo == -np.inf and np.isfinite(lo_only.hi)
+    assert all(np.isnan(stats.quantile_ci([np.nan, np.inf])))
+    assert tuple(stats.quantile_ci([2.0, 2.0, 2.0])) == (2.0, 2.0, 2.0)
+    assert stats.quantile_ci([1.0, np.nan, 3.0, 2.0] * 40).estimate == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        stats.quantile_ci([1.0, 2.0], p=1.0)
