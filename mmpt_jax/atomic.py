@@ -21,7 +21,7 @@ import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
-_TEMP = re.compile(r"^\.(?P<name>.+)\.\d+-[0-9a-f]+\.part(\.[^.]*)?$")
+_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-[0-9a-f]+\.part(\.[^.]*)?$")
 
 
 def temp_name(path: Path) -> Path:
@@ -33,6 +33,27 @@ def temp_target(name: str) -> str | None:
     """The target's file name if ``name`` is a temporary name of :func:`atomic_path`, else None."""
     m = _TEMP.match(name)
     return m["name"] if m else None
+
+
+def writer_running(name: str) -> bool:
+    """Whether the process that is writing temporary file ``name`` (its pid is
+    in the name) still runs on this machine: then the file is a write in
+    progress, not the leftover of a killed one."""
+    m = _TEMP.match(name)
+    if m is None:
+        return False
+    pid = int(m["pid"])
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it runs, as another user
+        return True
+    except (OverflowError, ValueError):  # not a pid this system can have
+        return False
+    return True
 
 
 def _fsync(path: Path, directory: bool = False) -> None:

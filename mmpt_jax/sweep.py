@@ -86,7 +86,7 @@ from typing import Any
 
 import numpy as np
 
-from mmpt_jax import clitext, outdir, scenarios, tomlcheck
+from mmpt_jax import atomic, clitext, outdir, scenarios, tomlcheck
 from mmpt_jax.atomic import atomic_path, write_text_atomic
 from mmpt_jax.benchtools import default_devices, use_host_devices
 from mmpt_jax.params import Dims, Params
@@ -728,14 +728,23 @@ def prepare_out(out: Path, sw: Sweep, resume: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def remove_leftovers(out: Path) -> list[Path]:
-    """Remove the temporary files a killed run left in ``out`` and ``out/cells``."""
+def remove_leftovers(out: Path, cells: list[str] | None = None) -> list[Path]:
+    """Remove the temporary files killed runs left: in ``out/cells`` those of
+    the ``cells`` this run writes (None: every cell; each shard owns its cells),
+    in ``out`` those whose writer no longer runs on this machine (the shards
+    that share the folder write ``sweep.json`` and ``results.parquet`` too, and
+    a write in progress is not a leftover)."""
     gone = []
-    for d in (out, out / "cells"):
-        for p in sorted(d.iterdir()) if d.is_dir() else []:
-            if outdir.own_temp(p.name) and p.is_file():
-                p.unlink(missing_ok=True)
-                gone.append(p)
+    owned = None if cells is None else set(cells)
+    for p in sorted((out / "cells").iterdir()) if (out / "cells").is_dir() else []:
+        target = atomic.temp_target(p.name)
+        if target and p.is_file() and (owned is None or target.split(".")[0] in owned):
+            p.unlink(missing_ok=True)
+            gone.append(p)
+    for p in sorted(out.iterdir()) if out.is_dir() else []:
+        if outdir.own_temp(p.name) and p.is_file() and not atomic.writer_running(p.name):
+            p.unlink(missing_ok=True)
+            gone.append(p)
     return gone
 
 
@@ -793,10 +802,10 @@ def run(
         base = cell_base(sw, cell["values"])
         all_scs.append([environment(sw, cell["values"], e, base) for e in range(sw.environments)])
     padding = common_dims(all_scs)
-    remove_leftovers(out)
-    write_text_atomic(out / "sweep.json", json.dumps(sweep_json(sw, padding), indent=2))
     digest = sw.digest()
     mine = shard_cells(len(cells), shard)
+    remove_leftovers(out, [cells[i]["id"] for i in mine])
+    write_text_atomic(out / "sweep.json", json.dumps(sweep_json(sw, padding), indent=2))
     todo = [i for i in mine if not (resume and is_finished(out, cells[i]["id"], digest))]
     skipped = len(mine) - len(todo)
     if shard[1] > 1:

@@ -120,11 +120,21 @@ def test_sweep_into_an_empty_folder_or_one_with_leftover_temporaries_is_accepted
     empty = tmp_path / "empty"
     empty.mkdir()
     sweep.check_out(empty, sw, resume=False)
-    leftover = empty / atomic.temp_name(empty / "sweep.json").name  # a killed first write
+    # a killed first write (its writer's pid no longer runs) and one in progress
+    leftover = empty / ".sweep.json.4999999-abcdef01.part.json"
     leftover.write_text("{")
+    running = empty / atomic.temp_name(empty / "results.parquet").name  # this process's
+    running.write_text("")
     sweep.check_out(empty, sw, resume=False)
     sweep.prepare_out(empty, sw, resume=False)
-    assert sweep.remove_leftovers(empty) == [leftover] and not list(empty.iterdir())
+    assert not atomic.writer_running(leftover.name) and atomic.writer_running(running.name)
+    assert sweep.remove_leftovers(empty) == [leftover] and list(empty.iterdir()) == [running]
+    # in cells/, a shard removes the leftovers of its own cells only
+    cells = empty / "cells"
+    cells.mkdir()
+    mine, other = (atomic.temp_name(cells / f"{c}.csv") for c in ("c000", "c001"))
+    mine.write_text("env,"), other.write_text("env,")
+    assert sweep.remove_leftovers(empty, ["c000", "c002"]) == [mine] and other.exists()
 
 
 @pytest.mark.parametrize("kind", ["no sweep.json", "foreign sweep.json"])
