@@ -306,9 +306,9 @@ def _sweep_runs(tmp: Path) -> dict:
       cells), then run with ``--resume`` and killed again in the middle of a cell,
       as soon as its progress bar names the cell it has started (``mid_started``,
       ``finished_at_mid_kill``), then, with the temporary file of a write killed
-      half-way planted in ``cells/``, run with ``--resume`` to the end;
-    * ``ray``: the first cell of ``full`` copied into a new folder, the rest run
-      with ``--resume`` by the Ray executor (a local instance, two workers).
+      half-way planted in ``cells/``, run with ``--resume`` to the end by the Ray
+      executor (a local instance, two workers): resuming across executors;
+    * ``ray``: the whole sweep by the Ray executor, two workers.
 
     An AHEAD setup: tests/conftest.py starts it in a process of its own while earlier
     modules' tests run."""
@@ -336,15 +336,10 @@ def _sweep_runs(tmp: Path) -> dict:
         ),
     ]
     r["shard_rc"] = [_finish(p, tmp / f"shard{i}.log") for i, p in enumerate(shards)]
-    # the Ray executor (a local instance, two workers) resuming a folder in which
-    # the local executor finished the first cell
-    ray = r["ray"] = tmp / "ray"
-    (ray / "cells").mkdir(parents=True)
-    shutil.copy(r["full"] / "sweep.json", ray)
-    for f in sweep.cell_files(r["full"], "c000"):
-        shutil.copy(f, ray / "cells")
-    flags = ("--resume", "--executor", "ray", "--ray-cpus", "2", "--cpus-per-cell", "1")
-    proc = _start(_cmd(path, ray, r["cache"], *flags), tmp / "ray.log")
+    # the whole sweep by the Ray executor (a local instance, two workers)
+    ray = ("--executor", "ray", "--ray-cpus", "2", "--cpus-per-cell", "1")
+    r["ray"] = tmp / "ray"
+    proc = _start(_cmd(path, r["ray"], r["cache"], *ray), tmp / "ray.log")
     r["ray_rc"], r["ray_log"] = _finish(proc, tmp / "ray.log")
     out = r["killed"] = tmp / "killed"
     quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
@@ -370,7 +365,7 @@ def _sweep_runs(tmp: Path) -> dict:
     r["finished_at_mid_kill"] = [c for c in CELLS if (out / "cells" / f"{c}.json").exists()]
     half = atomic.temp_name(out / "cells" / "c002.csv")  # a write killed half-way
     half.write_text("env,seed\n0,")
-    resume = _start(_cmd(path, out, r["cache"], "--resume"), tmp / "resume.log")
+    resume = _start(_cmd(path, out, r["cache"], "--resume", *ray), tmp / "resume.log")
     r["resume_rc"], r["resume_log"] = _finish(resume, tmp / "resume.log")
     return r
 
@@ -451,15 +446,18 @@ def test_job_array_shards_make_the_unsharded_sweep(tiny, ahead, capsys):
 
 
 def test_ray_executor_gives_the_local_executors_results(tiny, ahead):
-    """The four-cell sweep through a local Ray instance with two workers,
-    resuming a folder whose first cell the local executor finished: the same
-    per-environment tables and worst trajectories, byte for byte, and the same
-    tidy table as the local executor's uninterrupted run."""
+    """The four-cell sweep through a local Ray instance with two workers: the
+    same per-environment tables and worst trajectories, byte for byte, and the
+    same tidy table as the local executor's uninterrupted run; and the folder the
+    local executor was killed in twice, finished by the Ray executor with
+    ``--resume`` (checked against the full run by the test above)."""
     _, full, _ = tiny
     r = ahead(_sweep_runs)
     assert r["ray_rc"] == 0, r["ray_log"]
-    assert "resuming, 1 of 4 cells already finished" in r["ray_log"]
-    assert "3 cells in" in r["ray_log"]
+    assert "4 cells in" in r["ray_log"]
+    left = len(CELLS) - len(r["finished_at_mid_kill"])
+    assert f"resuming, {len(CELLS) - left} of 4 cells already finished" in r["resume_log"]
+    assert f"{left} cells in" in r["resume_log"]
     ray = r["ray"]
     assert _cells(ray) == _cells(full) and len(_cells(full)) == 4
     for c in CELLS:
