@@ -406,6 +406,12 @@ def environment(sw: Sweep, values: dict[str, Any], env: int, base: Scenario | No
     return sc.replace(steps=sw.steps, name=f"{sw.name}-{env}")
 
 
+def cell_scenarios(sw: Sweep, values: dict[str, Any]) -> list[Scenario]:
+    """Every environment of the cell with axis ``values``, in order."""
+    base = cell_base(sw, values)
+    return [environment(sw, values, e, base) for e in range(sw.environments)]
+
+
 def common_dims(cell_scenarios: list[list[Scenario]]) -> dict[str, int]:
     """Robot and obstacle padding shared by every cell."""
     flat = [sc for cell in cell_scenarios for sc in cell]
@@ -797,10 +803,7 @@ def run(
 
     prepare_out(out, sw, resume)
     cells = sw.cells()
-    all_scs = []
-    for cell in cells:
-        base = cell_base(sw, cell["values"])
-        all_scs.append([environment(sw, cell["values"], e, base) for e in range(sw.environments)])
+    all_scs = [cell_scenarios(sw, cell["values"]) for cell in cells]
     padding = common_dims(all_scs)
     digest = sw.digest()
     mine = shard_cells(len(cells), shard)

@@ -57,10 +57,11 @@ def cell_task(sw, cell: dict, padding: dict, timing: bool, devices: int, cache_d
     from mmpt_jax import rollout, sweep
 
     sweep.enable_cache(cache_dir)
-    base = sweep.cell_base(sw, cell["values"])
-    scs = [sweep.environment(sw, cell["values"], e, base) for e in range(sw.environments)]
+    scs = sweep.cell_scenarios(sw, cell["values"])
     chunk = min(50, sw.steps)  # as the local executor's
-    runner = _RUNNERS.setdefault(chunk, rollout.Runner(chunk=chunk))
+    if chunk not in _RUNNERS:
+        _RUNNERS[chunk] = rollout.Runner(chunk=chunk)
+    runner = _RUNNERS[chunk]
     with tempfile.TemporaryDirectory(prefix="mmpt-ray-cell-") as tmp:
         meta = sweep.run_cell(sw, cell, scs, padding, runner, Path(tmp), timing=timing)
         files = dict(zip(CELL_FILES, sweep.cell_files(Path(tmp), cell["id"]), strict=True))
