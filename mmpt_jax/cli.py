@@ -36,42 +36,42 @@ def _bench(args: argparse.Namespace, rest: list[str]) -> int:
             return 0
         raise UsageError("bench: choose a benchmark, qp or step (mmpt bench --help)")
     if args.what == "qp":
-        from mmpt_jax import bench_qp
+        from mmpt_jax.experiments.bench import qp as bench_qp
 
         return bench_qp.main(rest)
     if args.what == "step":
-        from mmpt_jax import bench_step
+        from mmpt_jax.experiments.bench import step as bench_step
 
         return bench_step.main(rest)
     raise UsageError(f"unknown benchmark {args.what!r} (choose qp or step)")
 
 
 def _simulate(args: argparse.Namespace, rest: list[str]) -> int:
-    from mmpt_jax import simulate
+    from mmpt_jax.experiments import simulate
 
     return simulate.main(rest)
 
 
 def _sweep(args: argparse.Namespace, rest: list[str]) -> int:
-    from mmpt_jax import sweep
+    from mmpt_jax.experiments.sweep import run as sweep
 
     return sweep.main(rest)
 
 
 def _report(args: argparse.Namespace, rest: list[str]) -> int:
-    from mmpt_jax import report
+    from mmpt_jax.experiments.sweep import report
 
     return report.main(rest)
 
 
 def _tune(args: argparse.Namespace, rest: list[str]) -> int:
-    from mmpt_jax import tune
+    from mmpt_jax.experiments.tune import run as tune
 
     return tune.main(rest)
 
 
 def _fidelity(args: argparse.Namespace, rest: list[str]) -> int:
-    from mmpt_jax import fidelity
+    from mmpt_jax.experiments import fidelity
 
     return fidelity.main(rest)
 

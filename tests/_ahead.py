@@ -20,7 +20,7 @@ def main(module_file: str, name: str, tmp: str) -> None:
     os.nice(10)
     here = Path(module_file).resolve().parent
     sys.path[:0] = [str(here), str(here.parent)]
-    from mmpt_jax.benchtools import use_host_devices
+    from mmpt_jax.common.devices import use_host_devices
 
     use_host_devices(2)  # the same device set as the tests (tests/conftest.py)
     spec = importlib.util.spec_from_file_location(Path(module_file).stem, module_file)

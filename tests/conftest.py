@@ -47,7 +47,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import pytest
 
-from mmpt_jax.benchtools import use_host_devices
+from mmpt_jax.common.devices import use_host_devices
 
 # Two host devices, as `mmpt simulate`, `sweep` and `tune` ask for (in-process
 # batched runs are sharded over them), set before the backend starts: the same

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mmpt_jax import cli
-from mmpt_jax.metrics import CLEARANCE_KEYS
+from mmpt_jax.sim.metrics import CLEARANCE_KEYS
 
 HERE = Path(__file__).parent
 BAD = sorted((HERE / "scenarios" / "bad").glob("*.toml"))

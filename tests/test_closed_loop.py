@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from _hlo import lapack_calls
 
-from mmpt_jax import metrics, rollout, scenarios
+from mmpt_jax.sim import metrics, rollout, scenarios
 
 HERE = Path(__file__).parent
 NAMES = ["paper"] + sorted(str(p) for p in (HERE / "scenarios").glob("*.toml"))

@@ -1,4 +1,4 @@
-"""A batch split over the host devices (mmpt_jax.devices): the same answers
+"""A batch split over the host devices (mmpt_jax.common.devices): the same answers
 as one device, and no device computes another's slice."""
 
 from __future__ import annotations
@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import devices, qp
+from mmpt_jax.common import devices
+from mmpt_jax.solver import qp
 
 # The QP solver's batch rule tiles a batch above batch_tile with a lax.map:
 # the construct that a NamedSharding jit spread onto every device in full.

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mmpt_jax import cli, fidelity
+from mmpt_jax import cli
+from mmpt_jax.experiments import fidelity
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "results" / "simulate" / "paper"

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import fields
+from mmpt_jax.planner import fields
 
 D_MIN, D_MAX, F_MAX = 1.0, 2.8, 2.5
 
@@ -434,8 +434,8 @@ def test_split_approach_angle_equals_per_point_and_numpy():
 
 def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
     """dvb.horizon_fields step by step from the single-point field functions."""
-    from mmpt_jax.dvb import _static_with_target
-    from mmpt_jax.system import half_diagonal
+    from mmpt_jax.planner.dvb import _static_with_target
+    from mmpt_jax.planner.system import half_diagonal
 
     sc, sr, sm = _static_with_target(env, params)
     w, outs = w0, []
@@ -491,10 +491,10 @@ def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
 def test_horizon_fields_equal_step_by_step_fields():
     import dataclasses
 
-    from mmpt_jax import dvb
-    from mmpt_jax.params import Params
-    from mmpt_jax.system import make_system
-    from mmpt_jax.types import make_env
+    from mmpt_jax.planner import dvb
+    from mmpt_jax.planner.params import Params
+    from mmpt_jax.planner.system import make_system
+    from mmpt_jax.planner.types import make_env
 
     # every option away from the paper's value, so that each is exercised
     params = Params().with_overrides(shrink_total=0.5, k_dyn_tangent=0.5).as_arrays()
@@ -538,11 +538,11 @@ def test_horizon_fields_equal_step_by_step_fields():
         assert _all_finite(total_grad(*args))
 
 
-# --- the polynomial elementary functions (mmpt_jax.safe) --------------------------
+# --- the polynomial elementary functions (mmpt_jax.common.safe) --------------------------
 
 
 def test_safe_atan2_polynomial_accuracy_and_signs():
-    from mmpt_jax import safe
+    from mmpt_jax.common import safe
 
     rng = np.random.default_rng(6)
     ang = rng.uniform(-np.pi, np.pi, 200_000)
@@ -563,7 +563,7 @@ def test_safe_atan2_polynomial_accuracy_and_signs():
 
 
 def test_safe_asin_and_cot_polynomials():
-    from mmpt_jax import safe
+    from mmpt_jax.common import safe
 
     s = np.linspace(-1.0, 1.0, 200_001).astype(np.float32)
     got = np.asarray(jax.jit(safe.asin)(s), np.float64)
@@ -583,13 +583,13 @@ def test_safe_asin_and_cot_polynomials():
     assert _all_finite(_jgrad(safe.cot)(0.0))
 
 
-# --- NaN is never hidden (mmpt_jax.safe; docs/model.md, "Non-finite values") ------
+# --- NaN is never hidden (mmpt_jax.common.safe; docs/model.md, "Non-finite values") ------
 
 
 def _old_guards():
     """The guards as they were written before NaN went through (``sq > eps``):
     for finite inputs the new ones must agree with these bit for bit."""
-    from mmpt_jax import safe
+    from mmpt_jax.common import safe
 
     def norm(v):
         sq = jnp.sum(v * v, axis=-1)
@@ -633,7 +633,7 @@ def _old_guards():
 
 def _safe_pairs():
     """(name, new, old) for every guarded function, as functions of (a, b)."""
-    from mmpt_jax import safe
+    from mmpt_jax.common import safe
 
     old = _old_guards()
     vec = lambda a, b: jnp.stack([a, b], -1)
@@ -705,7 +705,7 @@ def test_nan_obstacle_gives_a_nan_field_and_padding_stays_zero():
 
 
 def test_safe_elementary_functions_pass_nan():
-    from mmpt_jax import safe
+    from mmpt_jax.common import safe
 
     nan = jnp.float32(jnp.nan)
     for fn in (safe.asin, safe.acos, safe.cot, safe.wrap):

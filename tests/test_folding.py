@@ -1,11 +1,11 @@
-"""mmpt_jax.folding: materialise is the identity, and keeps its conditional;
+"""mmpt_jax.common.folding: materialise is the identity, and keeps its conditional;
 folded gives the plain nested vmap's answers and gradients."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax.folding import folded, materialise
+from mmpt_jax.common.folding import folded, materialise
 
 
 def test_materialise_is_the_identity_nan_and_inf_included():

@@ -14,9 +14,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mmpt_jax import paramfile, scenarios, sweep, tune
-from mmpt_jax.params import Params
-from mmpt_jax.tomlcheck import ScenarioError
+from mmpt_jax.experiments.sweep import run as sweep
+from mmpt_jax.experiments.tune import run as tune
+from mmpt_jax.planner.params import Params
+from mmpt_jax.sim import paramfile, scenarios
+from mmpt_jax.sim.tomlcheck import ScenarioError
 
 HERE = Path(__file__).parent
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import kinematics
+from mmpt_jax.planner import kinematics
 
 L2, L3, H_S = 1.316, 1.484, 0.2
 N_POINTS = 10_000

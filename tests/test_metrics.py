@@ -14,9 +14,10 @@ import pytest
 from scipy.optimize import minimize
 from scipy.spatial import ConvexHull
 
-from mmpt_jax import kinematics, metrics
-from mmpt_jax.params import Dims, Params
-from mmpt_jax.types import make_env
+from mmpt_jax.planner import kinematics
+from mmpt_jax.planner.params import Dims, Params
+from mmpt_jax.planner.types import make_env
+from mmpt_jax.sim import metrics
 
 hull_sd = jax.jit(jax.vmap(metrics.hull_signed_distance, (None, None, 0)))
 seg_seg = jax.jit(jax.vmap(metrics.segment_segment_distance))
@@ -297,7 +298,7 @@ def test_joint_speed_wraps_around():
 
 
 def test_payload_rotation_matches_system_module():
-    from mmpt_jax import system  # a core module: it imports or the test fails
+    from mmpt_jax.planner import system  # a core module: it imports or the test fails
 
     for psi, phi in [(0.3, 0.7), (-2.0, 1.2)]:
         np.testing.assert_allclose(
@@ -543,7 +544,7 @@ def test_a_non_finite_step_fails_its_environment():
 def test_fallbacks_and_missed_reach_boxes_are_counted():
     """The QP fallbacks (dvb.FALLBACK_*) and the steps whose reach box missed a
     cell reach summary.json; padded robots (-1) do not count."""
-    from mmpt_jax import dvb
+    from mmpt_jax.planner import dvb
 
     lv, zero = dvb.FALLBACK_LEAST_VIOLATION, dvb.FALLBACK_ZERO
     m = _metrics_stack(

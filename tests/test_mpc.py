@@ -1,4 +1,4 @@
-"""mmpt_jax.mpc: the condensed QP against a step-by-step simulation of the model."""
+"""mmpt_jax.solver.mpc: the condensed QP against a step-by-step simulation of the model."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import mpc as M
-from mmpt_jax import qp as Q
+from mmpt_jax.solver import mpc as M
+from mmpt_jax.solver import qp as Q
 
 
 @pytest.fixture

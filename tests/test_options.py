@@ -18,10 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import dvb, fields, kinematics, rollout, scenarios
-from mmpt_jax.params import Params
-from mmpt_jax.scenarios import DynamicObstacle, Scenario, StaticObstacle
-from mmpt_jax.types import make_env
+from mmpt_jax.planner import dvb, fields, kinematics
+from mmpt_jax.planner.params import Params
+from mmpt_jax.planner.types import make_env
+from mmpt_jax.sim import rollout, scenarios
+from mmpt_jax.sim.scenarios import DynamicObstacle, Scenario, StaticObstacle
 
 F_MAX = 2.5
 
@@ -96,7 +97,7 @@ def test_shrink_from_the_obstacle_field_ignores_the_approach_force():
     field's range but inside the approach angle's: the paper's ‖f‖ (the
     default, shrink_total = 1) shrinks the DVB, the obstacle field alone
     (shrink_total = 0) keeps it at full width."""
-    from mmpt_jax.system import make_system
+    from mmpt_jax.planner.system import make_system
 
     base = Params()
     env = make_env(base.dims, target=(20.0, 0.0), n_robots=6, static=[((12.0, 4.3), 0.5)])

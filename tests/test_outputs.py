@@ -1,7 +1,7 @@
 """Output folders are safe: a bad ``--out`` is refused in one line with exit
 status 2 before any work (nothing written, earlier results untouched), a
 command removes only files it writes itself, and every file is written
-atomically (``mmpt_jax.atomic``: fsync, then rename; no temporary file left).
+atomically (``mmpt_jax.common.atomic``: fsync, then rename; no temporary file left).
 
 Every refusal here runs in-process and is caught before any compilation: the
 functions that would do the work are replaced by ones that fail the test."""
@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from mmpt_jax import atomic, cli, outdir
+from mmpt_jax import cli
+from mmpt_jax.common import atomic, outdir
 
 HERE = Path(__file__).parent
 SWEEP = """
@@ -53,7 +54,11 @@ def _refused(capsys, argv: list[str]) -> str:
 @pytest.fixture
 def no_work(monkeypatch):
     """Make every command's first piece of real work fail the test."""
-    from mmpt_jax import bench_qp, bench_step, rollout, sweep, tune
+    from mmpt_jax.experiments.bench import qp as bench_qp
+    from mmpt_jax.experiments.bench import step as bench_step
+    from mmpt_jax.experiments.sweep import run as sweep
+    from mmpt_jax.experiments.tune import run as tune
+    from mmpt_jax.sim import rollout
 
     monkeypatch.setattr(rollout, "Runner", _no_work)  # simulate's closed loop
     for name in ("enable_cache", "common_dims", "run_cell"):  # sweep's first steps
@@ -114,7 +119,7 @@ def test_sweep_into_a_non_empty_folder_without_a_sweep_is_refused(tmp_path, caps
 
 
 def test_sweep_into_an_empty_folder_or_one_with_leftover_temporaries_is_accepted(tmp_path):
-    from mmpt_jax import sweep
+    from mmpt_jax.experiments.sweep import run as sweep
 
     sw = sweep.load(_write(tmp_path, "s.toml", SWEEP))
     empty = tmp_path / "empty"
@@ -176,7 +181,7 @@ def test_simulate_refuses_a_subfolder_even_with_an_output_name(tmp_path, capsys,
 
 
 def test_remove_stale_removes_only_known_names(tmp_path):
-    from mmpt_jax import simulate
+    from mmpt_jax.experiments import simulate
 
     for name in ("summary.json", "animation.gif", "animation.mp4", "top_view.png"):
         (tmp_path / name).write_text("old")

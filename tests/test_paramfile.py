@@ -7,8 +7,9 @@ import tomllib
 
 import pytest
 
-from mmpt_jax import cli, paramfile, scenarios
-from mmpt_jax.params import Params
+from mmpt_jax import cli
+from mmpt_jax.planner.params import Params
+from mmpt_jax.sim import paramfile, scenarios
 
 
 def test_round_trip_and_apply(tmp_path):

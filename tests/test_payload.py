@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from mmpt_jax import payload
+from mmpt_jax.planner import payload
 
 L, W, T = 3.0, 3.0, 0.1  # the paper's payload
 PHI_MAX, OMEGA_MAX, DT, W1, W2 = 2.0 * math.pi / 5.0, 1.0, 0.1, 1.0, 0.1

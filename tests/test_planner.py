@@ -7,11 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import dvb, planner, qp
-from mmpt_jax.benchtools import random_envs, stack
-from mmpt_jax.params import Params
-from mmpt_jax.system import make_system
-from mmpt_jax.types import QPWarm, make_env
+from mmpt_jax.experiments.bench.workload import random_envs, stack
+from mmpt_jax.planner import dvb
+from mmpt_jax.planner import step as planner
+from mmpt_jax.planner.params import Params
+from mmpt_jax.planner.system import make_system
+from mmpt_jax.planner.types import QPWarm, make_env
+from mmpt_jax.solver import qp
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +186,7 @@ def test_control_bounds_clamp_where_the_field_is_too_strong(params):
     """|f| > dvb_u_max + dvb_v_max: the control saturates at ±dvb_u_max against
     the field (it used to swap the crossing ends, letting u reach |f| − v_max);
     elsewhere the bounds are max(−u_max, −v_max − f), min(u_max, v_max − f)."""
-    from mmpt_jax import reference
+    from mmpt_jax.reference import step as reference
 
     u_max, v_max = float(params.dvb_u_max), float(params.dvb_v_max)
     f = jnp.array([[-6.0, 5.0], [0.5, -0.5], [0.0, 3.4], [-3.6, 3.6]], jnp.float32)
@@ -210,7 +212,7 @@ def test_infeasible_dvb_qp_resets_the_warm_start_and_is_recorded(params):
     step's motion: the QP is primal infeasible. The clipped least-violation
     iterate is executed (back at the velocity limit), the warm start of the
     next step is the cold start, and the record and the metrics say so."""
-    from mmpt_jax import metrics
+    from mmpt_jax.sim import metrics
 
     env = make_env(params.dims, (6.0, 2.0), 2, [((3.0, 3.5), 0.5)])
     s = INIT_1(params, env, jnp.array([31.0, 0.0]), 0.3)

@@ -16,14 +16,14 @@ import os
 import numpy as np
 import pytest
 
-from mmpt_jax import bench_qp as bq
+from mmpt_jax.experiments.bench import qp as bq
 
 ENVS, STEPS = 64, 20  # 1280 DVB and ~5000 formation instances
 # The iteration counts docs/solver.md recommends (Dims defaults once adopted).
 
 
 def _params():
-    from mmpt_jax.params import Params
+    from mmpt_jax.planner.params import Params
 
     return Params().as_arrays()
 
@@ -53,7 +53,7 @@ def ours(dumped):
     """The dumped QPs re-solved at the planner's settings and warm starts (the
     planner's answers, test_dump_reproduces_the_planner): (x clipped to the
     control box, status) per layer."""
-    from mmpt_jax import planner
+    from mmpt_jax.planner import step as planner
 
     p = _params()
     out = {}

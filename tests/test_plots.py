@@ -1,4 +1,4 @@
-"""The paper's pictures (mmpt_jax.plots) from a short closed-loop run of a
+"""The paper's pictures (mmpt_jax.viz.plots) from a short closed-loop run of a
 K = 4 team padded to six robot slots and to spare obstacle slots."""
 
 from __future__ import annotations
@@ -13,8 +13,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mmpt_jax import fidelity, plots, rollout, scenarios, system
-from mmpt_jax.params import Dims
+from mmpt_jax.experiments import fidelity
+from mmpt_jax.planner import system
+from mmpt_jax.planner.params import Dims
+from mmpt_jax.sim import rollout, scenarios
+from mmpt_jax.viz import plots
 
 STEPS = 40
 PNGS = ("top_view.png", "iso_view.png", "time_series.png", "robots.png")

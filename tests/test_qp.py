@@ -1,4 +1,4 @@
-"""mmpt_jax.qp against OSQP, finite differences, a Python loop and itself under jit."""
+"""mmpt_jax.solver.qp against OSQP, finite differences, a Python loop and itself under jit."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 from _hlo import lapack_calls
 from scipy import sparse
 
-from mmpt_jax import bench_qp as bq
-from mmpt_jax import qp as Q
+from mmpt_jax.experiments.bench import qp as bq
+from mmpt_jax.solver import qp as Q
 
 FAMILY_SIZE = 4096
 
@@ -141,7 +141,7 @@ def test_infeasible_reported(dvb, kind):
     """A field pushing out of the workspace faster than u can pull back."""
     settings = family_settings(kind, "dvb")
     fam, _ = dvb
-    from mmpt_jax import mpc as M
+    from mmpt_jax.solver import mpc as M
 
     c = bq.DVB
     mpc = M.condensed_mpc(c["n_steps"], c["dt"], c["w_u"], c["w_x"])

@@ -1,5 +1,5 @@
 """``qp.Settings(polish=True)`` away from the planner's point: condensed-MPC families
-(``mmpt_jax.qp_families``) with other horizons, weights and binding bounds,
+(``mmpt_jax.solver.families``) with other horizons, weights and binding bounds,
 in float32, against OSQP (docs/solver.md, "Defaults that need no tuning").
 
 For each family: the share of instances within 1e-3 of OSQP at eps 1e-9
@@ -17,9 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import bench_qp as bq
-from mmpt_jax import qp as Q
-from mmpt_jax import qp_families as F
+from mmpt_jax.experiments.bench import qp as bq
+from mmpt_jax.solver import families as F
+from mmpt_jax.solver import qp as Q
 
 COUNT = 128
 # The corners of the grid: shortest and longest horizon, control- and
@@ -171,7 +171,7 @@ def test_non_finite_data_is_unsolved(case):
     SOLVED answer, with the library's settings and with the planner's (reduced
     iteration, polishing, one test after the loop), alone and as one
     instance of a batch whose others stay solved."""
-    from mmpt_jax import planner
+    from mmpt_jax.planner import step as planner
 
     settings = [Q.Settings(), Q.Settings(polish=True), planner._planner_settings(30, True, True)]
     field, value = case

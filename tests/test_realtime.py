@@ -1,5 +1,5 @@
-"""The packed single-environment step (mmpt_jax.realtime) and the XLA:CPU
-settings (mmpt_jax._xla)."""
+"""The packed single-environment step (mmpt_jax.planner.realtime) and the XLA:CPU
+settings (mmpt_jax.common.xla)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import _xla, planner
-from mmpt_jax.params import Params
-from mmpt_jax.realtime import Layout, RealtimeStep
-from mmpt_jax.types import make_env
+from mmpt_jax.common import xla as _xla
+from mmpt_jax.planner import step as planner
+from mmpt_jax.planner.params import Params
+from mmpt_jax.planner.realtime import Layout, RealtimeStep
+from mmpt_jax.planner.types import make_env
 
 STEP_1 = jax.jit(planner.plan_step)  # tests/test_planner.py compiles the same program
 # The options RealtimeStep compiles with (Eigen's products on the calling thread).
@@ -185,7 +186,7 @@ def test_configure_cpu_respects_the_user_and_old_jaxlibs(monkeypatch):
 def _pinned_worker_run(tmp):
     """`mmpt bench step`'s pinned worker, 5 calls of each kind (an AHEAD setup:
     tests/conftest.py starts it in a process of its own while earlier modules run)."""
-    from mmpt_jax import bench_step
+    from mmpt_jax.experiments.bench import step as bench_step
 
     return bench_step._latency_pinned(calls=5)  # noqa: SLF001
 
@@ -196,7 +197,7 @@ AHEAD = (_compile_option_programs, _pinned_worker_run)
 def test_bench_step_times_both_calls_in_a_pinned_process(ahead):
     """A fresh process on one core times plan_step and RealtimeStep (a smoke
     run: no timing is judged); a CPU that does not exist is refused."""
-    from mmpt_jax import bench_step
+    from mmpt_jax.experiments.bench import step as bench_step
 
     out = ahead(_pinned_worker_run)
     assert out is not None and set(out) == {"plan_step", "realtime", "cpu"}

@@ -63,10 +63,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import dvb, planner, reference
-from mmpt_jax.params import Params
-from mmpt_jax.system import make_system
-from mmpt_jax.types import make_env
+from mmpt_jax.planner import dvb
+from mmpt_jax.planner import step as planner
+from mmpt_jax.planner.params import Params
+from mmpt_jax.planner.system import make_system
+from mmpt_jax.planner.types import make_env
+from mmpt_jax.reference import step as reference
 
 STEPS = 50
 SOLVED, SOLVED_INACCURATE, MAX_ITER = 1, 2, 7
@@ -742,7 +744,7 @@ def test_ik_branches_match_reference(params):
     branch rules act, which the scenarios barely reach: the grasp point over
     the base (theta1 held, either azimuth nearer theta1_prev) and the
     approach near the forearm axis (|theta5| < THETA5_HOLD: theta4 held)."""
-    from mmpt_jax import kinematics
+    from mmpt_jax.planner import kinematics
 
     pp = reference._p(params)
     ik = jax.jit(
@@ -873,7 +875,7 @@ def test_wrist_rate_limit_matches_reference(params):
     limited theta4's plane, the orientation error) against the reference, at
     the default step, a tight one (binding almost always) and none (a step
     of π or more), from random previous wrist angles: one compiled program."""
-    from mmpt_jax import kinematics
+    from mmpt_jax.planner import kinematics
 
     pp = reference._p(params)
     ik = jax.jit(

@@ -17,8 +17,8 @@ import pytest
 from PIL import Image
 from scipy.stats import binomtest
 
-from mmpt_jax import report
-from mmpt_jax.metrics import CLEARANCE_KEYS
+from mmpt_jax.experiments.sweep import report
+from mmpt_jax.sim.metrics import CLEARANCE_KEYS
 
 ENVS, T, K, S, D, V = 20, 30, 4, 3, 2, 4
 AXES = {"robots": [2, 4], "static_density": [0.5, 1.0, 2.0]}

@@ -9,8 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from mmpt_jax import scenarios as S
-from mmpt_jax.params import Dims, Params
+from mmpt_jax.planner.params import Dims, Params
+from mmpt_jax.sim import scenarios as S
 
 HERE = Path(__file__).parent / "scenarios"
 GOOD = sorted(HERE.glob("*.toml"))
@@ -249,7 +249,7 @@ def test_phi_max_reduced_for_a_wide_payload_and_reported():
 
 
 def test_geometry_matches_the_system_module():
-    from mmpt_jax import system  # a core module: it imports or the test fails
+    from mmpt_jax.planner import system  # a core module: it imports or the test fails
 
     make_system = jax.jit(system.make_system)
     wide = S.validate(S.parse_scenario(_with(system__payload_size=[3.0, 4.0, 0.1])))

@@ -1,4 +1,4 @@
-"""The report's interval estimates (mmpt_jax.stats) against hand-computed
+"""The report's interval estimates (mmpt_jax.experiments.stats) against hand-computed
 values and SciPy: Wilson score intervals against the formula worked by hand
 and ``scipy.stats.binomtest(...).proportion_ci(method="wilson")``; the
 percentile bootstrap against ``scipy.stats.bootstrap(method="percentile")``
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from mmpt_jax import stats
+from mmpt_jax.experiments import stats
 
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 

@@ -17,7 +17,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mmpt_jax import atomic, cli, sweep
+from mmpt_jax import cli
+from mmpt_jax.common import atomic
+from mmpt_jax.experiments.sweep import run as sweep
 
 # Every cell is padded to 6 robots, 4 static obstacles (density 0.5 on the
 # paper's area) and 5 dynamic ones, with short horizons, few solver iterations
@@ -184,7 +186,7 @@ def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
 
 def test_cell_table_counts_by_hand(tmp_path):
     """Success, collision and solver-health columns from hand-made metrics."""
-    from mmpt_jax import metrics, scenarios
+    from mmpt_jax.sim import metrics, scenarios
 
     sw = sweep.load(write(tmp_path, TINY))
     scs = [sweep.environment(sw, {"robots": 3}, e) for e in range(2)]
@@ -265,7 +267,7 @@ def _cmd(path: Path, out: Path, cache: Path, *extra: str) -> list[str]:
 
 def _env() -> dict[str, str]:
     """This process's environment without a host-device count in XLA_FLAGS: an
-    in-process ``cli.main`` (benchtools.use_host_devices) may have put one there,
+    in-process ``cli.main`` (devices.use_host_devices) may have put one there,
     and a child must pick its own from ``--devices``."""
     env = dict(os.environ)
     flags = [f for f in env.pop("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
@@ -475,7 +477,7 @@ def test_ray_retries_a_dead_worker_and_records_a_failing_cell(tmp_path):
     is recorded in cells/<id>.error.json and, with ``keep_going``, the others
     finish; without retries the dead worker's cell is recorded too."""
     ray = pytest.importorskip("ray")
-    from mmpt_jax import sweep_ray
+    from mmpt_jax.experiments.sweep import ray_executor as sweep_ray
 
     path = write(tmp_path, HEAD + "[grid]\nrobots = [2, 4, 6, 8]\n")
     sw = sweep.load(path)
@@ -569,7 +571,7 @@ def test_keep_going_records_a_failing_cell_and_goes_on(tmp_path, monkeypatch, ca
 
     fail = {"now": True}
     monkeypatch.setattr(sweep, "run_cell", fake)
-    from mmpt_jax import report_data
+    from mmpt_jax.experiments.sweep import report_data
 
     monkeypatch.setattr(report_data, "write_tidy", lambda out_: None)
     with pytest.raises(RuntimeError, match="simulated"):

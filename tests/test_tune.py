@@ -18,8 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import metrics, paramfile, scenarios, tune, tune_grad
-from mmpt_jax.params import Params
+from mmpt_jax.experiments.tune import loss as tune_grad
+from mmpt_jax.experiments.tune import run as tune
+from mmpt_jax.planner.params import Params
+from mmpt_jax.sim import metrics, paramfile, scenarios
 
 SMALL = Path(__file__).parent / "tune_small.toml"
 GOOD = """
@@ -207,7 +209,7 @@ def test_nan_clearance_surfaces_in_the_loss():
 
 
 def test_held_out_success_counts_non_finite_steps():
-    from mmpt_jax import tune_report
+    from mmpt_jax.experiments.tune import report as tune_report
 
     steps = [_metrics(tracking_error=jnp.float32(0.1)) for _ in range(3)]
     env = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *steps)

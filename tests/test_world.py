@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax import world as W
-from mmpt_jax.params import Dims
-from mmpt_jax.types import make_env
+from mmpt_jax.planner.params import Dims
+from mmpt_jax.planner.types import make_env
+from mmpt_jax.sim import world as W
 
 DT = 0.1
 

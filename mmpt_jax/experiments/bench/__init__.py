@@ -1,0 +1,1 @@
+"""``mmpt bench``: the QP solver's and the planning step's benchmarks."""

@@ -1,0 +1,1 @@
+"""``mmpt sweep`` and ``mmpt report``: the run, its executors and the report."""

@@ -1,0 +1,1 @@
+"""``mmpt tune``: the run, the loss and the held-out report."""

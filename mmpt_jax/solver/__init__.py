@@ -1,0 +1,4 @@
+"""The batched ADMM QP solver and the condensed-MPC builder.
+
+Imports: :mod:`mmpt_jax.common`.
+"""
