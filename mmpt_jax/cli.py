@@ -71,7 +71,7 @@ def _tune(args: argparse.Namespace, rest: list[str]) -> int:
 
 
 def _fidelity(args: argparse.Namespace, rest: list[str]) -> int:
-    from mmpt_jax.experiments import fidelity
+    from mmpt_jax.experiments.fidelity import page as fidelity
 
     return fidelity.main(rest)
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from _hlo import lapack_calls
 
-from mmpt_jax.sim import metrics, rollout, scenarios
+from mmpt_jax.sim import metrics, rollout, scenario, scenario_arrays
 
 HERE = Path(__file__).parent
 NAMES = ["paper"] + sorted(str(p) for p in (HERE / "scenarios").glob("*.toml"))
@@ -28,12 +28,14 @@ def _scenario_runs(tmp):
     """(dims, waypoint slots, {name: (scenario, summary)}): every scenario's
     full run, padded to common sizes. An AHEAD setup: tests/conftest.py runs it
     in a process of its own while the previous modules' tests run."""
-    scs = [scenarios.get_scenario(n) for n in NAMES]
-    dims, n_wp = scenarios.dims_for(scs), max(len(s.waypoints) for s in scs)
+    scs = [scenario.get_scenario(n) for n in NAMES]
+    dims, n_wp = scenario_arrays.dims_for(scs), max(len(s.waypoints) for s in scs)
     runner = rollout.Runner(chunk=CHUNK)
     out = {}
     for sc in scs:
-        trace = runner.run(scenarios.to_arrays(sc, dims, n_wp), jax.random.key(sc.seed), sc.steps)
+        trace = runner.run(
+            scenario_arrays.to_arrays(sc, dims, n_wp), jax.random.key(sc.seed), sc.steps
+        )
         s = metrics.summarize(trace.metrics, sc.dt, np.ones(1))
         s["final_target_distance"] = float(np.asarray(trace.metrics.target_distance)[-1])
         # base-velocity reversals (per robot and axis, |v| > 0.5 m/s on both sides)
@@ -47,11 +49,11 @@ def _scenario_runs(tmp):
 def _crowd_batch(tmp):
     """(variants, keys, trace): two variants of the crowd scenario run as one batch
     (the batched program) for CHUNK steps, at the same sizes. An AHEAD setup too."""
-    sc = scenarios.get_scenario(str(HERE / "scenarios" / "crowd.toml"))
+    sc = scenario.get_scenario(str(HERE / "scenarios" / "crowd.toml"))
     variants = [sc, sc.replace(seed=1)]
-    dims = scenarios.dims_for([scenarios.get_scenario(n) for n in NAMES])
+    dims = scenario_arrays.dims_for([scenario.get_scenario(n) for n in NAMES])
     keys = jax.random.split(jax.random.key(0), 2)
-    batch = scenarios.batch_arrays(variants, dims)
+    batch = scenario_arrays.batch_arrays(variants, dims)
     return variants, keys, rollout.Runner(chunk=CHUNK).run(batch, keys, CHUNK)
 
 
@@ -93,7 +95,7 @@ def test_scenario_runs_safely(runs, name):
     assert s["max_joint_speed"] <= 2.0, s["max_joint_speed"]
     assert s["ik_unreachable_steps"] == 0
     assert s["payload_outside_dvb_steps"] == 0
-    g = scenarios.geometry(sc)
+    g = scenario.geometry(sc)
     assert g.r_min - 1e-3 <= s["r_B"]["min"] <= s["r_B"]["max"] <= g.r_max + 1e-3
 
 
@@ -103,7 +105,7 @@ def test_paper_run_tells_the_papers_story(runs):
     when a random-walking obstacle blocks the gate: the sweeps measure how
     often, over many draws)."""
     sc, s = runs["paper"]
-    g = scenarios.geometry(sc)
+    g = scenario.geometry(sc)
     assert s["r_B"]["min"] < g.r_min + 0.1 and s["r_B"]["max"] > g.r_max - 1e-3
     assert s["phi_max"] > 0.5 * g.phi_max
     assert s["target_lost_fraction"] < 0.25
@@ -112,8 +114,8 @@ def test_paper_run_tells_the_papers_story(runs):
 
 def test_same_seed_same_result(common):
     dims, n_wp, runner = common
-    sc = scenarios.get_scenario(str(HERE / "scenarios" / "crowd.toml"))
-    init = scenarios.to_arrays(sc, dims, n_wp)
+    sc = scenario.get_scenario(str(HERE / "scenarios" / "crowd.toml"))
+    init = scenario_arrays.to_arrays(sc, dims, n_wp)
     a = runner.run(init, jax.random.key(3), CHUNK)
     b = runner.run(init, jax.random.key(3), CHUNK)
     c = runner.run(init, jax.random.key(4), CHUNK)
@@ -126,7 +128,7 @@ def test_batch_equals_single_runs(common, ahead):
     dims, n_wp, runner = common
     variants, keys, together = ahead(_crowd_batch)
     for i, v in enumerate(variants):
-        alone = runner.run(scenarios.to_arrays(v, dims, n_wp), keys[i], CHUNK)
+        alone = runner.run(scenario_arrays.to_arrays(v, dims, n_wp), keys[i], CHUNK)
         np.testing.assert_allclose(together.state.x_B[i], alone.state.x_B, atol=1e-4)
         np.testing.assert_allclose(together.world.dyn_p[i], alone.world.dyn_p, atol=1e-5)
 
@@ -135,8 +137,8 @@ def test_batched_closed_loop_makes_no_batched_lapack_call():
     """A sweep's program (environments batched, parameters per environment, so
     the MPC matrices are per environment) factorises one instance at a time:
     a batched LAPACK call hangs two-device runs (docs/solver.md, "LAPACK calls")."""
-    sc = scenarios.get_scenario("paper")
-    batch = scenarios.batch_arrays([sc, sc.replace(seed=1)], scenarios.dims_for([sc]))
+    sc = scenario.get_scenario("paper")
+    batch = scenario_arrays.batch_arrays([sc, sc.replace(seed=1)], scenario_arrays.dims_for([sc]))
     params, env0, w, x_B0, psi_B0 = batch
     assert np.ndim(params.dt) == 1  # per-environment parameters
     state = jax.vmap(rollout.start)(params, env0, w, x_B0, psi_B0)

@@ -10,6 +10,7 @@ import pytest
 
 from mmpt_jax.common import devices
 from mmpt_jax.solver import qp
+from mmpt_jax.solver.status import Status
 
 # The QP solver's batch rule tiles a batch above batch_tile with a lax.map:
 # the construct that a NamedSharding jit spread onto every device in full.
@@ -54,7 +55,7 @@ def test_per_device_equals_one_device_and_needs_no_collectives():
     assert {d.id for d in out.x.sharding.device_set} == {0, 1}
     for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(out), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
-    assert np.all(np.asarray(out.info.status) == qp.SOLVED)
+    assert np.all(np.asarray(out.info.status) == Status.SOLVED)
 
 
 @pytest.mark.parametrize("batch", [1, 7, 255])

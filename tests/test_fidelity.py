@@ -1,5 +1,6 @@
-"""``mmpt fidelity``: the counters on hand-built arrays, the phases of a straight
-path through a gate, and the command on the committed paper run."""
+"""``mmpt fidelity``: the counters of mmpt_jax.sim.phases on hand-built arrays,
+the phases of a straight path through a gate, and the command on the committed
+paper run."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from mmpt_jax import cli
-from mmpt_jax.experiments import fidelity
+from mmpt_jax.sim import phases
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "results" / "simulate" / "paper"
@@ -44,20 +45,20 @@ def test_reversals_hand_count():
     # robot 1, y: only ever beyond +0.5 or inside the band: no reversal
     v[:, 1, 1] = [0.9, 0.1, -0.4, 0.9, 0.0, 0.7, 0.7]
     x = _x_from_v(v, dt)
-    assert fidelity.count_reversals(x, dt) == 3
-    assert fidelity.reversals(x, dt).shape == (6, 2, 2)
+    assert phases.count_reversals(x, dt) == 3
+    assert phases.reversals(x, dt).shape == (6, 2, 2)
     rng = np.random.default_rng(0)
     x = _x_from_v(rng.normal(0, 0.8, (50, 3, 2)), dt)
-    assert fidelity.count_reversals(x, dt) == _brute_reversals(x, dt) > 0
+    assert phases.count_reversals(x, dt) == _brute_reversals(x, dt) > 0
 
 
 def test_floor_fraction_and_joint_stats():
     r_B = np.array([1.585, 1.59, 1.6, 2.0])  # within 0.01 of 1.585: the first two
-    assert fidelity.floor_fraction(r_B, 1.585) == 0.5
-    assert fidelity.floor_fraction(r_B, np.full(4, 1.585), tol=0.02) == 0.75
+    assert phases.floor_fraction(r_B, 1.585) == 0.5
+    assert phases.floor_fraction(r_B, np.full(4, 1.585), tol=0.02) == 0.75
     js = np.array([[0.5, 9.0], [0.2, 0.3]])
     mask = np.array([[True, False], [True, True]])  # 9.0 is a padded robot's
-    p999, top = fidelity.joint_speed_stats(js, mask)
+    p999, top = phases.joint_speed_stats(js, mask)
     assert top == 0.5 and p999 == pytest.approx(np.percentile([0.5, 0.2, 0.3], 99.9))
 
 
@@ -75,7 +76,7 @@ STATIC_R = np.array([0.6, 0.6, 0.5])
 def test_phases_of_a_straight_path_through_a_gate():
     x_B = _straight()
     r_max, delta = 2.0, 1.8
-    lay = fidelity.layout(x_B, STATIC_C, STATIC_R, r_max, delta)
+    lay = phases.layout(x_B, STATIC_C, STATIC_R, r_max, delta)
     assert lay.gate == (0, 1) and lay.third == 2
     assert lay.passage == 100  # x = 10.05, nearest the midpoint (10.02, 0)
     # τ2: first x with |x − 10.02| < r_max + δ + gap/2 = 6.2, i.e. x > 3.82
@@ -84,13 +85,13 @@ def test_phases_of_a_straight_path_through_a_gate():
     s3 = next(i for i, p in enumerate(x_B) if i >= 100 and np.hypot(*(p - [20, 4])) - 0.5 < 3.8)
     assert (s2, s3) == (38, 184)
     want = [("τ1", 0, 38), ("τ2", 38, 184), ("τ3", 184, 301)]
-    assert lay.phases == want == fidelity.phases(x_B, STATIC_C, STATIC_R, r_max, delta)
+    assert lay.phases == want == phases.phases(x_B, STATIC_C, STATIC_R, r_max, delta)
     # without a third obstacle τ2 ends on leaving the gate's region (x ≥ 16.22)
-    two = fidelity.phases(x_B, STATIC_C[:2], STATIC_R[:2], r_max, delta)
+    two = phases.phases(x_B, STATIC_C[:2], STATIC_R[:2], r_max, delta)
     assert two == [("τ1", 0, 38), ("τ2", 38, 162), ("τ3", 162, 301)]
     # a run that stops short of the gate, or no obstacles at all: all τ1
-    assert fidelity.phases(x_B[:30], STATIC_C, STATIC_R, r_max, delta) == [("τ1", 0, 30)]
-    assert fidelity.phases(x_B, np.zeros((0, 2)), np.zeros(0), r_max) == [("τ1", 0, 301)]
+    assert phases.phases(x_B[:30], STATIC_C, STATIC_R, r_max, delta) == [("τ1", 0, 30)]
+    assert phases.phases(x_B, np.zeros((0, 2)), np.zeros(0), r_max) == [("τ1", 0, 301)]
 
 
 def _table_rows(text: str, heading: str) -> list[list[str]]:

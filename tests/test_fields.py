@@ -1,4 +1,5 @@
-"""Repulsive fields (SPEC §2.2, §2.3, §2.7) against hand computations and brute force."""
+"""Repulsive fields (docs/model.md, "Repulsive fields", "DVB deformation", "Inter-manipulator
+repulsion") against hand computations and brute force."""
 
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ def _all_finite(tree) -> bool:
 
 
 def _f_numpy(d: float, d_min: float, d_max: float, f_max: float) -> float:
-    """SPEC §2.2 F(d), written independently."""
+    """docs/model.md, "Repulsive fields" F(d), written independently."""
     if d < d_min:
         return f_max
     if d > d_max:
@@ -332,7 +333,7 @@ def _random_obstacles(rng, m, x):
 
 
 def _obstacle_field_numpy(x, centres, radii, mask, r_B, delta, f_max):
-    """SPEC §2.2 obstacle field, written independently."""
+    """docs/model.md, "Repulsive fields" obstacle field, written independently."""
     out = np.zeros(2)
     for c, rad, real in zip(centres, radii, mask, strict=True):
         if not real:
@@ -348,7 +349,8 @@ _ONE_BELOW = float(np.float32(1.0 - 1e-7))  # safe.clip_unit's bound in float32
 
 
 def _approach_angle_numpy(x_B, x_T, centres, radii, mask, r_B, delta_ang, k_ang, f_max):
-    """SPEC §2.2 approach-angle force with bearings and wrap, written independently."""
+    """docs/model.md, "Repulsive fields" approach-angle force with bearings and wrap, written
+    independently."""
     v_TB = np.asarray(x_B, float) - x_T
     dist_TB = float(np.linalg.norm(v_TB))
     psi_TB = math.atan2(v_TB[1], v_TB[0]) if dist_TB > 0 else 0.0
@@ -432,7 +434,7 @@ def test_split_approach_angle_equals_per_point_and_numpy():
     assert np.all(np.asarray(split)[1] == 0.0)  # on the target nothing is between
 
 
-def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
+def _horizon_reference(params, system, env, x_plan, f_prev, w0, H, r_arm):
     """dvb.horizon_fields step by step from the single-point field functions."""
     from mmpt_jax.planner.dvb import _static_with_target
     from mmpt_jax.planner.system import half_diagonal
@@ -440,7 +442,7 @@ def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
     sc, sr, sm = _static_with_target(env, params)
     w, outs = w0, []
     for n in range(H + 1):
-        r_n = half_diagonal(sys.l_B, w)
+        r_n = half_diagonal(system.l_B, w)
         r_sys = jnp.maximum(r_n, params.arm_reach_fields * r_arm)
         dyn_c = env.dyn_p + n * params.dt * env.dyn_v
         f_dyn = fields.obstacle_field(
@@ -477,12 +479,12 @@ def _horizon_reference(params, sys, env, x_plan, f_prev, w0, H, r_arm):
             params.field_filter,
         )
         f_e = fields.expansion_field(
-            r_n, sys.r_min, sys.r_max, params.F_max, params.expansion_reach
+            r_n, system.r_min, system.r_max, params.F_max, params.expansion_reach
         )
         obstacles = jnp.linalg.norm(fields.total_field(f_dyn, f_sta, 0.0 * f_ang, params.F_max))
         s_tot = params.shrink_total
         drive = s_tot * jnp.linalg.norm(f) + (1.0 - s_tot) * obstacles
-        w = jnp.clip(w - params.k_s * drive + params.k_e * f_e, sys.w_min, sys.w_max)
+        w = jnp.clip(w - params.k_s * drive + params.k_e * f_e, system.w_min, system.w_max)
         outs.append((f, f_dyn, f_sta, f_ang, f_e, w))
     f, f_dyn, f_sta, f_ang, f_e, w_next = (jnp.stack(v) for v in zip(*outs, strict=True))
     return f, f_dyn, f_sta, f_ang, f_e, jnp.concatenate([w0[None], w_next])

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mmpt_jax.experiments.sweep import run as sweep
-from mmpt_jax.experiments.tune import run as tune
+from mmpt_jax.experiments.sweep import spec as sweep
+from mmpt_jax.experiments.tune import config as tune_config
 from mmpt_jax.planner.params import Params
-from mmpt_jax.sim import paramfile, scenarios
+from mmpt_jax.sim import paramfile, scenario
 from mmpt_jax.sim.tomlcheck import ScenarioError
 
 HERE = Path(__file__).parent
@@ -148,7 +148,7 @@ FUZZ = settings(
 @FUZZ
 @given(mutated(SCENARIO))
 def test_scenario_loader(doc):
-    _loads_or_one_line(lambda: scenarios.validate(scenarios.parse_scenario(doc)))
+    _loads_or_one_line(lambda: scenario.validate(scenario.parse_scenario(doc)))
 
 
 @FUZZ
@@ -160,7 +160,7 @@ def test_sweep_loader(doc):
 @FUZZ
 @given(mutated(TUNE))
 def test_tuning_loader(doc):
-    _loads_or_one_line(lambda: tune.parse_config(doc, "fuzz"))
+    _loads_or_one_line(lambda: tune_config.parse_config(doc, "fuzz"))
 
 
 @FUZZ
@@ -173,7 +173,7 @@ def test_parameter_file_loader(doc):
 @given(st.binary(max_size=200) | st.text(max_size=200).map(str.encode))
 @pytest.mark.parametrize(
     "load",
-    [scenarios.load_scenario, sweep.load, tune.load_config, paramfile.load],
+    [scenario.load_scenario, sweep.load, tune_config.load_config, paramfile.load],
     ids=["scenario", "sweep", "tuning", "parameters"],
 )
 def test_files_of_random_bytes(tmp_path_factory, load, data):

@@ -1,4 +1,5 @@
-"""Arm kinematics (SPEC §2.9): inverse kinematics checked by forward kinematics."""
+"""Arm kinematics (docs/model.md, "Inverse kinematics"): inverse kinematics checked by forward
+kinematics."""
 
 from __future__ import annotations
 

@@ -5,6 +5,9 @@ only the layers above it, checked on every module's imports (parsed with
 from __future__ import annotations
 
 import ast
+import importlib
+import re
+import subprocess
 import sys
 from functools import cache
 from pathlib import Path
@@ -182,5 +185,70 @@ def test_no_private_name_crosses_a_module_boundary():
 
 
 def test_modules_stay_small_enough_to_hold_in_ones_head():
-    long = {m: n for m, p in modules().items() if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    lengths = {m: len(p.read_text().splitlines()) for m, p in modules().items()}
+    long = {m: n for m, n in lengths.items() if n > MAX_LINES}
     assert len(long) <= MAX_LONG_MODULES, long
+
+
+def test_importing_any_module_leaves_the_backend_unstarted():
+    """Every import can sit at the top of a module: none starts JAX's backend,
+    so the host-device count (``common.devices.use_host_devices``) can still be
+    set after all of them (a fresh process: this one's backend runs)."""
+    code = (
+        "import importlib, pkgutil, mmpt_jax\n"
+        "from mmpt_jax.common.xla import backend_started\n"
+        "for m in pkgutil.walk_packages(mmpt_jax.__path__, 'mmpt_jax.'):\n"
+        "    importlib.import_module(m.name)\n"
+        "    assert not backend_started(), m.name\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+# The API the README shows, importable from its place.
+PUBLIC = {
+    "mmpt_jax.planner.step": ("plan_step", "initial_state", "Record"),
+    "mmpt_jax.planner.realtime": ("RealtimeStep",),
+    "mmpt_jax.planner.params": ("Params", "Dims"),
+    "mmpt_jax.planner.types": ("Env", "State", "make_env"),
+    "mmpt_jax.solver.qp": ("solve", "QP", "Settings", "Solution", "Info"),
+    "mmpt_jax.solver.status": ("Status", "INFEASIBLE", "NOT_CONVERGED"),
+    "mmpt_jax.sim.rollout": ("Runner",),
+}
+
+
+@pytest.mark.parametrize("module", list(PUBLIC))
+def test_the_public_api_imports_from_its_place(module):
+    names = PUBLIC[module]
+    found = importlib.import_module(module)
+    assert all(hasattr(found, n) for n in names), [n for n in names if not hasattr(found, n)]
+
+
+def readme_table() -> list[tuple[str, list[str]]]:
+    """``(folder, files)`` of each row of the README's "Where things are" table
+    whose first cell names a package folder: `` `mmpt_jax/x/`: `a.py`, `b.py` ``."""
+    text = (PACKAGE.parent / "README.md").read_text()
+    table = text.split("## Where things are", 1)[1].split("\n## ", 1)[0]
+    rows = []
+    for line in table.splitlines():
+        cells = line.split("|")
+        if len(cells) < 3 or "`mmpt_jax/" not in cells[1]:
+            continue
+        names = re.findall(r"`([^`]+)`", cells[1])
+        rows.append((names[0], names[1:]))
+    return rows
+
+
+def test_the_readme_table_names_every_module_and_nothing_else():
+    named = set()
+    for folder, files in readme_table():
+        base = PACKAGE.parent / folder
+        assert base.exists(), folder
+        if base.is_file():
+            named.add(base.resolve())
+        for f in files:
+            assert (base / f).exists(), f"{folder}{f}"
+            named.add((base / f).resolve())
+    modules_ = {p.resolve() for p in modules().values() if p.name != "__init__.py"}
+    missing = sorted(str(p.relative_to(PACKAGE.parent)) for p in modules_ - named)
+    assert not missing, f"modules the README's table does not name: {missing}"

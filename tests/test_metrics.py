@@ -1,4 +1,5 @@
-"""Ground-truth metrics (SPEC §3) on hand-built geometry with known answers,
+"""Ground-truth metrics (docs/model.md, "The closed loop") on hand-built geometry with known
+answers,
 and against brute force / SciPy where the answer is not obvious."""
 
 from __future__ import annotations
@@ -276,10 +277,10 @@ def test_rolled_payload_footprint_and_inside_negative():
 
 
 def test_dvb_containment_excess():
-    sys = fake_sys()
-    pts = lambda phi: metrics.payload_world(sys.vertices, jnp.zeros(2), 0.3, phi, 1.8)[:, :2]
+    system = fake_sys()
+    pts = lambda phi: metrics.payload_world(system.vertices, jnp.zeros(2), 0.3, phi, 1.8)[:, :2]
     f = jax.jit(
-        lambda phi, w: metrics.dvb_excess(pts(phi), sys.vertex_mask, jnp.zeros(2), 0.3, 3.0, w)
+        lambda phi, w: metrics.dvb_excess(pts(phi), system.vertex_mask, jnp.zeros(2), 0.3, 3.0, w)
     )
     assert float(f(0.0, 3.0)) == pytest.approx(0.0, abs=1e-6)
     assert float(f(0.0, 2.5)) == pytest.approx(0.25, abs=1e-6)
@@ -344,7 +345,7 @@ class FakeState(NamedTuple):
 def _held_state(theta_offset=0.0):
     """Two robots holding a level 3 × 3 payload above (0, 0) from outboard bases."""
     grasp = np.array([[0.0, 0.75, -0.05], [0.0, -0.75, -0.05], [0.0, 0.0, 0.0]])
-    sys = fake_sys(grasp=grasp)
+    system = fake_sys(grasp=grasp)
     x_k = jnp.array([[0.0, 1.6], [0.0, -1.6], [0.0, 0.0]])
     centre = jnp.array([0.0, 0.0, 1.8])
     thetas = [
@@ -364,7 +365,7 @@ def _held_state(theta_offset=0.0):
     state = FakeState(
         jnp.zeros(2), jnp.float32(0.0), jnp.float32(3.0), jnp.float32(0.0), x_k, jnp.zeros(3), theta
     )
-    return sys, state
+    return system, state
 
 
 def _record(K=3):
@@ -379,7 +380,7 @@ def _record(K=3):
 
 
 def test_step_metrics_on_a_held_payload():
-    sys, new = _held_state()
+    system, new = _held_state()
     _, prev_ = _held_state()
     prev = prev_._replace(theta=prev_.theta.at[0, 0].add(0.05))
     env = make_env(
@@ -389,7 +390,7 @@ def test_step_metrics_on_a_held_payload():
         static=[((4.0, 0.0), 0.5)],
         dynamic=[((0.0, 3.0), (0.0, 0.0), 0.3)],
     )
-    m = step_metrics(PARAMS, sys, env, prev, new, _record())
+    m = step_metrics(PARAMS, system, env, prev, new, _record())
     assert float(m.payload_static) == pytest.approx(4.0 - 1.5 - 0.5, abs=1e-5)
     assert float(m.payload_dynamic) == pytest.approx(3.0 - 1.5 - 0.3, abs=1e-5)
     assert float(m.base_base) == pytest.approx(3.2 - 0.4, abs=1e-5)
@@ -411,10 +412,10 @@ def test_step_metrics_on_a_held_payload():
 
 
 def test_step_metrics_flags_unreachable_and_lost():
-    sys, new = _held_state(theta_offset=0.2)
+    system, new = _held_state(theta_offset=0.2)
     env = make_env(Dims(k_max=3, n_static=1, n_dynamic=1), (7.0, 0.0), 2)
     env = env.replace(target=jnp.array([10.0, 0.0]))
-    m = step_metrics(PARAMS, sys, env, new, new, _record())
+    m = step_metrics(PARAMS, system, env, new, new, _record())
     assert int(m.ik_unreachable) == 1 and float(m.grasp_error) > 0.1
     assert bool(m.target_lost)  # 10 m > d_des + 1
     assert float(m.payload_static) == math.inf  # nothing real to collide with
@@ -517,14 +518,14 @@ def test_nan_clearance_is_a_collision_and_nan_distance_is_lost():
 
 
 def test_step_metrics_nan_target_distance_is_lost_and_nan_miss_unreachable():
-    sys, new = _held_state()
+    system, new = _held_state()
     env = make_env(Dims(k_max=3, n_static=1, n_dynamic=1), (5.0, 0.0), 2)
     m = step_metrics(
-        PARAMS, sys, env.replace(target=jnp.array([jnp.nan, 0.0])), new, new, _record()
+        PARAMS, system, env.replace(target=jnp.array([jnp.nan, 0.0])), new, new, _record()
     )
     assert np.isnan(float(m.target_distance)) and bool(m.target_lost)
     broken = new._replace(theta=new.theta.at[0, 2].set(jnp.nan))  # robot 0's arm: NaN
-    m = step_metrics(PARAMS, sys, env, new, broken, _record())
+    m = step_metrics(PARAMS, system, env, new, broken, _record())
     assert int(m.ik_unreachable) >= 1  # a NaN grasp miss is a miss
     assert not bool(m.finite)
 
@@ -570,7 +571,7 @@ class FakeRegions(NamedTuple):
 
 
 def test_step_metrics_read_the_fallbacks_and_the_regions():
-    sys, new = _held_state()
+    system, new = _held_state()
     env = make_env(Dims(k_max=3, n_static=1, n_dynamic=1), (5.0, 0.0), 2)
     r = _record()
     ok = jnp.ones((3, 3), bool).at[1, 0].set(False).at[0, 2].set(False).at[2, 0].set(False)
@@ -580,9 +581,9 @@ def test_step_metrics_read_the_fallbacks_and_the_regions():
         FakeRegions(ok),
         jnp.array([0, 2, 1], jnp.int32),
     )
-    m = step_metrics(PARAMS, sys, env, new, new, rec)
+    m = step_metrics(PARAMS, system, env, new, new, rec)
     assert int(m.dvb_fallback) == 1
     np.testing.assert_array_equal(m.form_fallback, [0, 2, -1])  # robot 2 is padding
     assert int(m.reach_missed) == 1  # robot 1 at n = 1; robot 0 only later, robot 2 absent
-    m = step_metrics(PARAMS, sys, env, new, new, r)  # a record without them
+    m = step_metrics(PARAMS, system, env, new, new, r)  # a record without them
     assert int(m.dvb_fallback) == -1 and int(m.reach_missed) == 0

@@ -21,8 +21,8 @@ import pytest
 from mmpt_jax.planner import dvb, fields, kinematics
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.types import make_env
-from mmpt_jax.sim import rollout, scenarios
-from mmpt_jax.sim.scenarios import DynamicObstacle, Scenario, StaticObstacle
+from mmpt_jax.sim import rollout, scenario, scenario_arrays
+from mmpt_jax.sim.scenario import DynamicObstacle, Scenario, StaticObstacle
 
 F_MAX = 2.5
 
@@ -106,9 +106,9 @@ def test_shrink_from_the_obstacle_field_ignores_the_approach_force():
     widths = {}
     for s in (0.0, 1.0):
         p = base.with_overrides(shrink_total=s).as_arrays()
-        sys = make_system(p, env.robot_mask)
+        system = make_system(p, env.robot_mask)
         f, f_dyn, f_sta, f_ang, _, w = dvb.horizon_fields(
-            p, sys, env, x_plan, jnp.zeros((H + 1, 2)), sys.w_max, H
+            p, system, env, x_plan, jnp.zeros((H + 1, 2)), system.w_max, H
         )
         assert float(jnp.max(jnp.abs(f_sta))) < 1e-6 and float(jnp.max(jnp.abs(f_ang))) > 0.1
         widths[s] = float(w[-1])
@@ -249,7 +249,7 @@ PAPER = {"field_filter": 0.0, "expansion_reach": 0.0, "wrist_rate_max": 1000.0}
 def _pair(sc: Scenario, steps: int):
     """The scenario with the default options and with the paper's, one batch."""
     pair = [sc.replace(planner=dict(sc.planner) | o) for o in (DEFAULT, PAPER)]
-    batch = scenarios.batch_arrays([scenarios.validate(s) for s in pair], DIMS)
+    batch = scenario_arrays.batch_arrays([scenario.validate(s) for s in pair], DIMS)
     keys = jax.random.split(jax.random.key(0), 2)
     return RUNNER.run(batch, keys, steps)
 

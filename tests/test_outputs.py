@@ -56,14 +56,16 @@ def no_work(monkeypatch):
     """Make every command's first piece of real work fail the test."""
     from mmpt_jax.experiments.bench import qp as bench_qp
     from mmpt_jax.experiments.bench import step as bench_step
+    from mmpt_jax.experiments.sweep import execute
     from mmpt_jax.experiments.sweep import run as sweep
-    from mmpt_jax.experiments.tune import run as tune
+    from mmpt_jax.experiments.tune import training as tune_training
     from mmpt_jax.sim import rollout
 
     monkeypatch.setattr(rollout, "Runner", _no_work)  # simulate's closed loop
-    for name in ("enable_cache", "common_dims", "run_cell"):  # sweep's first steps
-        monkeypatch.setattr(sweep, name, _no_work)
-    monkeypatch.setattr(tune, "build", _no_work)  # tune's scenarios and compilation
+    monkeypatch.setattr(sweep, "common_dims", _no_work)  # sweep's first steps
+    for name in ("enable_cache", "run_cell"):
+        monkeypatch.setattr(execute, name, _no_work)
+    monkeypatch.setattr(tune_training, "build", _no_work)  # tune's scenarios and compilation
     monkeypatch.setattr(bench_step, "run", _no_work)
     monkeypatch.setattr(bench_qp, "run", _no_work)
 

@@ -9,7 +9,8 @@ import pytest
 
 from mmpt_jax import cli
 from mmpt_jax.planner.params import Params
-from mmpt_jax.sim import paramfile, scenarios
+from mmpt_jax.sim import paramfile, scenario
+from mmpt_jax.sim.tomlcheck import ScenarioError
 
 
 def test_round_trip_and_apply(tmp_path):
@@ -19,10 +20,10 @@ def test_round_trip_and_apply(tmp_path):
     path = tmp_path / "p.toml"
     path.write_text(text)
     assert paramfile.load(path) == values
-    sc = scenarios.paper_scenario().replace(planner={"k_s": 0.07, "k_e": 0.03})
+    sc = scenario.paper_scenario().replace(planner={"k_s": 0.07, "k_e": 0.03})
     out = paramfile.apply(sc, paramfile.load(path))
     assert out.planner == {"k_s": 0.061, "k_e": 0.03, "dvb_w_u": 0.42, "F_max": 3.0}
-    assert float(scenarios.scenario_params(out).k_s) == pytest.approx(0.061)
+    assert float(scenario.scenario_params(out).k_s) == pytest.approx(0.061)
 
 
 @pytest.mark.parametrize(
@@ -39,7 +40,7 @@ def test_round_trip_and_apply(tmp_path):
 def test_bad_files_are_one_line(tmp_path, capsys, text, expected):
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    with pytest.raises(scenarios.ScenarioError) as e:
+    with pytest.raises(ScenarioError) as e:
         paramfile.load(path)
     assert expected in str(e.value) and str(path) in str(e.value)
     code = cli.main(["simulate", "--params", str(path), "--no-pictures"])
@@ -50,5 +51,5 @@ def test_bad_files_are_one_line(tmp_path, capsys, text, expected):
 def test_values_that_break_the_scenario_are_refused(tmp_path):
     path = tmp_path / "p.toml"
     path.write_text("[planner]\nkappa = 1.5\n")
-    with pytest.raises(scenarios.ScenarioError, match="kappa"):
-        paramfile.apply(scenarios.paper_scenario(), paramfile.load(path), str(path))
+    with pytest.raises(ScenarioError, match="kappa"):
+        paramfile.apply(scenario.paper_scenario(), paramfile.load(path), str(path))

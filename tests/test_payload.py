@@ -1,4 +1,4 @@
-"""Payload roll (SPEC §2.5): geometry by brute force, the planner against SciPy.
+"""Payload roll (docs/model.md, "Payload roll"): geometry by brute force, the planner against SciPy.
 
 The reference is ``scipy.optimize.minimize(method="SLSQP")`` in float64 on
 the exact problem: omega as the variable, the non-linear vertex containment

@@ -13,7 +13,10 @@ from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.system import make_system
 from mmpt_jax.planner.types import QPWarm, make_env
+from mmpt_jax.reference.common import params_as_floats
+from mmpt_jax.reference.dvb import dvb_control_bounds
 from mmpt_jax.solver import qp
+from mmpt_jax.solver.status import Status
 
 
 @pytest.fixture(scope="module")
@@ -23,11 +26,11 @@ def params():
 
 def test_derived_limits_for_the_papers_payload(params):
     env = make_env(params.dims, (5.0, 0.0), 6)
-    sys = make_system(params, env.robot_mask)
-    assert float(sys.r_max) == pytest.approx(2.1213, abs=1e-3)  # SPEC D3: 2.12 m
-    assert float(sys.r_min) == pytest.approx(1.585, abs=2e-3)  # SPEC D3: ≈ 1.585 m
-    assert float(sys.d_des) == pytest.approx(4.72, abs=1e-2)  # SPEC §2.1
-    assert float(sys.n_rows) == 2 and float(sys.n_cols) == 3
+    system = make_system(params, env.robot_mask)
+    assert float(system.r_max) == pytest.approx(2.1213, abs=1e-3)  # SPEC D3: 2.12 m
+    assert float(system.r_min) == pytest.approx(1.585, abs=2e-3)  # SPEC D3: ≈ 1.585 m
+    assert float(system.d_des) == pytest.approx(4.72, abs=1e-2)  # docs/model.md, "The DVB target"
+    assert float(system.n_rows) == 2 and float(system.n_cols) == 3
 
 
 # One compiled program per shape, shared by the tests below (compiling the
@@ -150,20 +153,20 @@ def _solution(status, x, m=4):
 
 @pytest.mark.parametrize(
     "status",
-    [qp.SOLVED, qp.SOLVED_INACCURATE, qp.MAX_ITER_REACHED]
-    + [qp.PRIMAL_INFEASIBLE, qp.DUAL_INFEASIBLE, qp.NON_CVX, qp.UNSOLVED],
+    [Status.SOLVED, Status.SOLVED_INACCURATE, Status.MAX_ITER_REACHED]
+    + [Status.PRIMAL_INFEASIBLE, Status.DUAL_INFEASIBLE, Status.NON_CVX, Status.UNSOLVED],
 )
 def test_executed_controls_per_status(status):
     x = jnp.array([3.0, -0.2, 0.1, -5.0])
     lo, hi = jnp.array([[-1.0, -1.0], [0.5, -1.0]]), jnp.array([[1.0, 1.0], [1.0, 1.0]])
     u, code, warm = dvb.executed_controls(_solution(status, x), (2, 2), lo, hi)
-    if status == qp.UNSOLVED:  # no control: the point of the box nearest 0
+    if status == Status.UNSOLVED:  # no control: the point of the box nearest 0
         assert int(code) == dvb.FALLBACK_ZERO
         np.testing.assert_array_equal(u, [[0.0, 0.0], [0.5, 0.0]])
     else:  # the answer or the least-violation iterate, clipped to the box
         np.testing.assert_array_equal(u, np.float32([[1.0, -0.2], [0.5, -1.0]]))
     reset = status in dvb.RESET_STATUSES
-    if status in (qp.PRIMAL_INFEASIBLE, qp.DUAL_INFEASIBLE, qp.NON_CVX):
+    if status in (Status.PRIMAL_INFEASIBLE, Status.DUAL_INFEASIBLE, Status.NON_CVX):
         assert int(code) == dvb.FALLBACK_LEAST_VIOLATION
     elif not reset:
         assert int(code) == dvb.FALLBACK_NONE
@@ -176,7 +179,7 @@ def test_executed_controls_non_finite_iterate_whatever_the_status():
     the blocks is another one (qp._worst_status ranks NON_CVX above UNSOLVED)."""
     x = jnp.array([jnp.nan, 0.3, 0.2, 0.1])
     lo, hi = -jnp.ones((2, 2)), jnp.ones((2, 2))
-    for status in (qp.SOLVED, qp.NON_CVX):
+    for status in (Status.SOLVED, Status.NON_CVX):
         u, code, warm = dvb.executed_controls(_solution(status, x), (2, 2), lo, hi)
         assert int(code) == dvb.FALLBACK_ZERO and np.all(np.asarray(u) == 0.0)
         assert np.all(np.asarray(warm.x) == 0.0) and np.all(np.asarray(warm.y) == 0.0)
@@ -186,8 +189,6 @@ def test_control_bounds_clamp_where_the_field_is_too_strong(params):
     """|f| > dvb_u_max + dvb_v_max: the control saturates at ±dvb_u_max against
     the field (it used to swap the crossing ends, letting u reach |f| − v_max);
     elsewhere the bounds are max(−u_max, −v_max − f), min(u_max, v_max − f)."""
-    from mmpt_jax.reference import step as reference
-
     u_max, v_max = float(params.dvb_u_max), float(params.dvb_v_max)
     f = jnp.array([[-6.0, 5.0], [0.5, -0.5], [0.0, 3.4], [-3.6, 3.6]], jnp.float32)
     lo, hi = dvb.control_bounds(params, f)
@@ -200,7 +201,7 @@ def test_control_bounds_clamp_where_the_field_is_too_strong(params):
     fn = np.asarray(f[1:3])
     np.testing.assert_array_equal(lo[1:3], np.maximum(-u_max, -v_max - fn).astype(np.float32))
     np.testing.assert_array_equal(hi[1:3], np.minimum(u_max, v_max - fn).astype(np.float32))
-    r_lo, r_hi = reference.dvb_control_bounds(reference._p(params), np.asarray(f, float))
+    r_lo, r_hi = dvb_control_bounds(params_as_floats(params), np.asarray(f, float))
     np.testing.assert_allclose(r_lo, lo, atol=1e-6)
     np.testing.assert_allclose(r_hi, hi, atol=1e-6)
     # at the defaults the field (≤ F_max) never makes them cross
@@ -219,20 +220,20 @@ def test_infeasible_dvb_qp_resets_the_warm_start_and_is_recorded(params):
     ones = lambda a: jnp.ones_like(a)
     s = s.replace(dvb_warm=QPWarm(ones(s.dvb_warm.x), ones(s.dvb_warm.z), ones(s.dvb_warm.y)))
     new, rec = STEP_1(params, env, s)
-    assert int(rec.dvb.info.status) == qp.PRIMAL_INFEASIBLE
+    assert int(rec.dvb.info.status) == Status.PRIMAL_INFEASIBLE
     assert int(rec.dvb.fallback) == dvb.FALLBACK_LEAST_VIOLATION
     for a in (new.dvb_warm.x, new.dvb_warm.z, new.dvb_warm.y):
         assert np.all(np.asarray(a) == 0.0)
     lo, hi = dvb.control_bounds(params, rec.dvb.f)
     assert np.all(np.asarray(rec.dvb.u) >= np.asarray(lo)) and np.all(rec.dvb.u <= hi)
     assert float(rec.dvb.u[0, 0]) == float(lo[0, 0])  # pulled back as hard as allowed
-    sys = make_system(params, env.robot_mask)
-    m = metrics.step_metrics(params, sys, env, s, new, rec)
+    system = make_system(params, env.robot_mask)
+    m = metrics.step_metrics(params, system, env, s, new, rec)
     assert int(m.dvb_fallback) == dvb.FALLBACK_LEAST_VIOLATION
     # a solved step keeps its iterate as the next warm start
     s0 = INIT_1(params, env, jnp.zeros(2), 0.3)
     new0, rec0 = STEP_1(params, env, s0)
-    assert int(rec0.dvb.info.status) in (qp.SOLVED, qp.SOLVED_INACCURATE)
+    assert int(rec0.dvb.info.status) in (Status.SOLVED, Status.SOLVED_INACCURATE)
     assert int(rec0.dvb.fallback) == dvb.FALLBACK_NONE
     assert np.any(np.asarray(new0.dvb_warm.y) != 0.0)
     np.testing.assert_array_equal(rec0.form_fallback, 0)
@@ -247,11 +248,11 @@ def test_non_finite_dvb_solve_falls_back_to_no_control(params):
     s = INIT_1(params, env, jnp.zeros(2), 0.3)
     s = s.replace(dvb_warm=s.dvb_warm.replace(y=jnp.full_like(s.dvb_warm.y, jnp.nan)))
     new, rec = STEP_1(params, env, s)
-    assert int(rec.dvb.info.status) == qp.UNSOLVED
+    assert int(rec.dvb.info.status) == Status.UNSOLVED
     assert int(rec.dvb.fallback) == dvb.FALLBACK_ZERO
     lo, hi = dvb.control_bounds(params, rec.dvb.f)
     np.testing.assert_array_equal(rec.dvb.u, jnp.clip(0.0, lo, hi))
     assert _finite(new) and np.all(np.asarray(new.dvb_warm.y) == 0.0)
     new2, rec2 = STEP_1(params, env, new)
     assert int(rec2.dvb.fallback) == dvb.FALLBACK_NONE
-    assert int(rec2.dvb.info.status) in (qp.SOLVED, qp.SOLVED_INACCURATE)
+    assert int(rec2.dvb.info.status) in (Status.SOLVED, Status.SOLVED_INACCURATE)

@@ -1,6 +1,6 @@
-"""The planner's own QPs, dumped from real planning steps, against OSQP (issue 3).
+"""The planner's own QPs, dumped from real planning steps, against OSQP.
 
-``bench_qp.planner_qps`` runs ``planner.plan_step`` (batched, the planner's
+``planner_dump.planner_qps`` runs ``planner.plan_step`` (batched, the planner's
 settings and warm starts) on random environments and rebuilds every DVB QP and
 every present robot's formation QP exactly as the step built them
 (``dvb.dvb_qp``, ``formation.formation_qp``), together with the answer the
@@ -16,15 +16,15 @@ import os
 import numpy as np
 import pytest
 
-from mmpt_jax.experiments.bench import qp as bq
+from mmpt_jax.experiments.bench import planner_dump, qp_families
+from mmpt_jax.planner import step as planner
+from mmpt_jax.planner.params import Params
 
 ENVS, STEPS = 64, 20  # 1280 DVB and ~5000 formation instances
 # The iteration counts docs/solver.md recommends (Dims defaults once adopted).
 
 
 def _params():
-    from mmpt_jax.planner.params import Params
-
     return Params().as_arrays()
 
 
@@ -34,7 +34,7 @@ def _osqp_quiet(fam):
     null = os.open(os.devnull, os.O_WRONLY)
     os.dup2(null, 1)
     try:
-        x, status, _ = bq.osqp_solve(fam, 1e-6, polish=True)
+        x, status, _ = qp_families.osqp_solve(fam, 1e-6, polish=True)
     finally:
         os.dup2(saved, 1)
         os.close(null)
@@ -44,7 +44,7 @@ def _osqp_quiet(fam):
 
 @pytest.fixture(scope="module")
 def dumped():
-    dvb, form = bq.planner_qps(count=ENVS, steps=STEPS, seed=0, params=_params())
+    dvb, form = planner_dump.planner_qps(count=ENVS, steps=STEPS, seed=0, params=_params())
     return {name: (d, *_osqp_quiet(d.family)) for name, d in (("dvb", dvb), ("formation", form))}
 
 
@@ -53,8 +53,6 @@ def ours(dumped):
     """The dumped QPs re-solved at the planner's settings and warm starts (the
     planner's answers, test_dump_reproduces_the_planner): (x clipped to the
     control box, status) per layer."""
-    from mmpt_jax.planner import step as planner
-
     p = _params()
     out = {}
     for name, settings in (
@@ -62,7 +60,7 @@ def ours(dumped):
         ("formation", planner.formation_settings(p)),
     ):
         dump = dumped[name][0]
-        sol = bq.solve_dumped(dump, settings, blocks=2)
+        sol = planner_dump.solve_dumped(dump, settings, blocks=2)
         n, fam = dump.family.P.shape[0], dump.family
         x = np.clip(np.asarray(sol.x), fam.l[:, :n], fam.u[:, :n])  # the control box
         out[name] = (x, np.asarray(sol.info.status))
@@ -77,7 +75,7 @@ def _solved_answers_are_accurate(dump, x_ref, status, ours_status, tol):
     assert solved.sum() >= 1000
     assert np.all(status[solved] == 1), "SOLVED where OSQP does not solve"
     err = np.abs(dump.u.astype(float) - x_ref).max(axis=1)[solved]
-    viol = bq.violation(dump.family, dump.u)[solved]
+    viol = qp_families.violation(dump.family, dump.u)[solved]
     print(dict(solved=int(solved.sum()), max_err=float(err.max()), max_viol=float(viol.max())))
     assert err.max() <= tol
     assert viol.max() <= 1e-4
@@ -86,7 +84,7 @@ def _solved_answers_are_accurate(dump, x_ref, status, ours_status, tol):
 def _compare(dump, x_ref, status):
     ok = status == 1
     err = np.abs(dump.u.astype(float) - x_ref).max(axis=1)[ok]
-    viol = bq.violation(dump.family, dump.u)[ok]
+    viol = qp_families.violation(dump.family, dump.u)[ok]
     summary = dict(
         instances=dump.family.size,
         solved_by_osqp=int(ok.sum()),

@@ -12,8 +12,9 @@ import pytest
 from _hlo import lapack_calls
 from scipy import sparse
 
-from mmpt_jax.experiments.bench import qp as bq
-from mmpt_jax.solver import qp as Q
+from mmpt_jax.experiments.bench import qp_families
+from mmpt_jax.solver import qp
+from mmpt_jax.solver.status import Status
 
 FAMILY_SIZE = 4096
 
@@ -60,18 +61,18 @@ def random_qp(rng, n, m, n_eq, n_free):
 @pytest.mark.parametrize("reduced", [False, True])
 def test_random_dense_matches_osqp(x64, n, m, n_eq, n_free, reduced):
     rng = np.random.default_rng(n)
-    settings = Q.Settings(iters=3000, scaling=10, eps_abs=1e-9, eps_rel=1e-9)
+    settings = qp.Settings(iters=3000, scaling=10, eps_abs=1e-9, eps_rel=1e-9)
     if reduced:  # no σx term: the fixed point is the QP with P + σI, so σ small
-        settings = Q.Settings(
+        settings = qp.Settings(
             iters=3000, scaling=10, eps_abs=1e-9, eps_rel=1e-9, sigma=1e-10, reduced=True
         )
-    solve = jax.jit(lambda qp: Q.solve(qp, settings))
+    solve = jax.jit(lambda problem: qp.solve(problem, settings))
     for _ in range(3):
         data = random_qp(rng, n, m, n_eq, n_free)
         ref = osqp_reference(*data)
-        assert ref.info.status_val == Q.SOLVED
-        sol = solve(Q.QP(*map(jnp.asarray, data)))
-        assert int(sol.info.status) == Q.SOLVED
+        assert ref.info.status_val == Status.SOLVED
+        sol = solve(qp.QP(*map(jnp.asarray, data)))
+        assert int(sol.info.status) == Status.SOLVED
         np.testing.assert_allclose(np.asarray(sol.x), ref.x, atol=1e-5)
         l, u = data[3], data[4]
         assert np.all((np.asarray(sol.z) >= l) & (np.asarray(sol.z) <= u))
@@ -82,14 +83,14 @@ def test_random_dense_matches_osqp(x64, n, m, n_eq, n_free, reduced):
 
 @pytest.fixture(scope="module")
 def dvb():
-    fam = bq.dvb_family(FAMILY_SIZE)
-    return fam, bq.osqp_reference(fam)
+    fam = qp_families.dvb_family(FAMILY_SIZE)
+    return fam, qp_families.osqp_reference(fam)
 
 
 @pytest.fixture(scope="module")
 def formation():
-    fam = bq.formation_family(FAMILY_SIZE)
-    return fam, bq.osqp_reference(fam)
+    fam = qp_families.formation_family(FAMILY_SIZE)
+    return fam, qp_families.osqp_reference(fam)
 
 
 def active_rows(fam, x, rows):
@@ -100,23 +101,23 @@ def active_rows(fam, x, rows):
 
 def check_family(fam, ref, settings):
     x_ref, status_ref = ref
-    sol = bq.batched_solver(fam, settings)(bq.as_qp(fam))
+    sol = qp_families.batched_solver(fam, settings)(qp_families.as_qp(fam))
     x, status = np.asarray(sol.x), np.asarray(sol.info.status)
-    ok = status_ref == Q.SOLVED
+    ok = status_ref == Status.SOLVED
     err = np.max(np.abs(x - x_ref), axis=1)
     A = fam.A.astype(float)
     Ax = x.astype(float) @ A.T if fam.shared_A else np.einsum("bmn,bn->bm", A, x)
     viol = np.maximum(np.maximum(Ax - fam.u, fam.l - Ax), 0).max(axis=1)
     good = (err <= 1e-3) & (viol <= 1e-4)
     assert good[ok].mean() >= 0.999, (err[ok].max(), np.sort(err[ok])[-10:])
-    assert not np.any(status[ok] == Q.PRIMAL_INFEASIBLE)  # feasible never infeasible
+    assert not np.any(status[ok] == Status.PRIMAL_INFEASIBLE)  # feasible never infeasible
     assert np.asarray(sol.info.iter).max() <= settings.iters
     return x_ref, ok
 
 
 def family_settings(kind, name):
     """The general-purpose defaults, or the benchmark's settings for the family."""
-    return Q.Settings() if kind == "defaults" else bq.family_settings(name)
+    return qp.Settings() if kind == "defaults" else qp_families.family_settings(name)
 
 
 @pytest.mark.parametrize("kind", ["defaults", "bench"])
@@ -141,10 +142,10 @@ def test_infeasible_reported(dvb, kind):
     """A field pushing out of the workspace faster than u can pull back."""
     settings = family_settings(kind, "dvb")
     fam, _ = dvb
-    from mmpt_jax.solver import mpc as M
+    from mmpt_jax.solver import mpc
 
-    c = bq.DVB
-    mpc = M.condensed_mpc(c["n_steps"], c["dt"], c["w_u"], c["w_x"])
+    c = qp_families.DVB
+    condensed = mpc.condensed_mpc(c["n_steps"], c["dt"], c["w_u"], c["w_x"])
     N = c["n_steps"]
     rng = np.random.default_rng(3)
     x0 = np.stack([rng.uniform(29.5, 29.9, 16), rng.uniform(-20, 20, 16)], -1)
@@ -153,34 +154,34 @@ def test_infeasible_reported(dvb, kind):
     x_ref = np.repeat(x0[:, None], N, axis=1)
 
     def one(a, r, g):
-        return Q.solve(M.mpc_qp(mpc, a, r, g, -2.0, 2.0, -30.0, 30.0), settings)
+        return qp.solve(mpc.mpc_qp(condensed, a, r, g, -2.0, 2.0, -30.0, 30.0), settings)
 
     sol = jax.jit(jax.vmap(one))(*(jnp.asarray(v, jnp.float32) for v in (x0, x_ref, f)))
     status = np.asarray(sol.info.status)
     if kind == "defaults":
-        assert np.all(status == Q.PRIMAL_INFEASIBLE)
+        assert np.all(status == Status.PRIMAL_INFEASIBLE)
     else:  # 40 iterations: the certificate has not formed everywhere yet (~100)
-        assert np.all((status == Q.PRIMAL_INFEASIBLE) | (status == Q.MAX_ITER_REACHED))
-        assert np.mean(status == Q.PRIMAL_INFEASIBLE) >= 0.5
-    qp0 = M.mpc_qp(mpc, x0[0], x_ref[0], f[0], -2.0, 2.0, -30.0, 30.0)
+        assert np.all((status == Status.PRIMAL_INFEASIBLE) | (status == Status.MAX_ITER_REACHED))
+        assert np.mean(status == Status.PRIMAL_INFEASIBLE) >= 0.5
+    qp0 = mpc.mpc_qp(condensed, x0[0], x_ref[0], f[0], -2.0, 2.0, -30.0, 30.0)
     ref = osqp_reference(*(np.asarray(v, float) for v in (qp0.P, qp0.q, qp0.A, qp0.l, qp0.u)))
-    assert ref.info.status_val == Q.PRIMAL_INFEASIBLE
+    assert ref.info.status_val == Status.PRIMAL_INFEASIBLE
 
 
 def test_reduced_iteration_equals_the_full_one(dvb, formation):
     """Dropping the σx term changes the iterates by O(σ): below float32 here."""
     for fam, _ in (dvb, formation):
         small = fam.take(256)
-        s = Q.Settings(  # one fixed ρ: the iterates themselves are compared
+        s = qp.Settings(  # one fixed ρ: the iterates themselves are compared
             iters=60, rho=2.0, rho_rule="fixed", rho_schedule=(1.0,), row_rho=False, polish=False
         )
-        full = bq.batched_solver(small, s)(bq.as_qp(small))
-        red = bq.batched_solver(small, replace(s, reduced=True))(bq.as_qp(small))
+        full = qp_families.batched_solver(small, s)(qp_families.as_qp(small))
+        red = qp_families.batched_solver(small, replace(s, reduced=True))(qp_families.as_qp(small))
         # Same (z, y) iterates; x is the relaxed x_K (full) or the x that the
         # current (z, y) give (reduced): equal where the solve has converged.
         np.testing.assert_allclose(red.z, full.z, atol=2e-5)
         np.testing.assert_allclose(red.y, full.y, atol=2e-4, rtol=1e-4)
-        solved = np.asarray(full.info.status) == Q.SOLVED
+        solved = np.asarray(full.info.status) == Status.SOLVED
         assert solved.mean() > 0.9
         np.testing.assert_allclose(red.x[solved], full.x[solved], atol=1e-4)
         agree = np.asarray(red.info.status) == np.asarray(full.info.status)
@@ -199,16 +200,16 @@ def _float64(fam):
 
 # Two ρ stages: the transformations and the stage hand-over, at a fraction of
 # the default ladder's compile time.
-TWO_STAGES = Q.Settings(iters=100, rho_schedule=(1.0, 3.0))
+TWO_STAGES = qp.Settings(iters=100, rho_schedule=(1.0, 3.0))
 
 
 def test_vmap_equals_loop(x64, dvb, formation):
     for fam, _ in (dvb, formation):
         small = _float64(fam.take(8))
-        batched = bq.batched_solver(small, TWO_STAGES)(bq.as_qp(small))
-        one = jax.jit(lambda qp: Q.solve(qp, TWO_STAGES))
+        batched = qp_families.batched_solver(small, TWO_STAGES)(qp_families.as_qp(small))
+        one = jax.jit(lambda problem: qp.solve(problem, TWO_STAGES))
         for i in range(8):
-            sol = one(Q.QP(*map(jnp.asarray, small.instance(i))))
+            sol = one(qp.QP(*map(jnp.asarray, small.instance(i))))
             np.testing.assert_allclose(batched.x[i], sol.x, atol=1e-9)
             np.testing.assert_allclose(batched.y[i], sol.y, atol=1e-8)
             assert int(batched.info.status[i]) == int(sol.info.status)
@@ -222,8 +223,8 @@ def test_vmap_mixed_row_types_equals_loop(x64):
     ls[1, 0] = us[1, 0]  # instance 1: row 0 an equality
     ls[2, 1], us[2, 1] = -np.inf, np.inf  # instance 2: row 1 free
     qs = q[None] + rng.normal(size=(4, 6))
-    s = Q.Settings(iters=200)
-    one = jax.jit(lambda q_, l_, u_: Q.solve(Q.QP(P, q_, A, l_, u_), s))
+    s = qp.Settings(iters=200)
+    one = jax.jit(lambda q_, l_, u_: qp.solve(qp.QP(P, q_, A, l_, u_), s))
     batch = jax.jit(jax.vmap(one))(qs, ls, us)
     for i in range(4):
         sol = one(qs[i], ls[i], us[i])
@@ -251,11 +252,11 @@ def test_shared_factorisation(dvb):
     fam, _ = dvb
     small = fam.take(16)
     P, A, l, u = (jnp.asarray(v) for v in (small.P, small.A, small.l[0], small.u[0]))
-    stages = len(Q.Settings().rho_schedule)
+    stages = len(qp.Settings().rho_schedule)
     counts = {}
     for polish in (False, True):
-        s = Q.Settings(polish=polish)
-        fn = jax.vmap(lambda q, s=s: Q.solve(Q.QP(P, q, A, l, u), s))
+        s = qp.Settings(polish=polish)
+        fn = jax.vmap(lambda q, s=s: qp.solve(qp.QP(P, q, A, l, u), s))
         shapes = _cholesky_shapes(jax.make_jaxpr(fn)(jnp.asarray(small.q)).jaxpr)
         shared = [sh for sh in shapes if len(sh) == 2]
         batched = [sh for sh in shapes if len(sh) == 3]
@@ -263,10 +264,10 @@ def test_shared_factorisation(dvb):
         n = shared[0][0]
         assert batched == []
         counts[polish] = shapes.count((n, n))
-    big = n > Q.POLISH_UNROLLED_N  # polishing: a library Cholesky per instance and pass, looped
-    assert counts[True] == counts[False] + big * (1 + Q.POLISH_REFINE)
+    big = n > qp.POLISH_UNROLLED_N  # polishing: a library Cholesky per instance and pass, looped
+    assert counts[True] == counts[False] + big * (1 + qp.POLISH_REFINE)
     # batched bounds: the shared branch exists (the cond picks it at run time)
-    fn = jax.vmap(lambda q, l_, u_: Q.solve(Q.QP(P, q, A, l_, u_), Q.Settings(polish=False)))
+    fn = jax.vmap(lambda q, l_, u_: qp.solve(qp.QP(P, q, A, l_, u_), qp.Settings(polish=False)))
     args = (jnp.asarray(small.q), jnp.asarray(small.l), jnp.asarray(small.u))
     shapes = _cholesky_shapes(jax.make_jaxpr(fn)(*args).jaxpr)
     assert any(len(s) == 2 for s in shapes)
@@ -282,18 +283,18 @@ def test_no_batched_lapack_call(dvb):
     fam, _ = dvb
     small = fam.take(8)
     n = small.P.shape[-1]
-    assert n > Q.POLISH_UNROLLED_N  # the polishing step's library path
+    assert n > qp.POLISH_UNROLLED_N  # the polishing step's library path
     P = jnp.asarray(small.P) + jnp.linspace(0.0, 0.1, 8)[:, None, None] * jnp.eye(n)
     A, q, l, u = (jnp.asarray(v) for v in (small.A, small.q, small.l, small.u))
-    s = Q.Settings(iters=20, polish=True)
-    si = Q.Settings(iters=20, implicit_diff=True)
-    loss = lambda s_: lambda P_, q_: jnp.sum(Q.solve(Q.QP(P_, q_, A, l[0], u[0]), s_).x ** 2)
+    s = qp.Settings(iters=20, polish=True)
+    si = qp.Settings(iters=20, implicit_diff=True)
+    loss = lambda s_: lambda P_, q_: jnp.sum(qp.solve(qp.QP(P_, q_, A, l[0], u[0]), s_).x ** 2)
     programs = {
         "per-instance P, polished": jax.vmap(
-            lambda P_, q_: Q.solve(Q.QP(P_, q_, A, l[0], u[0]), s).x
+            lambda P_, q_: qp.solve(qp.QP(P_, q_, A, l[0], u[0]), s).x
         ),
         "implicit gradient": jax.vmap(jax.grad(loss(si), argnums=(0, 1))),
-        "unrolled gradient": jax.vmap(jax.grad(loss(Q.Settings(iters=20)), argnums=(0, 1))),
+        "unrolled gradient": jax.vmap(jax.grad(loss(qp.Settings(iters=20)), argnums=(0, 1))),
     }
     for name, fn in programs.items():
         calls = lapack_calls(jax.jit(fn).lower(P, q).as_text())
@@ -313,7 +314,7 @@ def test_spd_solve_gradient_matches_finite_differences(x64):
         jnp.asarray(rng.standard_normal((3, 5))),
     ):
         W = jnp.asarray(rng.standard_normal(B.shape[1:]))
-        f = lambda K_, B_, W=W: jnp.sum(W * Q._spd_solve(K_, B_))
+        f = lambda K_, B_, W=W: jnp.sum(W * qp._spd_solve(K_, B_))
         gK, gB = jax.grad(f, argnums=(0, 1))(K[0], B[0])
         E = rng.standard_normal((5, 5))
         E, F = jnp.asarray(E + E.T), jnp.asarray(rng.standard_normal(B.shape[1:]))
@@ -324,7 +325,7 @@ def test_spd_solve_gradient_matches_finite_differences(x64):
         np.testing.assert_allclose(gKv[0], gK, rtol=1e-10)
         np.testing.assert_allclose(gBv[0], gB, rtol=1e-10)
         np.testing.assert_allclose(
-            jax.vmap(Q._spd_solve)(K, B)[1],
+            jax.vmap(qp._spd_solve)(K, B)[1],
             np.linalg.solve(np.asarray(K[1]), np.asarray(B[1])),
             rtol=1e-10,
         )
@@ -334,30 +335,30 @@ def test_jit_equals_eager_and_no_recompile(dvb):
     fam, _ = dvb
     traces = []
 
-    def run(qp):
+    def run(problem):
         traces.append(1)
-        return Q.solve(qp)
+        return qp.solve(problem)
 
     jitted = jax.jit(run)
     for i in range(3):
-        qp = Q.QP(*map(jnp.asarray, fam.instance(i)))
-        sol = jitted(qp)
-    eager = Q.solve(qp)
+        problem = qp.QP(*map(jnp.asarray, fam.instance(i)))
+        sol = jitted(problem)
+    eager = qp.solve(problem)
     np.testing.assert_allclose(sol.x, eager.x, atol=5e-5)  # inlined into run vs solve's own program
     assert len(traces) == 1
     # traced settings: a new ρ does not recompile either
-    jitted_s = jax.jit(lambda qp, s: (traces.append(1), Q.solve(qp, s))[1])
-    jitted_s(qp, Q.Settings(rho=2.0))
-    jitted_s(qp, Q.Settings(rho=3.0))
+    jitted_s = jax.jit(lambda problem, s: (traces.append(1), qp.solve(problem, s))[1])
+    jitted_s(problem, qp.Settings(rho=2.0))
+    jitted_s(problem, qp.Settings(rho=3.0))
     assert len(traces) == 2
 
 
 def test_warm_start_converges_immediately(x64):
     data = random_qp(np.random.default_rng(4), 8, 12, 1, 1)
-    qp = Q.QP(*map(jnp.asarray, data))
-    s = Q.Settings(iters=3000, check_every=1, eps_abs=1e-7, eps_rel=1e-7)
-    cold = Q.solve(qp, s)
-    warm = Q.solve(qp, s, warm_start=cold)
+    problem = qp.QP(*map(jnp.asarray, data))
+    s = qp.Settings(iters=3000, check_every=1, eps_abs=1e-7, eps_rel=1e-7)
+    cold = qp.solve(problem, s)
+    warm = qp.solve(problem, s, warm_start=cold)
     assert int(warm.info.iter) <= 2 < int(cold.info.iter)
     np.testing.assert_allclose(warm.x, cold.x, atol=1e-7)
 
@@ -377,8 +378,10 @@ def _grad_problem():
 
     def loss(theta, settings):
         P = M @ M.T / n + (1.0 + theta["p"]) * jnp.eye(n)
-        qp = Q.QP(P, q0 + theta["q"], A * (1.0 + theta["a"]), l0 + theta["l"], u0 + theta["u"])
-        sol = Q.solve(qp, settings)
+        problem = qp.QP(
+            P, q0 + theta["q"], A * (1.0 + theta["a"]), l0 + theta["l"], u0 + theta["u"]
+        )
+        sol = qp.solve(problem, settings)
         return jnp.dot(w, sol.x) + 0.3 * jnp.sum(sol.y**2)
 
     theta = dict(p=0.1, q=np.zeros(n), a=0.05, l=np.zeros(m), u=np.zeros(m))
@@ -400,7 +403,7 @@ def test_gradients_match_finite_differences(x64, implicit):
     import jax.flatten_util  # noqa: F401
 
     loss, theta = _grad_problem()
-    s = Q.Settings(iters=5000, rho=1.0, eps_abs=1e-12, eps_rel=1e-12, implicit_diff=implicit)
+    s = qp.Settings(iters=5000, rho=1.0, eps_abs=1e-12, eps_rel=1e-12, implicit_diff=implicit)
     f = jax.jit(lambda t: loss(t, s))
     g = jax.flatten_util.ravel_pytree(jax.jit(jax.grad(lambda t: loss(t, s)))(theta))[0]
     fd = _central_fd(f, theta)
@@ -413,11 +416,11 @@ def test_gradients_finite_in_float32(dvb):
     fam, _ = dvb
     small = fam.take(32)
     for implicit in (False, True):
-        s = Q.Settings(implicit_diff=implicit)
+        s = qp.Settings(implicit_diff=implicit)
 
         def loss(q, s=s):
-            qp = Q.QP(jnp.asarray(small.P), q, jnp.asarray(small.A), small.l[0], small.u[0])
-            return jnp.sum(Q.solve(qp, s).x[:2])
+            problem = qp.QP(jnp.asarray(small.P), q, jnp.asarray(small.A), small.l[0], small.u[0])
+            return jnp.sum(qp.solve(problem, s).x[:2])
 
         g = jax.jit(jax.vmap(jax.grad(loss, argnums=0)))(jnp.asarray(small.q))
         assert np.all(np.isfinite(np.asarray(g)))
@@ -434,24 +437,24 @@ def test_blocks_nested_vmap_tiles_equal_the_plain_solve(x64, dvb):
     small = _float64(fam.take(64))
     plain = replace(small, blocks=1)
     s = replace(TWO_STAGES, iters=60, polish=False)
-    ref = bq.batched_solver(plain, s)(bq.as_qp(plain))
-    split = bq.batched_solver(small, replace(s, batch_tile=32))(bq.as_qp(small))
+    ref = qp_families.batched_solver(plain, s)(qp_families.as_qp(plain))
+    split = qp_families.batched_solver(small, replace(s, batch_tile=32))(qp_families.as_qp(small))
     np.testing.assert_allclose(split.x, ref.x, atol=1e-9)
     # Each sub-problem meets the tolerances on its own scale, which is never
     # looser than the whole problem's: a split SOLVED is a plain SOLVED.
     split_st, ref_st = np.asarray(split.info.status), np.asarray(ref.info.status)
-    assert np.all(ref_st[split_st == Q.SOLVED] == Q.SOLVED)
+    assert np.all(ref_st[split_st == Status.SOLVED] == Status.SOLVED)
     assert (split_st == ref_st).mean() >= 0.9
-    qp = bq.as_qp(small)
+    problem = qp_families.as_qp(small)
     nest = lambda a: a.reshape((8, 8) + a.shape[1:]) if a.shape[0] == 64 else a
-    inner = jax.vmap(lambda p: Q.solve(p, s), in_axes=(bq.qp_axes(small),))
-    nested = jax.jit(jax.vmap(inner, in_axes=(bq.qp_axes(small),)))(
-        jax.tree_util.tree_map(nest, qp)
+    inner = jax.vmap(lambda p: qp.solve(p, s), in_axes=(qp_families.qp_axes(small),))
+    nested = jax.jit(jax.vmap(inner, in_axes=(qp_families.qp_axes(small),)))(
+        jax.tree_util.tree_map(nest, problem)
     )
     np.testing.assert_allclose(np.asarray(nested.x).reshape(64, -1), ref.x, atol=1e-9)
     shapes = _cholesky_shapes(
-        jax.make_jaxpr(jax.vmap(inner, in_axes=(bq.qp_axes(small),)))(
-            jax.tree_util.tree_map(nest, qp)
+        jax.make_jaxpr(jax.vmap(inner, in_axes=(qp_families.qp_axes(small),)))(
+            jax.tree_util.tree_map(nest, problem)
         ).jaxpr
     )
     n = small.P.shape[0] // 2
@@ -461,15 +464,21 @@ def test_blocks_nested_vmap_tiles_equal_the_plain_solve(x64, dvb):
 def test_rho_per_row_and_warm_starting_off(dvb):
     fam, _ = dvb
     small = fam.take(16)
-    qp = bq.as_qp(small)
+    problem = qp_families.as_qp(small)
     m = small.l.shape[1]
-    s = Q.Settings(iters=40, rho=2.0, row_rho=False)
-    a = bq.batched_solver(small, s)(qp)
-    b = bq.batched_solver(small, Q.Settings(iters=40, rho=np.full(m, 2.0), row_rho=False))(qp)
+    s = qp.Settings(iters=40, rho=2.0, row_rho=False)
+    a = qp_families.batched_solver(small, s)(problem)
+    b = qp_families.batched_solver(
+        small, qp.Settings(iters=40, rho=np.full(m, 2.0), row_rho=False)
+    )(problem)
     np.testing.assert_allclose(a.x, b.x, atol=1e-6)
-    cold = jax.jit(jax.vmap(lambda p: Q.solve(p, s), in_axes=(bq.qp_axes(small),)))(qp)
-    off = Q.Settings(iters=40, rho=2.0, row_rho=False, warm_starting=False)
+    cold = jax.jit(jax.vmap(lambda p: qp.solve(p, s), in_axes=(qp_families.qp_axes(small),)))(
+        problem
+    )
+    off = qp.Settings(iters=40, rho=2.0, row_rho=False, warm_starting=False)
     ignored = jax.jit(
-        jax.vmap(lambda p, w: Q.solve(p, off, warm_start=w), in_axes=(bq.qp_axes(small), 0))
-    )(qp, a)
+        jax.vmap(
+            lambda p, w: qp.solve(p, off, warm_start=w), in_axes=(qp_families.qp_axes(small), 0)
+        )
+    )(problem, a)
     np.testing.assert_allclose(ignored.x, cold.x, atol=1e-6)

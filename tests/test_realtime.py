@@ -188,7 +188,7 @@ def _pinned_worker_run(tmp):
     tests/conftest.py starts it in a process of its own while earlier modules run)."""
     from mmpt_jax.experiments.bench import step as bench_step
 
-    return bench_step._latency_pinned(calls=5)  # noqa: SLF001
+    return bench_step.latency_pinned(calls=5)
 
 
 AHEAD = (_compile_option_programs, _pinned_worker_run)
@@ -203,4 +203,4 @@ def test_bench_step_times_both_calls_in_a_pinned_process(ahead):
     assert out is not None and set(out) == {"plan_step", "realtime", "cpu"}
     for row in (out["plan_step"], out["realtime"]):
         assert row["calls"] == 5 and 0 < row["p50_ms"] <= row["p99_ms"]
-    assert bench_step._latency_worker(10**6, 5) == 2  # noqa: SLF001 - no such CPU
+    assert bench_step.latency_worker(10**6, 5) == 2  # no such CPU

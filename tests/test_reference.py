@@ -1,4 +1,4 @@
-"""The JAX planner against the plain NumPy / OSQP / SciPy reference (issue 3).
+"""The JAX planner against the plain NumPy / OSQP / SciPy reference.
 
 Both planners are run from the same states for 50 steps on four scenarios:
 at every step the JAX planner's current state is fed to both, their one-step
@@ -19,7 +19,7 @@ at the layer that made it:
   ``(W/2)cos phi + (T/2)sin phi`` first grows), so float32 width noise of
   1e-7 m could flip the optimal interval and the comparison would test
   rounding, not the planner. The same holds for whether the level payload
-  fits at all (its level excess ≤ ``reference.ROLL_TOL`` = ``payload.EDGE_TOL``):
+  fits at all (its level excess ≤ ``reference.payload.ROLL_TOL`` = ``payload.EDGE_TOL``):
   where a step's level excess is within ROLL_FIT_MARGIN of that tolerance,
   float32 rounding decides it, and the reference is run with each decision
   for such steps (``plan_roll(..., fits=)``), the nearest compared. The
@@ -63,12 +63,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax.planner import dvb
+from mmpt_jax.planner import dvb, kinematics
 from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.system import make_system
 from mmpt_jax.planner.types import make_env
+from mmpt_jax.reference import dvb as reference_dvb
+from mmpt_jax.reference import kinematics as reference_kinematics
+from mmpt_jax.reference import payload as reference_payload
 from mmpt_jax.reference import step as reference
+from mmpt_jax.reference.common import params_as_floats, unit
+from mmpt_jax.reference.formation import ELBOW_FIELD_ACTIVE
+from mmpt_jax.reference.mpc import osqp_solve
+from mmpt_jax.reference.system import Geometry, payload_R
 
 STEPS = 50
 SOLVED, SOLVED_INACCURATE, MAX_ITER = 1, 2, 7
@@ -117,7 +124,7 @@ TOL_DVB_U = 1e-3  # m/s: DVB controls (ADMM, 25 iterations)  [1.2e-4]
 TOL_DVB_X = 2e-4  # m: DVB states  [1.8e-5]
 TOL_PHI = 2e-5  # rad: roll plan  [1.0e-6]
 TOL_OMEGA = 2e-4  # rad/s: roll rates (phi differences / dt)  [1.8e-5]
-TOL_ROLL_OBJ = 1e-3  # relative roll objective (issue 3's bar)  [5.2e-5]
+TOL_ROLL_OBJ = 1e-3  # relative roll objective  [5.2e-5]
 # The JAX roll polishes three choices of intervals (payload.py), not every
 # one: where a step has two (the DVB at full width), it can miss the
 # optimum's, and then its plan is compared with the optimum on its own
@@ -131,7 +138,7 @@ ROLL_MISSES_MAX = 6  # [4]
 TOL_PHI_POLISH = 2e-3
 ROLL_POLISH_MAX = 2  # [1]
 # Base controls: the formation ADMM runs 25 iterations; its accuracy follows
-# its own status (SPEC §2.8: the DMPC "matches OSQP" within solver tolerance).
+# its own status.
 # Per status: the largest difference, and the mean over a scenario's
 # robot-steps (which sees a systematic difference that ADMM noise hides).
 # Where the JAX solver reports MAX_ITER it says itself that it has not
@@ -143,19 +150,19 @@ TOL_U_K_MEAN = {SOLVED: 1.5e-3, SOLVED_INACCURATE: 8e-3, MAX_ITER: 6e-2}  # [3.5
 MAX_ITER_SHARE = 0.15  # [0.14]
 # "approach_angle" squeezes every region to a point from step 7 on (the DVB
 # at w_min, the roll at phi_max): the uniform-rho formation ADMM stops at
-# MAX_ITER on about half its robot-steps [0.51; 0.44 before the branch and
-# velocity-limit changes], with the differences still within TOL_U_K[MAX_ITER].
+# MAX_ITER on about half its robot-steps [0.51], with the differences still
+# within TOL_U_K[MAX_ITER].
 MAX_ITER_SHARE_OF = {"approach_angle": 0.6}
 # (A 5 % change of a formation weight moves these means to several 1e-3 on
 # "approach_angle"; smaller weight errors are below the ADMM's noise.)
 TOL_IK = 1e-4  # rad: IK at the same pose (float32 near wrist singularities)  [1.8e-5]
-# rad: wrist orientation error (wrist_rate_max). The planner's is the acos of
-# a float32 trace, which is never below acos(1 − 2^-23) = 4.9e-4 unless exactly
-# 0, and 6.9e-4 one rounding further: that floor, not the error, sets this.
-TOL_WRIST = 1e-4  # [measured after the chord formula: see the test]
+# rad: wrist orientation error (wrist_rate_max). The planner's is 2 asin of
+# the chord between the exact and the limited wrist frames, accurate near 0
+# (the acos of a float32 trace would floor at acos(1 − 2^-23) = 4.9e-4).
+TOL_WRIST = 1e-4
 # Whole-step joint angles: differ through the executed base positions
 # (dt × control error ≤ 1e-3 m) amplified near the wrist singularity
-# (theta5 → 0 or π) and below the grasp point (theta1 ∝ 1/rho).  [3.7e-3, earlier 1.0e-2]
+# (theta5 → 0 or π) and below the grasp point (theta1 ∝ 1/rho).  [3.7e-3]
 TOL_THETA_STEP = 5e-2
 # The control range is halved (§2.8) for an elbow field above
 # ELBOW_FIELD_ACTIVE (1e-3 m/s; fields below it are rounding noise of nearly
@@ -163,8 +170,8 @@ TOL_THETA_STEP = 5e-2
 # exceeded is a coin toss between float32 and float64, so such robots'
 # controls are not compared.
 AMBIGUOUS_FIELD = (
-    reference.ELBOW_FIELD_ACTIVE - TOL_FIELD,
-    reference.ELBOW_FIELD_ACTIVE + TOL_FIELD,
+    ELBOW_FIELD_ACTIVE - TOL_FIELD,
+    ELBOW_FIELD_ACTIVE + TOL_FIELD,
 )
 # A branch (arm plane or wrist) counts as decided by rounding where its raw
 # angle is within an error of the quarter turn off the previous angle. That
@@ -174,7 +181,7 @@ AMBIGUOUS_FIELD = (
 # and after a step whose base positions differ [by up to 2e-3 m].
 BRANCH_MARGIN_IK = 1e-5
 BRANCH_MARGIN_STEP = 1e-2
-# Whether the level payload fits a step (level excess ≤ reference.ROLL_TOL)
+# Whether the level payload fits a step (level excess ≤ reference.payload.ROLL_TOL)
 # is rounding's where the excess is this close to the tolerance: float32
 # rounds a 3 m width by 1.2e-7 m and the planner's bound w/2 + tol by as much.
 ROLL_FIT_MARGIN = 5e-7
@@ -299,8 +306,8 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
             f"JAX {int(dv.info.status)} vs OSQP {rr['dvb_status']}",
         )
     # Roll, on the JAX widths
-    pp = reference._p(ref_params)
-    geo = reference.Geometry(pp, int(mask.sum()), mask.shape[0])
+    pp = params_as_floats(ref_params)
+    geo = Geometry(pp, int(mask.sum()), mask.shape[0])
     w_j = np.asarray(dv.w, float)[1 : d.payload_horizon + 1]
     phi0 = float(state.phi)
     phi_r, om_r, info = _reference_roll(geo, pp, phi0, w_j, phi_j, cmp)
@@ -313,7 +320,7 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
         cmp.skipped["roll_interval_missed"] += 1
         cmp.check("roll_interval_loss(rel)", loss, TOL_ROLL_LOSS, i)
         sides = ["bottom" if ph < math.atan2(geo.T, geo.W) else "top" for ph in phi_j[1:]]
-        phi_r, om_r, info = reference.plan_roll(geo, pp, phi0, w_j, sides=sides)
+        phi_r, om_r, info = reference_payload.plan_roll(geo, pp, phi0, w_j, sides=sides)
         obj_r = info["objective"]
     err = _diff(phi_j, phi_r).max()
     if TOL_PHI < err <= TOL_PHI_POLISH and abs(obj_j - obj_r) / max(obj_r, 1e-3) <= TOL_ROLL_OBJ:
@@ -374,7 +381,7 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
         cmp.check(f"u_k[status {int(status[k])}]", err, tol or 0.0, i)
         cmp.check("x_k", _diff(new.x_k[k], rs.x_k[k]), params.dt * (tol or 0.0), i)
         v = rr["grasp"][k, :2] - rs.x_k[k]
-        if np.hypot(*v) > reference.RHO_HOLD:  # theta1 ∝ 1/rho below
+        if np.hypot(*v) > reference_kinematics.RHO_HOLD:  # theta1 ∝ 1/rho below
             centre_r = np.array([*np.asarray(rs.x_B, float), pp["payload_height"]])
             arm, wrist = _branch_margins(
                 pp, rs.x_k[k], float(rs.psi_B), rr["grasp"][k], centre_r, state.theta[k]
@@ -385,7 +392,7 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
                 err = _wrapdiff(rec.theta[k], rr["theta"][k])
                 cmp.check("theta(step)", err, TOL_THETA_STEP, i)
     # Kinematics at the JAX planner's executed pose
-    R = reference.payload_R(float(new.psi_B), float(new.phi))
+    R = payload_R(float(new.psi_B), float(new.phi))
     centre = np.array([*np.asarray(new.x_B, float), pp["payload_height"]])
     grasp = centre + geo.grasp @ R.T
     cmp.check("grasp", _diff(rec.grasp, grasp)[mask], TOL_GEOM, i)
@@ -393,7 +400,7 @@ def compare_step(cmp: Compare, i, params, env, state, new, rec, ref_params=None)
     limited = step < np.pi
     for k in np.nonzero(mask)[0]:
         x_k, prev = np.asarray(new.x_k[k], float), np.asarray(state.theta[k], float)
-        th, ok, w_err = reference.inverse_kinematics_wrist(
+        th, ok, w_err = reference_kinematics.inverse_kinematics_wrist(
             pp, x_k, float(new.psi_B), grasp[k], centre, R, prev[0], prev[3], prev[5], step
         )
         err = _wrapdiff(rec.theta[k], th)
@@ -424,10 +431,10 @@ def _reference_roll(geo, pp, phi0, widths, phi_j, cmp):
     """The reference roll on the JAX widths; where whether the level payload
     fits a step is a rounding tie (ROLL_FIT_MARGIN), with each decision for
     such steps, the one nearest the JAX plan."""
-    prob = reference._RollProblem(geo, pp, phi0, widths)
+    prob = reference_payload.RollProblem(geo, pp, phi0, widths)
     level = prob.excess(np.zeros(len(widths)), prob.w)
-    tie = np.nonzero(np.abs(level - reference.ROLL_TOL) <= ROLL_FIT_MARGIN)[0]
-    out = reference.plan_roll(geo, pp, phi0, widths)
+    tie = np.nonzero(np.abs(level - reference_payload.ROLL_TOL) <= ROLL_FIT_MARGIN)[0]
+    out = reference_payload.plan_roll(geo, pp, phi0, widths)
     if len(tie) == 0:
         return out
     cmp.skipped["roll_fit_ambiguous"] += 1
@@ -436,7 +443,7 @@ def _reference_roll(geo, pp, phi0, widths, phi_j, cmp):
         fits = [None] * len(widths)
         for n, f in zip(tie, bits, strict=True):
             fits[n] = f
-        cand = reference.plan_roll(geo, pp, phi0, widths, fits=fits)
+        cand = reference_payload.plan_roll(geo, pp, phi0, widths, fits=fits)
         if _diff(phi_j, cand[0]).max() < _diff(phi_j, best[0]).max():
             best = cand
     return best
@@ -462,7 +469,7 @@ def _branch_margins(pp, x_k, psi, g, centre, prev):
     arm = abs(np.pi / 2 - _wrapdiff(raw1, prev[0])) * max(rho, 1e-9)
     # the wrist's raw angles in the chosen arm plane
     R = np.eye(3)  # (theta4, theta5 do not depend on the tool's x)
-    th, _ = reference.inverse_kinematics(pp, x_k, psi, g, centre, R, prev[0], None)
+    th, _ = reference_kinematics.inverse_kinematics(pp, x_k, psi, g, centre, R, prev[0], None)
     wrist = abs(np.pi / 2 - _wrapdiff(th[3], prev[3])) * abs(np.sin(th[4]))
     return arm, wrist
 
@@ -470,10 +477,10 @@ def _branch_margins(pp, x_k, psi, g, centre, prev):
 @jax.jit
 def _plan_boxes(params, env, state, w):
     """dvb.plan_boxes at a step's state, for the JAX widths w_B(0..H+1)."""
-    sys = make_system(params, env.robot_mask)
+    system = make_system(params, env.robot_mask)
     x_plan = state.plan_x_B.at[0].set(state.x_B)
     r_arm = dvb.arm_reach(params, state.x_B, state.elbows, env.robot_mask)
-    lo, hi = dvb.plan_boxes(params, sys, env, x_plan, w, r_arm)
+    lo, hi = dvb.plan_boxes(params, system, env, x_plan, w, r_arm)
     shape = (params.dims.horizon + 1, params.dims.safe_directions)
     return jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape)
 
@@ -481,9 +488,9 @@ def _plan_boxes(params, env, state, w):
 @jax.jit
 def _dvb_problem(params, env, state, x_Bd, f, box_lo, box_hi):
     """The JAX planner's DVB QP (dvb.dvb_qp) at a step, with its state bounds."""
-    sys = make_system(params, env.robot_mask)
+    system = make_system(params, env.robot_mask)
     box = (box_lo, box_hi)
-    return dvb.dvb_qp(params, params.dims.horizon, state.x_B, x_Bd, f, sys.r_max, box)
+    return dvb.dvb_qp(params, params.dims.horizon, state.x_B, x_Bd, f, system.r_max, box)
 
 
 def _exact_dvb(params, env, state, rec, box):
@@ -491,8 +498,10 @@ def _exact_dvb(params, env, state, rec, box):
     its control bounds as dvb.solve_dvb clips the ADMM's."""
     qp_ = _dvb_problem(params, env, state, rec.dvb.x_ref, rec.dvb.f, *box)
     P, q, A, lo, hi = (np.asarray(a, float) for a in (qp_.P, qp_.q, qp_.A, qp_.l, qp_.u))
-    x, _ = reference._osqp(P, q, A, np.clip(lo, -1e30, 1e30), np.clip(hi, -1e30, 1e30))
-    u_lo, u_hi = reference.dvb_control_bounds(reference._p(params), np.asarray(rec.dvb.f, float))
+    x, _ = osqp_solve(P, q, A, np.clip(lo, -1e30, 1e30), np.clip(hi, -1e30, 1e30))
+    u_lo, u_hi = reference_dvb.dvb_control_bounds(
+        params_as_floats(params), np.asarray(rec.dvb.f, float)
+    )
     return np.clip(x.reshape(-1, 2), u_lo, u_hi)
 
 
@@ -531,7 +540,7 @@ def run_scenario(params, scenario, steps=STEPS, ref_params=None):
 
 # What each scenario must exercise (so that a comparison is not vacuous);
 # v_B: the DVB's velocity limit dvb_v_max (1.5 m/s) binds.
-# The new options at their defaults: wrist_bind, the arm-steps where the
+# The options at their defaults: wrist_bind, the arm-steps where the
 # wrist's rate limit holds theta4 or theta6 back (wrist_rate_max); the
 # dynamic obstacles' tangential push (k_dyn_tangent, off by default) is
 # exercised by its OPTION_CASES entry.
@@ -709,7 +718,7 @@ def test_a_perturbed_parameter_is_caught(params):
 def test_initial_state_matches_reference(params, yaw):
     """planner.initial_state (bases at their regions, arm planes facing
     inboard) against the reference's, for every scenario's team."""
-    pp = reference._p(params)
+    pp = params_as_floats(params)
     for name, (desc, x0, _) in SCENARIOS.items():
         env = _env(params, desc)
         mask = np.asarray(env.robot_mask)
@@ -719,9 +728,9 @@ def test_initial_state_matches_reference(params, yaw):
             err = float(_diff(getattr(js, k), getattr(rs, k)).max())
             assert err <= TOL_GEOM, (name, yaw, k, err)
         assert float(_wrapdiff(js.psi_k, rs.psi_k).max()) <= TOL_GEOM, (name, yaw)
-        geo = reference.Geometry(pp, int(mask.sum()), mask.shape[0])
+        geo = Geometry(pp, int(mask.sum()), mask.shape[0])
         centre = np.array([*x0, pp["payload_height"]])
-        grasp = centre + geo.grasp @ reference.payload_R(yaw, 0.0).T
+        grasp = centre + geo.grasp @ payload_R(yaw, 0.0).T
         for k in np.nonzero(mask)[0]:
             a, b = np.asarray(js.theta[k], float), rs.theta[k]
             prev = np.array([b[0], 0.0, 0.0, 0.0, 0.0, 0.0])  # theta4_prev = 0
@@ -744,9 +753,7 @@ def test_ik_branches_match_reference(params):
     branch rules act, which the scenarios barely reach: the grasp point over
     the base (theta1 held, either azimuth nearer theta1_prev) and the
     approach near the forearm axis (|theta5| < THETA5_HOLD: theta4 held)."""
-    from mmpt_jax.planner import kinematics
-
-    pp = reference._p(params)
+    pp = params_as_floats(params)
     ik = jax.jit(
         lambda xk, psi, g, c, R, t1, t4: kinematics.inverse_kinematics(
             xk, psi, g, c, R, params.l2, params.l3, params.shoulder_height, t1, t4
@@ -758,30 +765,36 @@ def test_ik_branches_match_reference(params):
         psi, t1_prev, t4_prev = rng.uniform(-np.pi, np.pi, 3)
         x_k = rng.uniform(-1.0, 1.0, 2)
         # grasp point: within 2 RHO_HOLD of the shoulder's vertical half the time
-        r = rng.uniform(0.0, 2 * reference.RHO_HOLD) if i % 2 else rng.uniform(0.3, 1.5)
+        r = rng.uniform(0.0, 2 * reference_kinematics.RHO_HOLD) if i % 2 else rng.uniform(0.3, 1.5)
         a = rng.uniform(-np.pi, np.pi)
         g = np.array([*(x_k + r * np.array([np.cos(a), np.sin(a)])), rng.uniform(1.2, 2.2)])
         # approach: within 2 THETA5_HOLD of the forearm axis half the time
-        F = reference.inverse_kinematics(pp, x_k, psi, g, g, np.eye(3), t1_prev, None)[0]
-        fore = reference._arm_frame(psi + F[0], F[1] + F[2])[:, 0]
-        tilt = rng.uniform(0.0, 2 * reference.THETA5_HOLD) if i % 4 < 2 else rng.uniform(0.1, 3.0)
-        side = reference.unit(np.cross(fore, rng.normal(size=3)))
+        F = reference_kinematics.inverse_kinematics(pp, x_k, psi, g, g, np.eye(3), t1_prev, None)[0]
+        fore = reference_kinematics.arm_frame(psi + F[0], F[1] + F[2])[:, 0]
+        tilt = (
+            rng.uniform(0.0, 2 * reference_kinematics.THETA5_HOLD)
+            if i % 4 < 2
+            else rng.uniform(0.1, 3.0)
+        )
+        side = unit(np.cross(fore, rng.normal(size=3)))
         e = np.cos(tilt) * fore + np.sin(tilt) * side
         centre = g + 0.8 * e
-        R = reference.payload_R(rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 1.0))
+        R = payload_R(rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 1.0))
         prev = np.array([t1_prev, 0.0, 0.0, t4_prev, 0.0, 0.0])
         arm, wrist = _branch_margins(pp, x_k, psi, g, centre, prev)
         if min(arm, wrist) < 1e-4:
             continue
-        want, _ = reference.inverse_kinematics(pp, x_k, psi, g, centre, R, t1_prev, t4_prev)
+        want, _ = reference_kinematics.inverse_kinematics(
+            pp, x_k, psi, g, centre, R, t1_prev, t4_prev
+        )
         f32 = lambda x: jnp.asarray(x, jnp.float32)
         got = np.asarray(ik(*map(f32, (x_k, psi, g, centre, R, t1_prev, t4_prev))), float)
-        held["theta1"] += r < reference.RHO_HOLD
-        held["theta4"] += abs(want[4]) < reference.THETA5_HOLD
+        held["theta1"] += r < reference_kinematics.RHO_HOLD
+        held["theta4"] += abs(want[4]) < reference_kinematics.THETA5_HOLD
         # float32 inputs: theta1 ∝ 1/rho near the shoulder's vertical, and
         # theta4, theta6 ∝ 1/theta5 near the forearm axis (damped by the hold)
         tol = TOL_IK * max(1.0, 1e-3 / max(r, 1e-6))
-        lever = 1.0 + reference.THETA5_HOLD / max(abs(want[4]), 1e-3)
+        lever = 1.0 + reference_kinematics.THETA5_HOLD / max(abs(want[4]), 1e-3)
         tol = tol * np.array([1.0, 1.0, 1.0, lever, 1.0, lever])
         err = _wrapdiff(got, want)
         assert np.all(err <= tol), (i, r, tilt, got, want)
@@ -823,11 +836,11 @@ REGION_CASES = [(2, False), (4, True)]
 
 
 def _compare_boxes(params, rng, centre_cut: bool, n_dirs: int = 2, moving: bool = False):
-    """dvb.safe_region against reference.safe_region on random rows, on the rows
+    """dvb.safe_region against reference.dvb.safe_region on random rows, on the rows
     that some obstacle cuts at their centre or on the others; returns the
     largest difference and the number of such rows."""
     params = params.with_overrides(safe_dynamic=jnp.float32(1.0 if moving else 0.0))
-    pp = reference._p(params)
+    pp = params_as_floats(params)
     err, count, n = 0.0, 0, 64
     lim = 20.0
     keys = ("static_c", "static_r", "dyn_p", "dyn_v", "dyn_r")
@@ -836,7 +849,7 @@ def _compare_boxes(params, rng, centre_cut: bool, n_dirs: int = 2, moving: bool 
         e = {k: np.asarray(getattr(env, k), float) for k in keys}
         e["static_mask"], e["dyn_mask"] = np.asarray(env.static_mask), np.asarray(env.dyn_mask)
         goal = np.asarray(env.target, float)
-        lo_r, hi_r, cut = reference.safe_region(pp, e, centres, rho, goal, lim, n_dirs)
+        lo_r, hi_r, cut = reference_dvb.safe_region(pp, e, centres, rho, goal, lim, n_dirs)
         f32 = lambda x: jnp.asarray(x, jnp.float32)
         lo_j, hi_j = _safe_region(
             params, env, f32(centres), f32(rho), env.target, -lim, lim, n_dirs=n_dirs
@@ -875,9 +888,7 @@ def test_wrist_rate_limit_matches_reference(params):
     limited theta4's plane, the orientation error) against the reference, at
     the default step, a tight one (binding almost always) and none (a step
     of π or more), from random previous wrist angles: one compiled program."""
-    from mmpt_jax.planner import kinematics
-
-    pp = reference._p(params)
+    pp = params_as_floats(params)
     ik = jax.jit(
         lambda xk, psi, g, c, R, t1, t4, t6, step: kinematics.inverse_kinematics_wrist(
             xk, psi, g, c, R, params.l2, params.l3, params.shoulder_height, t1, t4, t6, step
@@ -894,17 +905,19 @@ def test_wrist_rate_limit_matches_reference(params):
         x_k = rng.uniform(-1.0, 1.0, 2)
         a, r = rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 1.5)
         g = np.array([*(x_k + r * np.array([np.cos(a), np.sin(a)])), rng.uniform(1.2, 2.2)])
-        centre = g + 0.8 * reference.unit(rng.normal(size=3))
-        R = reference.payload_R(rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 1.0))
-        exact, _ = reference.inverse_kinematics(pp, x_k, psi, g, centre, R, t1_prev, None)
+        centre = g + 0.8 * unit(rng.normal(size=3))
+        R = payload_R(rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 1.0))
+        exact, _ = reference_kinematics.inverse_kinematics(
+            pp, x_k, psi, g, centre, R, t1_prev, None
+        )
         # previous wrist angles a little off the exact ones (a turn of the
         # limit or several), so that the limit binds on some, not all
         t4_prev, t6_prev = exact[[3, 5]] + rng.normal(0.0, 0.05, 2) * (1 + i % 2 * 3)
         prev = np.array([t1_prev, 0.0, 0.0, t4_prev, 0.0, t6_prev])
         arm, wrist = _branch_margins(pp, x_k, psi, g, centre, prev)
-        if min(arm, wrist) < 1e-4 or abs(exact[4]) < 2 * reference.THETA5_HOLD:
+        if min(arm, wrist) < 1e-4 or abs(exact[4]) < 2 * reference_kinematics.THETA5_HOLD:
             continue  # a rounding-decided branch; theta4 ∝ 1/theta5 near the forearm axis
-        want, ok_r, err_r = reference.inverse_kinematics_wrist(
+        want, ok_r, err_r = reference_kinematics.inverse_kinematics_wrist(
             pp, x_k, psi, g, centre, R, t1_prev, t4_prev, t6_prev, step
         )
         got, ok_j, err_j = ik(*map(f32, (x_k, psi, g, centre, R, t1_prev, t4_prev, t6_prev, step)))

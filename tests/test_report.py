@@ -124,7 +124,7 @@ def _worst_npz(rng, frame: pd.DataFrame, robots: int, stored: int = 5) -> dict:
 
 
 def write_sweep(root, axes=AXES, missing=(MISSING,), seed=0, stored=5):
-    """A sweep directory in the format sweep.py writes (each worst.npz with the
+    """A sweep directory in the format ``mmpt sweep`` writes (each worst.npz with the
     cell's ``stored`` worst environments); returns its cells' frames and cells."""
     rng = np.random.default_rng(seed)
     (root / "cells").mkdir(parents=True)

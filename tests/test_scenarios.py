@@ -1,4 +1,4 @@
-"""Scenario files, validation, the paper's scenario and random scenarios (issue 4)."""
+"""Scenario files, validation, the paper's scenario and random scenarios (docs/model.md §3)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,34 @@ import numpy as np
 import pytest
 
 from mmpt_jax.planner.params import Dims, Params
-from mmpt_jax.sim import scenarios as S
+from mmpt_jax.sim.random_scenarios import (
+    KEEP_CLEAR_LENGTH,
+    KEEP_CLEAR_MARGIN,
+    PATH_MARGIN,
+    keep_clear,
+    path_prefix,
+    polyline_distance,
+    random_scenario,
+)
+from mmpt_jax.sim.scenario import (
+    Scenario,
+    StaticObstacle,
+    geometry,
+    get_scenario,
+    load_scenario,
+    parse_scenario,
+    scenario_params,
+    start_pose,
+    validate,
+)
+from mmpt_jax.sim.scenario_arrays import batch_arrays, dims_for, to_arrays
+from mmpt_jax.sim.tomlcheck import ScenarioError
 
 HERE = Path(__file__).parent / "scenarios"
 GOOD = sorted(HERE.glob("*.toml"))
 BAD = sorted((HERE / "bad").glob("*.toml"))
 
-ISSUE_EXAMPLE = """\
+FORMAT_EXAMPLE = """\
 name = "narrow-gap"      # optional
 steps = 600              # optional; dt = 0.1 and seed = 0 likewise
 [system]
@@ -27,7 +48,7 @@ start = [0.0, 0.0]                # optional: DVB centroid; default d_des behind
 [target]
 waypoints = [[3.0, 0.0], [20.0, 0.0], [20.0, 15.0]]
 speed = 0.4
-[planner]                         # optional overrides of any SPEC default, by its documented name
+[planner]                         # optional overrides of any default (docs/model.md), by name
 horizon = 12
 [[static_obstacles]]
 center = [10.0, 2.5]
@@ -62,13 +83,13 @@ def _with(**changes) -> dict:
 # --- files ----------------------------------------------------------------------
 
 
-def test_issue_example_loads(tmp_path):
+def test_format_example_loads(tmp_path):
     f = tmp_path / "narrow.toml"
-    f.write_text(ISSUE_EXAMPLE)
-    sc = S.load_scenario(f)
+    f.write_text(FORMAT_EXAMPLE)
+    sc = load_scenario(f)
     assert sc.name == "narrow-gap" and sc.steps == 600 and sc.robots == 6
     assert sc.start == (0.0, 0.0) and sc.planner == {"horizon": 12}
-    assert sc.static_obstacles[0] == S.StaticObstacle((10.0, 2.5), 0.6)
+    assert sc.static_obstacles[0] == StaticObstacle((10.0, 2.5), 0.6)
     assert sc.dynamic_obstacles[0].motion == "random_walk"
     assert sc.dynamic_obstacles[0].heading_noise == pytest.approx(0.3)
     assert sc.phi_max_effective == pytest.approx(2 * math.pi / 5)
@@ -76,19 +97,19 @@ def test_issue_example_loads(tmp_path):
 
 @pytest.mark.parametrize("path", GOOD, ids=lambda p: p.stem)
 def test_shipped_scenarios_load(path):
-    sc = S.load_scenario(path)
+    sc = load_scenario(path)
     assert sc.name == path.stem
-    init = S.to_arrays(sc)
+    init = to_arrays(sc)
     assert init.params.dims.k_max == sc.robots
     assert int(init.env.robot_mask.sum()) == sc.robots
     assert int(init.env.static_mask.sum()) == len(sc.static_obstacles)
     assert int(init.world.dyn_mask.sum()) == len(sc.dynamic_obstacles)
 
 
-def test_shipped_scenarios_cover_the_issue_list():
+def test_shipped_scenarios_cover_the_named_set():
     names = {p.stem for p in GOOD}
     assert {"corridor", "slalom", "crowd", "team4", "team8"} <= names
-    teams = [S.load_scenario(HERE / f"{n}.toml") for n in ("team4", "team8")]
+    teams = [load_scenario(HERE / f"{n}.toml") for n in ("team4", "team8")]
     assert {sc.robots for sc in teams} == {4, 8}
     assert all(sc.payload_size[:2] != (3.0, 3.0) for sc in teams)
 
@@ -101,8 +122,8 @@ def _expected(path: Path) -> str:
 
 @pytest.mark.parametrize("path", BAD, ids=lambda p: p.stem)
 def test_bad_files_refused_with_one_line_naming_the_key(path):
-    with pytest.raises(S.ScenarioError) as err:
-        S.load_scenario(path)
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
     msg = str(err.value)
     assert "\n" not in msg
     assert msg.startswith(str(path))
@@ -110,8 +131,8 @@ def test_bad_files_refused_with_one_line_naming_the_key(path):
 
 
 def test_missing_file_is_a_scenario_error(tmp_path):
-    with pytest.raises(S.ScenarioError, match="scenario file not found"):
-        S.load_scenario(tmp_path / "nope.toml")
+    with pytest.raises(ScenarioError, match="scenario file not found"):
+        load_scenario(tmp_path / "nope.toml")
 
 
 # --- validation of documents ----------------------------------------------------------------
@@ -222,29 +243,29 @@ BAD_DOCS = [
 
 @pytest.mark.parametrize(("doc", "expect"), BAD_DOCS, ids=[e for _, e in BAD_DOCS])
 def test_bad_documents(doc, expect):
-    with pytest.raises(S.ScenarioError) as err:
-        S.validate(S.parse_scenario(doc))
+    with pytest.raises(ScenarioError) as err:
+        validate(parse_scenario(doc))
     assert "\n" not in str(err.value)
     assert str(err.value).startswith(expect), str(err.value)
 
 
 def test_default_start_is_d_des_behind_the_first_waypoint():
-    sc = S.validate(S.parse_scenario(_with(target__waypoints=[[3.0, 1.0], [3.0, 9.0]])))
-    g = S.geometry(sc)
-    x0, psi0 = S.start_pose(sc)
+    sc = validate(parse_scenario(_with(target__waypoints=[[3.0, 1.0], [3.0, 9.0]])))
+    g = geometry(sc)
+    x0, psi0 = start_pose(sc)
     np.testing.assert_allclose(x0, [3.0, 1.0 - g.d_des])
     assert psi0 == pytest.approx(math.pi / 2)
     assert g.d_des == pytest.approx(0.5 * math.hypot(3, 3) + 0.3 + 1.8 + 0.5)
 
 
 def test_phi_max_reduced_for_a_wide_payload_and_reported():
-    sc = S.validate(S.parse_scenario(_with(system__payload_size=[3.0, 4.0, 0.1])))
+    sc = validate(parse_scenario(_with(system__payload_size=[3.0, 4.0, 0.1])))
     phi = sc.phi_max_effective
     assert phi < 2 * math.pi / 5 and sc.notes and "phi_max reduced" in sc.notes[0]
     # the binding constraint: the underside just clears the base tops + margin
     low = 1.8 - 2.0 * math.sin(phi) - 0.05 * math.cos(phi)
     assert low == pytest.approx(0.2 + 0.1, abs=1e-6)
-    init = S.to_arrays(sc)
+    init = to_arrays(sc)
     assert float(init.params.phi_max) == pytest.approx(phi, rel=1e-6)
 
 
@@ -252,13 +273,11 @@ def test_geometry_matches_the_system_module():
     from mmpt_jax.planner import system  # a core module: it imports or the test fails
 
     make_system = jax.jit(system.make_system)
-    wide = S.validate(S.parse_scenario(_with(system__payload_size=[3.0, 4.0, 0.1])))
-    for sc in [S.load_scenario(HERE / f"{n}.toml") for n in ("corridor", "team4", "team8")] + [
-        wide
-    ]:
-        init = S.to_arrays(sc, Dims(k_max=8, n_static=10, n_dynamic=2))  # one program
+    wide = validate(parse_scenario(_with(system__payload_size=[3.0, 4.0, 0.1])))
+    for sc in [load_scenario(HERE / f"{n}.toml") for n in ("corridor", "team4", "team8")] + [wide]:
+        init = to_arrays(sc, Dims(k_max=8, n_static=10, n_dynamic=2))  # one program
         sys = make_system(init.params, init.env.robot_mask)
-        g = S.geometry(sc)
+        g = geometry(sc)
         for name in ("w_min", "r_min", "r_max", "d_des"):
             assert float(getattr(sys, name)) == pytest.approx(getattr(g, name), abs=1e-4), name
 
@@ -267,7 +286,7 @@ def test_geometry_matches_the_system_module():
 
 
 def test_paper_scenario():
-    sc = S.get_scenario("paper")
+    sc = get_scenario("paper")
     assert sc.robots == 6 and sc.payload_size == (3.0, 3.0, 0.1)
     assert len(sc.static_obstacles) == 3 and len(sc.dynamic_obstacles) == 4
     assert all(o.motion == "random_walk" for o in sc.dynamic_obstacles)
@@ -285,73 +304,73 @@ def test_paper_scenario():
     # and the time is enough to walk the path
     length = np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1))
     assert sc.steps * sc.dt > length / sc.speed
-    init = S.to_arrays(sc)
-    x0, _ = S.start_pose(sc)
+    init = to_arrays(sc)
+    x0, _ = start_pose(sc)
     np.testing.assert_allclose(init.x_B0, x0, atol=1e-6)
     np.testing.assert_allclose(
-        np.linalg.norm(init.env.target - init.x_B0), S.geometry(sc).d_des, atol=1e-5
+        np.linalg.norm(init.env.target - init.x_B0), geometry(sc).d_des, atol=1e-5
     )
 
 
 # --- random scenarios --------------------------------------------------------------------
 
 
-def _keep_clear_ok(sc: S.Scenario) -> None:
-    g, p = S.geometry(sc), S.scenario_params(sc)
-    corridor, path = S.keep_clear(sc, g, p)
+def _keep_clear_ok(sc: Scenario) -> None:
+    g, p = geometry(sc), scenario_params(sc)
+    corridor, path = keep_clear(sc, g, p)
     for o in sc.static_obstacles:
         c = np.asarray(o.center)
-        assert S._polyline_distance(corridor, c) >= g.r_max + o.radius + S.KEEP_CLEAR_MARGIN - 1e-9
-        assert S._polyline_distance(path, c) >= p.target_radius + o.radius + S.PATH_MARGIN - 1e-9
+        assert polyline_distance(corridor, c) >= g.r_max + o.radius + KEEP_CLEAR_MARGIN - 1e-9
+        assert polyline_distance(path, c) >= p.target_radius + o.radius + PATH_MARGIN - 1e-9
     for o in sc.dynamic_obstacles:
         c = np.asarray(o.position)
-        assert S._polyline_distance(corridor, c) >= g.r_max + o.radius + S.KEEP_CLEAR_MARGIN - 1e-9
+        assert polyline_distance(corridor, c) >= g.r_max + o.radius + KEEP_CLEAR_MARGIN - 1e-9
         assert np.hypot(*o.velocity) == pytest.approx(0.6)
     ws = p.workspace
     assert all(max(map(abs, o.center)) <= ws for o in sc.static_obstacles)
 
 
 def test_random_scenarios_keep_clear_on_many_seeds():
-    base = S.get_scenario("paper")
+    base = get_scenario("paper")
     counts = []
     for seed in range(40):
-        sc = S.random_scenario(seed, base, static_density=3.0, dynamic_count=6, dynamic_speed=0.6)
+        sc = random_scenario(seed, base, static_density=3.0, dynamic_count=6, dynamic_speed=0.6)
         _keep_clear_ok(sc)
         counts.append(len(sc.static_obstacles))
         assert sc.phi_max_effective is not None and sc.seed == seed
     assert np.mean(counts) > 10  # the keep-clear rules do not empty the map
-    x0, _ = S.start_pose(base)
-    corridor = np.asarray(S.path_prefix(np.asarray(base.waypoints), S.KEEP_CLEAR_LENGTH))
-    assert np.linalg.norm(corridor[-1] - corridor[0]) == pytest.approx(S.KEEP_CLEAR_LENGTH)
+    x0, _ = start_pose(base)
+    corridor = np.asarray(path_prefix(np.asarray(base.waypoints), KEEP_CLEAR_LENGTH))
+    assert np.linalg.norm(corridor[-1] - corridor[0]) == pytest.approx(KEEP_CLEAR_LENGTH)
 
 
 def test_random_scenario_is_reproducible_and_accepts_keys():
-    base = S.get_scenario("paper")
-    a = S.random_scenario(5, base, 2.0, 4, 0.5)
-    assert a == S.random_scenario(5, base, 2.0, 4, 0.5)
-    assert a != S.random_scenario(6, base, 2.0, 4, 0.5)
+    base = get_scenario("paper")
+    a = random_scenario(5, base, 2.0, 4, 0.5)
+    assert a == random_scenario(5, base, 2.0, 4, 0.5)
+    assert a != random_scenario(6, base, 2.0, 4, 0.5)
     k = jax.random.key(11)
-    assert S.random_scenario(k, base, 2.0, 4, 0.5) == S.random_scenario(k, base, 2.0, 4, 0.5)
-    assert S.random_scenario(jax.random.PRNGKey(11), base, 2.0, 4, 0.5).robots == 6
+    assert random_scenario(k, base, 2.0, 4, 0.5) == random_scenario(k, base, 2.0, 4, 0.5)
+    assert random_scenario(jax.random.PRNGKey(11), base, 2.0, 4, 0.5).robots == 6
 
 
 def test_random_scenario_density_and_robots():
-    base = S.get_scenario("paper")
-    sparse = S.random_scenario(1, base, 0.5, 0, 0.5)
-    dense = S.random_scenario(1, base, 4.0, 0, 0.5, robots=4)
+    base = get_scenario("paper")
+    sparse = random_scenario(1, base, 0.5, 0, 0.5)
+    dense = random_scenario(1, base, 4.0, 0, 0.5, robots=4)
     assert len(sparse.static_obstacles) < len(dense.static_obstacles)
     assert dense.robots == 4 and not dense.dynamic_obstacles
-    assert S.random_scenario(1, base, 0.0, 0, 0.5).static_obstacles == ()
+    assert random_scenario(1, base, 0.0, 0, 0.5).static_obstacles == ()
 
 
 # --- arrays and batches ---------------------------------------------------------------------
 
 
 def test_dims_for_and_batch_arrays_mix_robot_counts():
-    scs = [S.load_scenario(HERE / f"{n}.toml") for n in ("team4", "team8", "corridor")]
-    dims = S.dims_for(scs)
+    scs = [load_scenario(HERE / f"{n}.toml") for n in ("team4", "team8", "corridor")]
+    dims = dims_for(scs)
     assert (dims.k_max, dims.n_static, dims.n_dynamic) == (8, 10, 2)
-    batch = S.batch_arrays(scs)
+    batch = batch_arrays(scs)
     assert batch.env.robot_mask.shape == (3, 8)
     np.testing.assert_array_equal(batch.env.robot_mask.sum(1), [4, 8, 6])
     assert batch.world.waypoints.shape == (3, 3, 2)
@@ -363,16 +382,16 @@ def test_dims_for_and_batch_arrays_mix_robot_counts():
 
 
 def test_dims_for_refuses_disagreeing_horizons():
-    a = S.validate(S.parse_scenario(MINIMAL))
-    b = S.validate(S.parse_scenario(_with(planner__horizon=8)))
-    with pytest.raises(S.ScenarioError, match="planner.horizon: scenarios batched together"):
-        S.dims_for([a, b])
-    assert S.dims_for([b]).horizon == 8
+    a = validate(parse_scenario(MINIMAL))
+    b = validate(parse_scenario(_with(planner__horizon=8)))
+    with pytest.raises(ScenarioError, match="planner.horizon: scenarios batched together"):
+        dims_for([a, b])
+    assert dims_for([b]).horizon == 8
 
 
 def test_to_arrays_params_and_world():
-    sc = S.validate(S.parse_scenario(_with(planner__F_max=2.0, planner__horizon=10, dt=0.05)))
-    init = S.to_arrays(sc)
+    sc = validate(parse_scenario(_with(planner__F_max=2.0, planner__horizon=10, dt=0.05)))
+    init = to_arrays(sc)
     assert init.params.dims.horizon == 10 and float(init.params.F_max) == 2.0
     assert float(init.params.dt) == pytest.approx(0.05)
     assert set(Params.names()) == {f for f in init.params.__dataclass_fields__ if f != "dims"}

@@ -19,7 +19,12 @@ import pytest
 
 from mmpt_jax import cli
 from mmpt_jax.common import atomic
-from mmpt_jax.experiments.sweep import run as sweep
+from mmpt_jax.experiments.sweep import cells as sweep_cells
+from mmpt_jax.experiments.sweep import execute, ray_executor, report_data, spec
+from mmpt_jax.experiments.sweep import run as sweep_run
+from mmpt_jax.sim import metrics
+from mmpt_jax.sim.scenario_arrays import batch_arrays
+from mmpt_jax.sim.tomlcheck import SEED_STRIDE, ScenarioError
 
 # Every cell is padded to 6 robots, 4 static obstacles (density 0.5 on the
 # paper's area) and 5 dynamic ones, with short horizons, few solver iterations
@@ -116,27 +121,27 @@ def test_missing_file_and_missing_base(tmp_path, capsys):
 
 
 def test_folder_of_another_sweep_is_refused(tmp_path, capsys):
-    a = sweep.load(write(tmp_path, TINY))
-    b = sweep.load(write(tmp_path, TINY.replace("seed = 5", "seed = 6"), "b.toml"))
+    a = spec.load(write(tmp_path, TINY))
+    b = spec.load(write(tmp_path, TINY.replace("seed = 5", "seed = 6"), "b.toml"))
     out = tmp_path / "out"
-    sweep.prepare_out(out, a, resume=False)
+    sweep_run.prepare_out(out, a, resume=False)
     (out / "sweep.json").write_text(json.dumps({"hash": a.digest()}))
-    sweep.prepare_out(out, a, resume=True)  # the same sweep: fine
-    with pytest.raises(sweep.SweepError, match="holds a different sweep"):
-        sweep.prepare_out(out, b, resume=True)
+    sweep_run.prepare_out(out, a, resume=True)  # the same sweep: fine
+    with pytest.raises(spec.SweepError, match="holds a different sweep"):
+        sweep_run.prepare_out(out, b, resume=True)
 
 
 def test_report_baseline_is_stored_outside_the_hash(tmp_path):
     """``[report] baseline`` reaches sweep.json (for mmpt report) but not the
     hash: choosing another baseline changes no result."""
     body = HEAD + "[grid]\nrobots = [2, 4]\n"
-    plain = sweep.load(write(tmp_path, body))
+    plain = spec.load(write(tmp_path, body))
     (tmp_path / "b").mkdir()
-    chosen = sweep.load(write(tmp_path / "b", body + '[report]\nbaseline = "c001"\n'))
+    chosen = spec.load(write(tmp_path / "b", body + '[report]\nbaseline = "c001"\n'))
     assert chosen.report == {"baseline": "c001"} and plain.report == {}
     assert chosen.digest() == plain.digest()
-    assert sweep.sweep_json(chosen, {})["report"] == {"baseline": "c001"}
-    assert "report" not in sweep.sweep_json(plain, {})
+    assert spec.sweep_json(chosen, {})["report"] == {"baseline": "c001"}
+    assert "report" not in spec.sweep_json(plain, {})
 
 
 def test_variants_set_each_cells_planner(tmp_path):
@@ -146,15 +151,15 @@ def test_variants_set_each_cells_planner(tmp_path):
         HEAD + "[variants]\nbase = {}\nflat = {field_filter = 0.0, k_ang = 0.0}\n"
         '[grid]\nvariant = ["base", "flat"]\n'
     )
-    sw = sweep.load(write(tmp_path, body))
+    sw = spec.load(write(tmp_path, body))
     cells = sw.cells()
     assert [c["values"] for c in cells] == [{"variant": "base"}, {"variant": "flat"}]
-    a, b = (sweep.cell_base(sw, c["values"]) for c in cells)
+    a, b = (spec.cell_base(sw, c["values"]) for c in cells)
     assert "field_filter" not in a.planner and b.planner["field_filter"] == 0.0
     assert b.planner["k_ang"] == 0.0
-    ea, eb = (sweep.environment(sw, c["values"], 1) for c in cells)
+    ea, eb = (spec.environment(sw, c["values"], 1) for c in cells)
     assert ea.static_obstacles == eb.static_obstacles and ea.seed == eb.seed
-    other = sweep.load(write(tmp_path, body.replace("k_ang = 0.0", "k_ang = 0.1"), "o.toml"))
+    other = spec.load(write(tmp_path, body.replace("k_ang = 0.0", "k_ang = 0.1"), "o.toml"))
     assert other.digest() != sw.digest()
 
 
@@ -162,7 +167,7 @@ def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
     text = TINY.replace(
         "robots = [2, 6]\nk_s = [0.05, 0.1]", "robots = [2, 4]\nstatic_density = [0.0, 2.0]"
     )
-    sw = sweep.load(write(tmp_path, text))
+    sw = spec.load(write(tmp_path, text))
     cells = sw.cells()
     assert [c["label"] for c in cells] == [
         "robots=2,static_density=0",
@@ -170,15 +175,15 @@ def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
         "robots=4,static_density=0",
         "robots=4,static_density=2",
     ]
-    a = sweep.environment(sw, cells[1]["values"], 3)
-    b = sweep.environment(sw, cells[3]["values"], 3)
-    assert a.seed == b.seed == 5 * sweep.SEED_STRIDE + 3
+    a = spec.environment(sw, cells[1]["values"], 3)
+    b = spec.environment(sw, cells[3]["values"], 3)
+    assert a.seed == b.seed == 5 * SEED_STRIDE + 3
     assert (a.robots, b.robots) == (2, 4)
-    assert not sweep.environment(sw, cells[0]["values"], 3).static_obstacles
+    assert not spec.environment(sw, cells[0]["values"], 3).static_obstacles
     assert len(a.static_obstacles) > 0
     # a longer payload for more robots (1 m per column, never below the paper's 3 m)
-    assert sweep.cell_base(sw, {"robots": 8}).payload_size[0] == 4.0
-    assert sweep.cell_base(sw, {"robots": 2}).payload_size[0] == 3.0
+    assert spec.cell_base(sw, {"robots": 8}).payload_size[0] == 4.0
+    assert spec.cell_base(sw, {"robots": 2}).payload_size[0] == 3.0
 
 
 # --- the per-environment table ------------------------------------------------------------
@@ -186,11 +191,9 @@ def test_cells_are_the_grid_and_environments_are_paired(tmp_path):
 
 def test_cell_table_counts_by_hand(tmp_path):
     """Success, collision and solver-health columns from hand-made metrics."""
-    from mmpt_jax.sim import metrics, scenarios
-
-    sw = sweep.load(write(tmp_path, TINY))
-    scs = [sweep.environment(sw, {"robots": 3}, e) for e in range(2)]
-    init = sweep._shared_params(scenarios.batch_arrays(scs, sweep.cell_dims(scs, None)))
+    sw = spec.load(write(tmp_path, TINY))
+    scs = [spec.environment(sw, {"robots": 3}, e) for e in range(2)]
+    init = execute.unbatch_shared_params(batch_arrays(scs, spec.cell_dims(scs, None)))
     B, T, K = 2, 3, 3
     ones = np.ones((B, T), np.float32)
     fields = {k: ones.copy() for k in metrics.CLEARANCE_KEYS}
@@ -226,7 +229,7 @@ def test_cell_table_counts_by_hand(tmp_path):
         robot_mask=np.ones((B, T, K), bool),
         finite=np.ones((B, T), bool),
     )
-    cols = sweep.cell_table({"metrics": m}, scs, init)
+    cols = execute.cell_table({"metrics": m}, scs, init)
     assert list(cols["collisions.arm_arm"]) == [0, 1]
     assert list(cols["collided"]) == [0, 1]
     assert list(cols["success"]) == [0, 0]  # env 0 lost the target, env 1 collided
@@ -241,7 +244,7 @@ def test_cell_table_counts_by_hand(tmp_path):
     assert cols["dvb.prim_res_p50"][0] == pytest.approx(2e-6)
     assert cols["phi_limit"][0] == pytest.approx(scs[0].phi_max_effective)
     assert cols["r_min"][0] < cols["r_max"][0]
-    order = sweep.worst_envs(cols)
+    order = sweep_cells.worst_envs(cols)
     assert list(order) == [1, 0]
 
 
@@ -477,10 +480,8 @@ def test_ray_retries_a_dead_worker_and_records_a_failing_cell(tmp_path):
     is recorded in cells/<id>.error.json and, with ``keep_going``, the others
     finish; without retries the dead worker's cell is recorded too."""
     ray = pytest.importorskip("ray")
-    from mmpt_jax.experiments.sweep import ray_executor as sweep_ray
-
     path = write(tmp_path, HEAD + "[grid]\nrobots = [2, 4, 6, 8]\n")
-    sw = sweep.load(path)
+    sw = spec.load(path)
 
     def flaky(sw_, cell, padding, timing, devices, scratch):
         if cell["id"] == "c001":
@@ -497,9 +498,9 @@ def test_ray_retries_a_dead_worker_and_records_a_failing_cell(tmp_path):
     try:
         for retries, out in ((1, tmp_path / "retried"), (0, tmp_path / "not_retried")):
             done, failed = [], {}
-            sweep_ray.run_cells(
+            ray_executor.run_cells(
                 sw, sw.cells(), {}, out, timing=False, devices=1, cache_dir=str(out.parent),
-                options=sweep_ray.RayOptions(retries=retries), keep_going=True,
+                options=ray_executor.RayOptions(retries=retries), keep_going=True,
                 finished=lambda m, done=done: done.append(m["id"]),
                 failed=lambda c, e, failed=failed: failed.setdefault(c["id"], e), task=flaky,
             )  # fmt: skip
@@ -508,11 +509,11 @@ def test_ray_retries_a_dead_worker_and_records_a_failing_cell(tmp_path):
             assert isinstance(failed["c001"], RuntimeError) and "simulated" in str(failed["c001"])
             assert sorted(done) == sorted(set(CELLS) - set(failed))
             for c in done:
-                assert sweep.is_finished(out, c, sw.digest())
+                assert sweep_cells.is_finished(out, c, sw.digest())
         with pytest.raises(RuntimeError, match="simulated"):  # without keep_going
-            sweep_ray.run_cells(
+            ray_executor.run_cells(
                 sw, sw.cells()[:2], {}, tmp_path / "stop", timing=False, devices=1,
-                cache_dir=str(tmp_path), options=sweep_ray.RayOptions(), keep_going=False,
+                cache_dir=str(tmp_path), options=ray_executor.RayOptions(), keep_going=False,
                 finished=lambda m: None, failed=lambda c, e: None, task=flaky,
             )  # fmt: skip
     finally:
@@ -555,13 +556,13 @@ def test_keep_going_records_a_failing_cell_and_goes_on(tmp_path, monkeypatch, ca
     incomplete sweep; without it the error stops the sweep; a later run that
     finishes the cell removes its record."""
     path = write(tmp_path, HEAD + "[grid]\nrobots = [2, 4, 6]\n")
-    sw = sweep.load(path)
+    sw = spec.load(path)
     out = tmp_path / "out"
 
     def fake(sw_, cell, scs, padding, runner, out_, progress=None, timing=True, phase=None):
         if cell["id"] == "c001" and fail["now"]:
             raise RuntimeError("XLA ran out of memory (simulated)")
-        csv, npz, meta = sweep.cell_files(out_, cell["id"])
+        csv, npz, meta = sweep_cells.cell_files(out_, cell["id"])
         csv.parent.mkdir(parents=True, exist_ok=True)
         csv.write_text("env,seed\n")
         npz.write_bytes(b"")
@@ -570,22 +571,20 @@ def test_keep_going_records_a_failing_cell_and_goes_on(tmp_path, monkeypatch, ca
                 "success_rate": 1.0, "env_steps_per_s": 0.0}  # fmt: skip
 
     fail = {"now": True}
-    monkeypatch.setattr(sweep, "run_cell", fake)
-    from mmpt_jax.experiments.sweep import report_data
-
+    monkeypatch.setattr(execute, "run_cell", fake)
     monkeypatch.setattr(report_data, "write_tidy", lambda out_: None)
     with pytest.raises(RuntimeError, match="simulated"):
-        sweep.run(sw, out, timing=False)
-    metas, written, failed = sweep.run(sw, out, timing=False, keep_going=True)
+        sweep_run.run(sw, out, timing=False)
+    metas, written, failed = sweep_run.run(sw, out, timing=False, keep_going=True)
     assert failed == ["c001"] and [m["id"] for m in metas] == ["c000", "c002"] and written == []
-    record = json.loads(sweep.error_path(out, "c001").read_text())
+    record = json.loads(sweep_cells.error_path(out, "c001").read_text())
     assert record["error"] == "RuntimeError: XLA ran out of memory (simulated)"
     assert "Traceback" in "".join(record["traceback"])
     assert "1 of 3 cells not finished" in capsys.readouterr().out
     fail["now"] = False
-    metas, _, failed = sweep.run(sw, out, resume=True, timing=False, build_report=False)
+    metas, _, failed = sweep_run.run(sw, out, resume=True, timing=False, build_report=False)
     assert failed == [] and [m["id"] for m in metas] == ["c001"]
-    assert not sweep.error_path(out, "c001").exists()
+    assert not sweep_cells.error_path(out, "c001").exists()
 
 
 def test_replay_reproduces_the_stored_environment(tiny, tmp_path, capsys):
@@ -647,11 +646,11 @@ def test_replay_of_a_damaged_folder_is_one_line(tiny, tmp_path, capsys, damage):
 def test_params_file_reaches_every_cell_and_the_hash(tmp_path):
     path = write(tmp_path, TINY)
     params = write(tmp_path, "[planner]\nk_e = 0.02\nk_s = 0.3\n", "p.toml")
-    plain, tuned = sweep.load(path), sweep.load(path, str(params))
+    plain, tuned = spec.load(path), spec.load(path, str(params))
     assert tuned.digest() != plain.digest()
     for cell in tuned.cells():  # the file's values, but the grid's k_s in each cell
-        planner = sweep.environment(tuned, cell["values"], 0).planner
+        planner = spec.environment(tuned, cell["values"], 0).planner
         assert planner["k_e"] == 0.02 and planner["k_s"] == cell["values"]["k_s"]
     bad = write(tmp_path, "[planner]\nk_s = -1.0\n", "bad.toml")
-    with pytest.raises(sweep.ScenarioError, match="planner.k_s: must be in \\[0, 10\\]"):
-        sweep.load(path, str(bad))
+    with pytest.raises(ScenarioError, match="planner.k_s: must be in \\[0, 10\\]"):
+        spec.load(path, str(bad))

@@ -18,10 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpt_jax.experiments.tune import loss as tune_grad
-from mmpt_jax.experiments.tune import run as tune
+from mmpt_jax.experiments.tune import config as tune_config
+from mmpt_jax.experiments.tune import loss as tune_loss
+from mmpt_jax.experiments.tune import report as tune_report
+from mmpt_jax.experiments.tune import run as tune_run
+from mmpt_jax.experiments.tune import training as tune_training
 from mmpt_jax.planner.params import Params
-from mmpt_jax.sim import metrics, paramfile, scenarios
+from mmpt_jax.sim import metrics, paramfile, scenario
 
 SMALL = Path(__file__).parent / "tune_small.toml"
 GOOD = """
@@ -60,27 +63,27 @@ def test_bad_configs_are_one_line_and_exit_2(case, tmp_path, capsys):
     text, expected = BAD[case]
     path = tmp_path / f"{case}.toml"
     path.write_text(text)
-    assert tune.main([str(path)]) == 2
+    assert tune_run.main([str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     assert expected in err and str(path) in err
 
 
 def test_missing_config_file(tmp_path, capsys):
-    assert tune.main([str(tmp_path / "none.toml")]) == 2
+    assert tune_run.main([str(tmp_path / "none.toml")]) == 2
     assert "config file not found" in capsys.readouterr().err
 
 
 def test_good_config_parses():
-    cfg = tune.parse_config(tomllib.loads(GOOD), "good")
+    cfg = tune_config.parse_config(tomllib.loads(GOOD), "good")
     assert cfg.parameters == ("dvb_w_u", "k_s") and cfg.counts["test"] == 64
 
 
 @pytest.mark.parametrize(
-    "names", [tune_grad.TUNABLE, ("k_s",), ("k_e",), ("kappa", "delta", "form_w_u")]
+    "names", [tune_loss.TUNABLE, ("k_s",), ("k_e",), ("kappa", "delta", "form_w_u")]
 )
 def test_parameterisation_keeps_constraints(names):
-    space = tune_grad.Space(tuple(names))
+    space = tune_loss.Space(tuple(names))
     p = Params()
     theta0 = space.initial(p)
     back = space.values(theta0, p)
@@ -92,7 +95,7 @@ def test_parameterisation_keeps_constraints(names):
         q = space.apply(theta, p)
         assert float(q.k_s) > float(q.k_e) > 0.0
         assert 0.0 < float(q.kappa) < 1.0
-        for n in set(names) & set(tune_grad.POSITIVE):
+        for n in set(names) & set(tune_loss.POSITIVE):
             assert float(getattr(q, n)) > 0.0
 
 
@@ -105,9 +108,9 @@ def _metrics(**kw) -> metrics.Metrics:
 
 
 def test_target_lost_term_hand_values_and_gradient():
-    w = tune_grad.LossWeights(softness=0.05, lost_slack=0.5, target_lost=5.0)
+    w = tune_loss.LossWeights(softness=0.05, lost_slack=0.5, target_lost=5.0)
     d_des = 3.0  # the hinge's edge: 3 + LOST_MARGIN (1) - 0.5 = 3.5 m
-    f = lambda d: tune_grad.lost_term(jnp.float32(d), d_des, w)
+    f = lambda d: tune_loss.lost_term(jnp.float32(d), d_des, w)
     assert float(f(3.5)) == pytest.approx(0.05 * np.log(2.0), rel=1e-5)
     assert float(f(4.0)) == pytest.approx(0.05 * (10.0 + np.log1p(np.exp(-10.0))), rel=1e-5)
     assert float(f(3.0)) == pytest.approx(0.05 * np.log1p(np.exp(-10.0)), rel=1e-3)
@@ -115,26 +118,26 @@ def test_target_lost_term_hand_values_and_gradient():
     assert float(jax.grad(f)(5.0)) == pytest.approx(1.0, rel=1e-5)
     # ... and it is in the loss, with its weight: 4 m from the target, tracking 1 m
     near, far = _metrics(target_distance=jnp.float32(3.0)), _metrics(target_distance=4.0)
-    terms = tune_grad.step_terms(far, w, d_des)
-    assert "target_lost" in tune_grad.TERMS and float(terms["target_lost"]) == float(f(4.0))
-    diff = tune_grad.step_loss(far, w, d_des) - tune_grad.step_loss(near, w, d_des)
+    terms = tune_loss.step_terms(far, w, d_des)
+    assert "target_lost" in tune_loss.TERMS and float(terms["target_lost"]) == float(f(4.0))
+    diff = tune_loss.step_loss(far, w, d_des) - tune_loss.step_loss(near, w, d_des)
     assert float(diff) == pytest.approx(5.0 * (float(f(4.0)) - float(f(3.0))), rel=1e-5)
-    off = tune_grad.LossWeights(target_lost=0.0)
-    assert float(tune_grad.step_loss(far, off, d_des)) == pytest.approx(0.0, abs=1e-9)
-    g = jax.grad(lambda d: tune_grad.step_loss(_metrics(target_distance=d), w, d_des))(4.0)
+    off = tune_loss.LossWeights(target_lost=0.0)
+    assert float(tune_loss.step_loss(far, off, d_des)) == pytest.approx(0.0, abs=1e-9)
+    g = jax.grad(lambda d: tune_loss.step_loss(_metrics(target_distance=d), w, d_des))(4.0)
     assert float(g) == pytest.approx(5.0 * float(jax.grad(f)(4.0)), rel=1e-5)
 
 
 def _small_problem(tmp):
-    """tune.build of tests/tune_small.toml, with its gradient program (over a
+    """training.build of tests/tune_small.toml, with its gradient program (over a
     minute of XLA compile and tracing) and its Runner programs compiled by one
     call each. An AHEAD setup: tests/conftest.py runs it in a process of its own while
     earlier modules' tests run."""
-    prob = tune.build(tune.load_config(SMALL))
+    prob = tune_training.build(tune_config.load_config(SMALL))
     theta = np.asarray(prob.space.initial(prob.params))
     rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
-    jax.block_until_ready(tune_grad.loss_and_grad(theta, *rest))
-    tune.evaluate(prob, "train", {}, prob.cfg.steps)
+    jax.block_until_ready(tune_loss.loss_and_grad(theta, *rest))
+    tune_training.evaluate(prob, "train", {}, prob.cfg.steps)
     return prob
 
 
@@ -150,7 +153,7 @@ def test_gradient_matches_central_differences(small):
     prob = small
     theta = np.asarray(prob.space.initial(prob.params))
     rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
-    f = lambda th: tune_grad.loss_and_grad(th, *rest)
+    f = lambda th: tune_loss.loss_and_grad(th, *rest)
     loss, grad = f(theta)
     grad = np.asarray(grad)
     assert np.isfinite(float(loss)) and np.all(np.isfinite(grad)) and np.any(grad != 0)
@@ -171,18 +174,18 @@ def test_training_loss_is_the_runner_loss(small):
     prob = small
     theta = prob.space.initial(prob.params)
     rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
-    loss, _ = tune_grad.loss_and_grad(theta, *rest)
-    ref = tune.evaluate(prob, "train", {}, prob.cfg.steps)["loss"]
+    loss, _ = tune_loss.loss_and_grad(theta, *rest)
+    ref = tune_training.evaluate(prob, "train", {}, prob.cfg.steps)["loss"]
     assert float(loss) == pytest.approx(float(np.mean(ref)), rel=1e-4, abs=1e-6)
 
 
 def test_tiny_end_to_end_run_writes_a_parameter_file(small, tmp_path, capsys):
     out = tmp_path / "tuned"
-    assert tune.main([str(SMALL), "--out", str(out), "--no-progress"]) == 0
+    assert tune_run.main([str(SMALL), "--out", str(out), "--no-progress"]) == 0
     assert "held-out loss" in capsys.readouterr().out
     values = paramfile.load(out / "params.toml")
     assert sorted(values) == sorted(small.cfg.parameters)
-    paramfile.apply(scenarios.paper_scenario(), values)  # --params accepts it
+    paramfile.apply(scenario.paper_scenario(), values)  # --params accepts it
     report = json.loads((out / "report.json").read_text())
     assert set(report["comparison"]) >= {"loss", "success", "collisions", "clearance"}
     assert len(report["test_per_environment"]["after"]["loss"]) == small.cfg.counts["test"]
@@ -197,34 +200,34 @@ def test_tiny_end_to_end_run_writes_a_parameter_file(small, tmp_path, capsys):
 def test_nan_clearance_surfaces_in_the_loss():
     """+inf (nothing near) costs nothing and has gradient 0; a NaN clearance is
     not replaced by a far distance: the loss is NaN."""
-    w, d_des = tune_grad.LossWeights(), 3.0
-    far = tune_grad.step_loss(_metrics(payload_dynamic=jnp.float32(jnp.inf)), w, d_des)
-    near = tune_grad.step_loss(_metrics(), w, d_des)
+    w, d_des = tune_loss.LossWeights(), 3.0
+    far = tune_loss.step_loss(_metrics(payload_dynamic=jnp.float32(jnp.inf)), w, d_des)
+    near = tune_loss.step_loss(_metrics(), w, d_des)
     assert float(far) == float(near)
-    g = jax.grad(lambda c: tune_grad.step_loss(_metrics(payload_dynamic=c), w, d_des))
+    g = jax.grad(lambda c: tune_loss.step_loss(_metrics(payload_dynamic=c), w, d_des))
     assert float(g(jnp.float32(jnp.inf))) == 0.0
     nan = _metrics(arm_arm=jnp.float32(jnp.nan))
-    assert np.isnan(float(tune_grad.step_terms(nan, w, d_des)["clearance"]))
-    assert np.isnan(float(tune_grad.step_loss(nan, w, d_des)))
+    assert np.isnan(float(tune_loss.step_terms(nan, w, d_des)["clearance"]))
+    assert np.isnan(float(tune_loss.step_loss(nan, w, d_des)))
 
 
 def test_held_out_success_counts_non_finite_steps():
-    from mmpt_jax.experiments.tune import report as tune_report
-
     steps = [_metrics(tracking_error=jnp.float32(0.1)) for _ in range(3)]
     env = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *steps)
     bad = dataclasses.replace(env, finite=jnp.asarray(env.finite, bool).at[1].set(False))
     good = dataclasses.replace(env, finite=jnp.ones(3, bool))
     m = jax.tree_util.tree_map(lambda *a: jnp.stack(a), good, bad)
-    out = tune_report.per_environment(m, tune_grad.LossWeights(), np.array([3.0, 3.0]))
+    out = tune_report.per_environment(m, tune_loss.LossWeights(), np.array([3.0, 3.0]))
     assert out["success"].tolist() == [1.0, 0.0]
 
 
 def _fake_problem():
-    cfg = tune.load_config(SMALL)
-    params = scenarios.scenario_params(cfg.base).as_arrays()
-    space = tune_grad.Space(cfg.parameters)
-    return tune.Problem(cfg, None, params, space, tune_grad.LossWeights(), None, None, None)
+    cfg = tune_config.load_config(SMALL)
+    params = scenario.scenario_params(cfg.base).as_arrays()
+    space = tune_loss.Space(cfg.parameters)
+    return tune_training.Problem(
+        cfg, None, params, space, tune_loss.LossWeights(), None, None, None
+    )
 
 
 def _fake_runs(monkeypatch, train_loss=0.5, val_loss=0.5, grad=0.0):
@@ -233,10 +236,10 @@ def _fake_runs(monkeypatch, train_loss=0.5, val_loss=0.5, grad=0.0):
 
     def evaluate(prob, split, overrides, steps):
         out = {"loss": np.full(2, val_loss), "collisions": np.zeros(2)}
-        return out | {f"term.{k}": np.zeros(2) for k in tune_grad.TERMS}
+        return out | {f"term.{k}": np.zeros(2) for k in tune_loss.TERMS}
 
-    monkeypatch.setattr(tune_grad, "loss_and_grad", loss_and_grad)
-    monkeypatch.setattr(tune, "evaluate", evaluate)
+    monkeypatch.setattr(tune_loss, "loss_and_grad", loss_and_grad)
+    monkeypatch.setattr(tune_training, "evaluate", evaluate)
 
 
 def test_training_stops_at_a_non_finite_loss_or_gradient(monkeypatch):
@@ -244,25 +247,25 @@ def test_training_stops_at_a_non_finite_loss_or_gradient(monkeypatch):
     same NaN again, so the run stops at once (no skipped step, no NaN update)."""
     prob = _fake_problem()
     _fake_runs(monkeypatch)
-    result = tune.train(prob, progress=False)  # finite: the loop runs to its end
+    result = tune_training.train(prob, progress=False)  # finite: the loop runs to its end
     assert len(result["history"]) == prob.cfg.iterations + 1
     assert result["nonfinite_steps"] == 0
     _fake_runs(monkeypatch, train_loss=float("nan"))
-    with pytest.raises(tune.NonFiniteLoss, match="training loss is nan at iteration 1"):
-        tune.train(prob, progress=False)
+    with pytest.raises(tune_training.NonFiniteLoss, match="training loss is nan at iteration 1"):
+        tune_training.train(prob, progress=False)
     _fake_runs(monkeypatch, grad=float("inf"))
-    with pytest.raises(tune.NonFiniteLoss, match=r"7 of 7 gradient entries not finite"):
-        tune.train(prob, progress=False)
+    with pytest.raises(tune_training.NonFiniteLoss, match=r"7 of 7 gradient entries not finite"):
+        tune_training.train(prob, progress=False)
     _fake_runs(monkeypatch, val_loss=float("nan"))
-    with pytest.raises(tune.NonFiniteLoss, match="validation loss is nan at iteration 0"):
-        tune.train(prob, progress=False)
+    with pytest.raises(tune_training.NonFiniteLoss, match="validation loss is nan at iteration 0"):
+        tune_training.train(prob, progress=False)
 
 
 def test_non_finite_loss_is_one_line_and_exit_2(monkeypatch, tmp_path, capsys):
     _fake_runs(monkeypatch, train_loss=float("nan"))
-    monkeypatch.setattr(tune, "build", lambda cfg: _fake_problem())
+    monkeypatch.setattr(tune_training, "build", lambda cfg: _fake_problem())
     out = tmp_path / "tuned"
-    assert tune.main([str(SMALL), "--out", str(out), "--no-progress"]) == 2
+    assert tune_run.main([str(SMALL), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mmpt tune: error: the training loss is nan")
     assert not out.exists() or not any(out.iterdir())  # nothing written

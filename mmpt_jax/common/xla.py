@@ -47,9 +47,11 @@ def _jaxlib_version() -> tuple[int, ...]:
 def backend_started() -> bool:
     """Whether JAX has started a backend (then XLA_FLAGS no longer matter)."""
     try:
+        # JAX has no public query; its bridge module's own one, imported lazily so
+        # that importing this module never imports JAX (it runs before the backend).
         from jax._src import xla_bridge
 
-        return bool(xla_bridge._backends)  # noqa: SLF001 - no public query exists
+        return bool(xla_bridge.backends_are_initialized())
     except Exception:  # pragma: no cover - JAX internals moved
         return True
 

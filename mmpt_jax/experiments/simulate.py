@@ -2,10 +2,10 @@
 in closed loop and write its summary, trajectory and pictures.
 
 Outputs in ``--out`` (default ``results/simulate/<name>``): ``summary.json``
-(docs/model.md §3 metrics; with ``--batch``, distributions over environments),
+(docs/model.md, "The closed loop" metrics; with ``--batch``, distributions over environments),
 ``trajectory.npz`` (every field of the executed state, world, metrics and,
 for a single run, the planner's record, flattened as ``group.field``) and the
-pictures of :mod:`mmpt_jax.viz.plots`. Every file is written atomically.
+pictures of :mod:`mmpt_jax.viz.pictures`. Every file is written atomically.
 
 The folder describes one run: ``--out`` must be a new or empty folder or one
 holding only these outputs (anything else, or an existing file, is refused
@@ -21,15 +21,22 @@ import json
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
+from tqdm import tqdm
 
 from mmpt_jax.common import clitext, outdir
 from mmpt_jax.common.atomic import atomic_path, write_text_atomic
 from mmpt_jax.common.devices import default_devices, use_host_devices
-from mmpt_jax.sim import tomlcheck
+from mmpt_jax.experiments.sweep.cells import replay_setup
+from mmpt_jax.experiments.sweep.spec import SweepError
+from mmpt_jax.planner import system
+from mmpt_jax.sim import metrics, paramfile, rollout, scenario, scenario_arrays, tomlcheck
+from mmpt_jax.sim.metrics import CLEARANCE_KEYS
 from mmpt_jax.sim.tomlcheck import int_argument
+from mmpt_jax.viz import pictures, rerun_export
 
-# Every file `mmpt simulate` writes (plots.plot_all's pictures and animation included).
+# Every file `mmpt simulate` writes (pictures.plot_all's pictures and animation included).
 OUTPUTS = (
     "summary.json",
     "trajectory.npz",
@@ -93,8 +100,6 @@ def parser() -> argparse.ArgumentParser:
 def variants(sc, count: int, seed: int, jitter: float):
     """``count`` variants of ``sc``: obstacles moved by up to ``jitter`` metres
     (a move that makes the scenario invalid is dropped), variant 0 unchanged."""
-    from mmpt_jax.sim import scenarios
-
     rng = np.random.default_rng(seed)
     out = [sc]
     for _ in range(count - 1):
@@ -108,8 +113,8 @@ def variants(sc, count: int, seed: int, jitter: float):
                 static_obstacles=v.static_obstacles[:i] + (moved,) + v.static_obstacles[i + 1 :]
             )
             try:
-                v = scenarios.validate(cand)
-            except scenarios.ScenarioError:
+                v = scenario.validate(cand)
+            except tomlcheck.ScenarioError:
                 pass
         dyn = tuple(
             dataclasses.replace(
@@ -118,8 +123,8 @@ def variants(sc, count: int, seed: int, jitter: float):
             for o in v.dynamic_obstacles
         )
         try:
-            v = scenarios.validate(v.replace(dynamic_obstacles=dyn))
-        except scenarios.ScenarioError:
+            v = scenario.validate(v.replace(dynamic_obstacles=dyn))
+        except tomlcheck.ScenarioError:
             pass
         out.append(v)
     return out
@@ -189,8 +194,6 @@ def summary_line(name: str, s: dict) -> str:
 
 def _replayed(args: argparse.Namespace):
     """(scenario, seed, dims, stored row) of ``--replay DIR CELL ENV``."""
-    from mmpt_jax.experiments.sweep import run as sweep
-
     clash = [
         flag
         for flag, used in (
@@ -204,22 +207,20 @@ def _replayed(args: argparse.Namespace):
     if clash:
         raise SimulateError(f"--replay takes its setting from the sweep; drop {', '.join(clash)}")
     try:
-        return sweep.replay_setup(*args.replay)
-    except (sweep.SweepError, sweep.ScenarioError) as e:
+        return replay_setup(*args.replay)
+    except (SweepError, tomlcheck.ScenarioError) as e:
         raise SimulateError(str(e)) from None
 
 
 def _scenario(args: argparse.Namespace):
     """(scenario, seed, dims, stored row) from the command line."""
-    from mmpt_jax.sim import paramfile, scenarios
-
     if args.replay:
         return _replayed(args)
     try:
-        sc = scenarios.get_scenario(args.scenario)
+        sc = scenario.get_scenario(args.scenario)
         if args.params:
             sc = paramfile.apply(sc, paramfile.load(args.params), args.params)
-    except scenarios.ScenarioError as e:
+    except tomlcheck.ScenarioError as e:
         raise SimulateError(str(e)) from None
     except FileNotFoundError:
         raise SimulateError(f"scenario file not found: {args.scenario}") from None
@@ -227,8 +228,6 @@ def _scenario(args: argparse.Namespace):
 
 
 def _stored_line(row: dict) -> str:
-    from mmpt_jax.sim.metrics import CLEARANCE_KEYS
-
     coll = ", ".join(f"{k}={int(row[f'collisions.{k}'])}" for k in CLEARANCE_KEYS)
     return (
         f"stored in the sweep: collisions {coll}; min clearance {row['min_clearance']:.3f} m; "
@@ -238,12 +237,6 @@ def _stored_line(row: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> dict:
-    import jax
-    from tqdm import tqdm
-
-    from mmpt_jax.planner import system
-    from mmpt_jax.sim import metrics, rollout, scenarios
-
     sc, seed, dims, stored = _scenario(args)
     steps = args.steps or sc.steps
     replay = args.replay is not None
@@ -254,7 +247,7 @@ def run(args: argparse.Namespace) -> dict:
     batched = args.batch > 1
     if batched:
         scs = variants(sc, args.batch, seed, args.jitter)
-        init = scenarios.batch_arrays(scs)
+        init = scenario_arrays.batch_arrays(scs)
         p0 = jax.tree_util.tree_map(lambda x: x[0], init.params)
         same = all(
             bool(np.all(np.asarray(x) == np.asarray(x)[0]))
@@ -263,7 +256,7 @@ def run(args: argparse.Namespace) -> dict:
         init = init._replace(params=p0) if same else init
         keys = jax.random.split(jax.random.key(seed), args.batch)
     else:
-        init = scenarios.to_arrays(sc, dims)
+        init = scenario_arrays.to_arrays(sc, dims)
         keys = jax.random.key(seed)
     runner = rollout.Runner(chunk=min(100, steps))
     with tqdm(total=steps, desc=f"{sc.name}", unit="step", file=sys.stderr) as bar:
@@ -292,18 +285,16 @@ def run(args: argparse.Namespace) -> dict:
     _save_npz(out / "trajectory.npz", arrays)
     written = [out / "summary.json", out / "trajectory.npz"]
     if not args.no_pictures or args.rerun:
-        sys0 = system.make_system(params0, env0.robot_mask)
+        system0 = system.make_system(params0, env0.robot_mask)
         if batched:  # pictures of environment 0 need its record: rerun it alone
-            init0 = scenarios.to_arrays(scs[0])
+            init0 = scenario_arrays.to_arrays(scs[0])
             single = rollout.Runner(chunk=min(100, steps)).run(init0, keys[0], steps, records=True)
     if not args.no_pictures:
-        from mmpt_jax.viz import plots
-
-        written += plots.plot_all(single, env0, params0, sys0, out, animate=not args.no_animation)
+        written += pictures.plot_all(
+            single, env0, params0, system0, out, animate=not args.no_animation
+        )
     if args.rerun:
-        from mmpt_jax.viz import rerun_export
-
-        rerun_export.write(single, env0, params0, sys0, args.rerun, name=sc.name)
+        rerun_export.write(single, env0, params0, system0, args.rerun, name=sc.name)
     outdir.remove_stale(out, OUTPUTS, keep=[p.name for p in written])
     print(summary_line(sc.name, summary))
     if stored is not None:

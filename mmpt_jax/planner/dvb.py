@@ -1,10 +1,12 @@
-"""The deformable virtual bounding box (paper §IV-A; docs/model.md).
+"""The deformable virtual bounding box (docs/model.md, "The DVB target" to "The DVB MPC").
 
 Legend: ``x_T`` target; ``x_Bd`` the DVB's desired centroid at distance
-``d_des`` from the target (§2.1, D1); ``f(n)`` the smoothed, clamped
-repulsive field at horizon step n (§2.2, a velocity, D5); ``w_B(n)`` and
-``r_B(n)`` the DVB width and half-diagonal over the horizon (§2.3); the MPC's
-decision ``u_B(0..H)`` and states ``x_B(1..H+1)`` (§2.4).
+``d_des`` from the target (docs/model.md, "The DVB target", D1); ``f(n)`` the smoothed, clamped
+repulsive field at horizon step n (docs/model.md, "Repulsive fields", a velocity, D5); ``w_B(n)``
+and
+``r_B(n)`` the DVB width and half-diagonal over the horizon (docs/model.md, "DVB deformation"); the
+MPC's
+decision ``u_B(0..H)`` and states ``x_B(1..H+1)`` (docs/model.md, "The DVB MPC").
 
 Data flow of one step: the previous plan (shifted) gives the positions at
 which the fields are evaluated; a scan over the horizon computes the fields
@@ -16,24 +18,24 @@ controller so that the later layers know the DVB's pose at every step.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from mmpt_jax.common import safe
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner import fields
 from mmpt_jax.planner.params import Dims, Params
 from mmpt_jax.planner.system import System, half_diagonal
 from mmpt_jax.planner.types import Env, QPWarm, State
 from mmpt_jax.solver import mpc, qp
+from mmpt_jax.solver.status import Status
 
 Array = Any
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class DVBPlan:
     """One step's DVB plan.
 
@@ -80,7 +82,7 @@ FALLBACK_LEAST_VIOLATION = 1  # infeasible or non-convex: the clipped last itera
 FALLBACK_ZERO = 2  # not finite: the point of the control box nearest 0, cold start next
 # statuses after which the iterate is no warm start (the duals of an infeasible
 # QP diverge; a non-convex or non-finite solve has no meaningful iterate)
-RESET_STATUSES = (qp.PRIMAL_INFEASIBLE, qp.DUAL_INFEASIBLE, qp.NON_CVX, qp.UNSOLVED)
+RESET_STATUSES = (Status.PRIMAL_INFEASIBLE, Status.DUAL_INFEASIBLE, Status.NON_CVX, Status.UNSOLVED)
 
 
 def executed_controls(sol: qp.Solution, shape, lo, hi):
@@ -95,7 +97,7 @@ def executed_controls(sol: qp.Solution, shape, lo, hi):
     cold start (zeros). Elementwise: a few selects per step.
     """
     status = sol.info.status
-    nonfinite = (status == qp.UNSOLVED) | ~jnp.all(jnp.isfinite(sol.x))
+    nonfinite = (status == Status.UNSOLVED) | ~jnp.all(jnp.isfinite(sol.x))
     reset = nonfinite
     for s in RESET_STATUSES:
         reset = reset | (status == s)
@@ -110,7 +112,7 @@ def executed_controls(sol: qp.Solution, shape, lo, hi):
 
 
 def target_point(x_B, x_T, d_des):
-    """§2.1: bearing DVB → target and the desired centroid x_Bd (D1)."""
+    """docs/model.md, "The DVB target": bearing DVB → target and the desired centroid x_Bd (D1)."""
     d = x_T - x_B
     psi_TB = safe.atan2(d[1], d[0])
     x_Bd = x_T - d_des * jnp.stack([jnp.cos(psi_TB), jnp.sin(psi_TB)])
@@ -118,7 +120,8 @@ def target_point(x_B, x_T, d_des):
 
 
 def _static_with_target(env: Env, params: Params):
-    """Static obstacles plus the target as one more (radius r_T), §2.2."""
+    """Static obstacles plus the target as one more (radius r_T), docs/model.md, "Repulsive
+    fields"."""
     c = jnp.concatenate([env.static_c, env.target[None]], axis=0)
     r = jnp.concatenate([env.static_r, params.target_radius[None]], axis=0)
     m = jnp.concatenate([env.static_mask, jnp.ones((1,), bool)], axis=0)
@@ -137,8 +140,9 @@ def arm_reach(params: Params, x_B, elbows, robot_mask):
     return jnp.max(jnp.where(robot_mask, d, 0.0))
 
 
-def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H: int, r_arm=0.0):
-    """Fields and deformation over the horizon (§2.2–2.3), one scan over n.
+def horizon_fields(params: Params, system: System, env: Env, x_plan, f_prev, w0, H: int, r_arm=0.0):
+    """Fields and deformation over the horizon (docs/model.md, "Repulsive fields" to "DVB
+    deformation"), one scan over n.
 
     ``x_plan`` (H+1, 2) are the positions x_B(0..H) from the shifted previous
     plan; ``f_prev`` (H+1, 2) the previous step's clamped field, shifted;
@@ -161,7 +165,7 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
     def body(carry, inputs):
         x_n, fp_n, t_n = inputs
         w = carry[3]
-        r_n = half_diagonal(sys.l_B, w)
+        r_n = half_diagonal(system.l_B, w)
         # the system's radius for the fields (docs/model.md, "The arms' reach")
         r_sys = jnp.maximum(r_n, params.arm_reach_fields * r_arm)
         dyn_c = env.dyn_p + t_n * env.dyn_v  # constant-velocity forecast
@@ -199,7 +203,7 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
         f_x, f_y = safe.clamp_norm_xy(
             keep * rep_x + params.kappa * fp_n[0], keep * rep_y + params.kappa * fp_n[1], F_max
         )
-        f_e = fields.expansion_field(r_n, sys.r_min, sys.r_max, F_max, params.expansion_reach)
+        f_e = fields.expansion_field(r_n, system.r_min, system.r_max, F_max, params.expansion_reach)
         # The shrink rate: the paper's ‖f(n)‖, or the obstacle field alone
         # (docs/model.md, "Deformation").
         obs = f_dyn + f_sta
@@ -208,7 +212,7 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
             1.0 - params.shrink_total
         ) * safe.norm_xy(obs_x, obs_y)
         w_next = w - params.k_s * drive + params.k_e * f_e
-        w_next = jnp.clip(w_next, sys.w_min, sys.w_max)
+        w_next = jnp.clip(w_next, system.w_min, system.w_max)
         # one vector [f_x, f_y, f_e, w_B(n+1)], carried and returned: the
         # scalar chain then compiles to one kernel (separate outputs would
         # split it at every square root and division), and the three field
@@ -226,7 +230,7 @@ def horizon_fields(params: Params, sys: System, env: Env, x_plan, f_prev, w0, H:
 
 
 def predict_yaw(params: Params, psi0, x, x_T):
-    """Yaw over the horizon by the executed yaw controller (§2.4).
+    """Yaw over the horizon by the executed yaw controller (docs/model.md, "The DVB MPC").
 
     psi(n+1) = psi(n) + clip(gain·wrap(psi_TB(n) − psi(n)), ±rate·dt), with
     psi_TB(n) the bearing from the planned x_B(n) to the (current) target.
@@ -344,7 +348,7 @@ def safe_region(params: Params, env: Env, centres, rho, goal, x_lo, x_hi, n_dirs
 
 
 def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
-    """§2.4: the condensed DVB MPC for controls u_B(0..H).
+    """docs/model.md, "The DVB MPC": the condensed DVB MPC for controls u_B(0..H).
 
     ``x_Bd`` is the reference of every state (2,), or one per state (H+1, 2)
     (:func:`references`).
@@ -375,12 +379,14 @@ def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
 
 
 def control_bounds(params: Params, f):
-    """Bounds on u_B(n): the box of docs/model.md §2.4, and |u_B + f| ≤ dvb_v_max per axis.
+    """Bounds on u_B(n): the box of docs/model.md, "The DVB MPC", and |u_B + f| ≤ dvb_v_max per
+    axis.
 
     The second keeps the executed DVB velocity within what the bases can
     follow (their control range is halved while the elbow field acts), so a
     strong field deflects the DVB rather than flinging it ahead of its team.
-    Both ends are clamped into the box of docs/model.md §2.4, so the bounds never cross and
+    Both ends are clamped into the box of docs/model.md, "The DVB MPC", so the bounds never cross
+    and
     never leave ±dvb_u_max: where the field alone exceeds the velocity limit
     by more than the control can take back (``|f| > dvb_u_max + dvb_v_max``),
     the control saturates at ±dvb_u_max against it (lo = hi) and the
@@ -422,23 +428,23 @@ def _warm(w: QPWarm):
     return qp.Solution(x=w.x, z=w.z, y=w.y, info=None)
 
 
-def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, settings):
-    """The whole DVB layer for one step (§2.1–2.4)."""
+def plan_dvb(params: Params, dims: Dims, system: System, env: Env, state: State, settings):
+    """The whole DVB layer for one step (docs/model.md, "The DVB target" to "The DVB MPC")."""
     H = dims.horizon
-    x_Bd, psi_TB = target_point(state.x_B, env.target, sys.d_des)
+    x_Bd, psi_TB = target_point(state.x_B, env.target, system.d_des)
     x_plan = state.plan_x_B.at[0].set(state.x_B)
     r_arm = arm_reach(params, state.x_B, state.elbows, env.robot_mask)
     f, f_dyn, f_sta, f_ang, f_e, w = horizon_fields(
-        params, sys, env, x_plan, state.f_prev, state.w_B, H, r_arm
+        params, system, env, x_plan, state.f_prev, state.w_B, H, r_arm
     )
-    box = plan_boxes(params, sys, env, x_plan, w, r_arm)
-    x_ref = references(params, sys, x_Bd, env.target, x_plan)
+    box = plan_boxes(params, system, env, x_plan, w, r_arm)
+    x_ref = references(params, system, x_Bd, env.target, x_plan)
     u, x_next, sol, code, next_warm = solve_dvb(
-        params, dims, state.x_B, x_ref, f, state.dvb_warm, settings, sys.r_max, box
+        params, dims, state.x_B, x_ref, f, state.dvb_warm, settings, system.r_max, box
     )
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)
-    r = half_diagonal(sys.l_B, w)
+    r = half_diagonal(system.l_B, w)
     D = params.dims.safe_directions
     box_lo, box_hi = (jnp.broadcast_to(b, (H + 1, D)) for b in box)
     plan = DVBPlan(
@@ -463,7 +469,7 @@ def plan_dvb(params: Params, dims: Dims, sys: System, env: Env, state: State, se
     return plan, next_warm
 
 
-def references(params: Params, sys: System, x_Bd, x_T, x_plan):
+def references(params: Params, system: System, x_Bd, x_T, x_plan):
     """The QP's references for x_B(1..H+1): the paper's one ``x_Bd`` for every
     step, or (``reference_on_plan`` = 1) for each step the point at ``d_des``
     from the target on the bearing of the previous plan at that time, so that
@@ -471,23 +477,23 @@ def references(params: Params, sys: System, x_Bd, x_T, x_plan):
     not pulled back onto the line (docs/model.md, "The DVB's reference over
     the horizon"); values between blend the two."""
     centres = jnp.concatenate([x_plan[1:], x_plan[-1:]])
-    per_step = jax.vmap(lambda c: target_point(c, x_T, sys.d_des)[0])(centres)
+    per_step = jax.vmap(lambda c: target_point(c, x_T, system.d_des)[0])(centres)
     return x_Bd + params.reference_on_plan * (per_step - x_Bd)
 
 
-def plan_boxes(params: Params, sys: System, env: Env, x_plan, w, r_arm):
+def plan_boxes(params: Params, system: System, env: Env, x_plan, w, r_arm):
     """The safe regions of x_B(1..H+1) around the previous plan (:func:`safe_region`,
     (H+1, D) each), or the workspace alone (±inf along the diagonal normals)
     where ``params.safe_box`` is off (the paper)."""
     D = params.dims.safe_directions
     n = x_plan.shape[0]
-    ws = params.workspace - sys.r_max
+    ws = params.workspace - system.r_max
     axes = jnp.zeros(D, bool).at[0].set(True).at[D // 2].set(True)
     lim = jnp.broadcast_to(jnp.where(axes, ws, jnp.inf), (n, D))
 
     def region(_):
         centres = jnp.concatenate([x_plan[1:], x_plan[-1:]])
-        rho = jnp.maximum(half_diagonal(sys.l_B, w[1:]), params.arm_reach_fields * r_arm)
+        rho = jnp.maximum(half_diagonal(system.l_B, w[1:]), params.arm_reach_fields * r_arm)
         return safe_region(params, env, centres, rho, env.target, -ws, ws, D)
 
     # a cond, so that a step with the regions off does not build them (under
@@ -496,7 +502,8 @@ def plan_boxes(params: Params, sys: System, env: Env, x_plan, w, r_arm):
 
 
 def execute_dvb(params: Params, state: State, plan: DVBPlan):
-    """Executed motion: P-controller to x_B*(1), yaw towards psi_TB (§2.4)."""
+    """Executed motion: P-controller to x_B*(1), yaw towards psi_TB (docs/model.md, "The DVB
+    MPC")."""
     x_B = state.x_B + params.position_gain * (plan.x[1] - state.x_B)
     psi_B = safe.wrap(state.psi_B + yaw_step(params, state.psi_B, plan.psi_TB))
     return x_B, psi_B, plan.w[1]

@@ -1,5 +1,5 @@
-"""Regional constraints and the decentralised formation MPC (paper §IV-C,
-docs/model.md §2.6–2.8).
+"""Regional constraints and the decentralised formation MPC (docs/model.md,
+"Regional constraints" to "The formation MPC").
 
 Legend: at each formation-horizon step n the DVB rectangle DVB(n) (centre
 ``x_B(n)``, yaw ``psi_B(n)``, size ``l_B × w_B(n)``) is split into cells, one
@@ -10,21 +10,22 @@ where the cell leaves room (away from the shoulder singularity). Regions are
 axis-aligned boxes in the DVB frame, i.e. four half-planes in the world. The
 QP is written in the frame of the DVB's next yaw, where they become plain
 state bounds (``body_frame_bounds``). ``x_ref,k(n)`` is the region's centre.
-The formation MPC of robot k (§2.8) tracks it under
+The formation MPC of robot k (docs/model.md, "The formation MPC") tracks it under
 ``x_k(n+1) = x_k(n) + dt (u_k(n) + f_k)`` with the elbow repulsion ``f_k``
-(§2.7) held constant; its control box is halved while ``f_k`` is non-zero.
+(docs/model.md, "Inter-manipulator repulsion") held constant; its control box is halved while
+``f_k`` is non-zero.
 Everything is written for one robot and vmapped over k.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from mmpt_jax.common import safe
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner import dvb, fields
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.system import System, cell_centre_local, rot2
@@ -33,13 +34,13 @@ from mmpt_jax.solver import mpc, qp
 
 Array = Any
 
-# m/s: the elbow field counts as "non-zero" (§2.8: control range halved) above
+# m/s: the elbow field counts as "non-zero" (docs/model.md, "The formation MPC": control range
+# halved) above
 # this, so that rounding noise of nearly cancelling pushes decides nothing.
 ELBOW_FIELD_ACTIVE = 1e-3
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class Regions:
     """Robot k's regions over the formation horizon (n = 1..Hr+1).
 
@@ -61,18 +62,21 @@ class Regions:
     ok: Array
 
 
-def grasp_local(sys: System, k, phi, h_P):
+def grasp_local(system: System, k, phi, h_P):
     """Grasp point k in the DVB frame (x, y) and its height, under roll phi."""
-    g = sys.grasp[k]
+    g = system.grasp[k]
     y = g[1] * jnp.cos(phi) - g[2] * jnp.sin(phi)
     z = h_P + g[1] * jnp.sin(phi) + g[2] * jnp.cos(phi)
     return jnp.stack([g[0], y]), z
 
 
-def shrunk_cell(sys: System, k, w_B, params: Params):
-    """Cell k of a DVB of width w_B, shrunk by base radius + margin (§2.6)."""
-    c = cell_centre_local(sys.n_cols, sys.n_rows, sys.col[k], sys.row[k], sys.l_B, w_B)
-    half = jnp.stack([0.5 * sys.l_B / sys.n_cols, 0.5 * w_B / sys.n_rows])
+def shrunk_cell(system: System, k, w_B, params: Params):
+    """Cell k of a DVB of width w_B, shrunk by base radius + margin (docs/model.md, "Regional
+    constraints")."""
+    c = cell_centre_local(
+        system.n_cols, system.n_rows, system.col[k], system.row[k], system.l_B, w_B
+    )
+    half = jnp.stack([0.5 * system.l_B / system.n_cols, 0.5 * w_B / system.n_rows])
     shrink = params.base_radius + params.cell_margin
     lo, hi = c - half + shrink, c + half - shrink
     # A cell too small for a base collapses to its centre line (flagged upstream).
@@ -94,16 +98,16 @@ def reach_box(params: Params, g_xy, g_z):
     return g_xy - half, g_xy + half
 
 
-def region(params: Params, sys: System, k, w_B, phi):
-    """Robot k's region at one step, in the DVB frame (§2.6)."""
-    cell_lo, cell_hi = shrunk_cell(sys, k, w_B, params)
-    g_xy, g_z = grasp_local(sys, k, phi, params.payload_height)
+def region(params: Params, system: System, k, w_B, phi):
+    """Robot k's region at one step, in the DVB frame (docs/model.md, "Regional constraints")."""
+    cell_lo, cell_hi = shrunk_cell(system, k, w_B, params)
+    g_xy, g_z = grasp_local(system, k, phi, params.payload_height)
     r_lo, r_hi = reach_box(params, g_xy, g_z)
     lo, hi = jnp.maximum(cell_lo, r_lo), jnp.minimum(cell_hi, r_hi)
     ok = jnp.all(lo <= hi)
     lo, hi = jnp.where(ok, lo, cell_lo), jnp.where(ok, hi, cell_hi)
     # Outboard of the grasp point by outboard_min along local y, where room.
-    s = sys.outboard[k]
+    s = system.outboard[k]
     edge = g_xy[1] + s * params.outboard_min
     lo_y = jnp.where(s > 0, jnp.clip(edge, lo[1], hi[1]), lo[1])
     hi_y = jnp.where(s > 0, hi[1], jnp.clip(edge, lo[1], hi[1]))
@@ -111,11 +115,11 @@ def region(params: Params, sys: System, k, w_B, phi):
     return lo, hi, cell_lo, cell_hi, g_xy, g_z, ok
 
 
-def regions(params: Params, sys: System, k, x_B, psi, w, phi) -> Regions:
+def regions(params: Params, system: System, k, x_B, psi, w, phi) -> Regions:
     """Robot k's regions for DVB poses x_B (n,2), psi (n,), w (n,), roll phi (n,)."""
 
     def one(x_n, psi_n, w_n, phi_n):
-        lo, hi, cell_lo, cell_hi, g_xy, g_z, ok = region(params, sys, k, w_n, phi_n)
+        lo, hi, cell_lo, cell_hi, g_xy, g_z, ok = region(params, system, k, w_n, phi_n)
         R = rot2(psi_n)
         g = jnp.concatenate([x_n + R @ g_xy, g_z[None]])
         x_ref = x_n + R @ (0.5 * (lo + hi))
@@ -151,7 +155,8 @@ def body_frame_bounds(x_B, psi, reg: Regions, psi_1):
 
 
 def elbow_field(params: Params, elbows, robot_mask):
-    """Inter-manipulator repulsion f_k from the shared elbows (§2.7)."""
+    """Inter-manipulator repulsion f_k from the shared elbows (docs/model.md, "Inter-manipulator
+    repulsion")."""
     return fields.elbow_repulsion(
         elbows,
         robot_mask,
@@ -164,7 +169,8 @@ def elbow_field(params: Params, elbows, robot_mask):
 
 
 def formation_qp(params: Params, n: int, x0, f, ref, lo, hi, u_max, active) -> qp.QP:
-    """§2.8: robot k's condensed QP over n = Hr+1 controls, in the psi(1) frame.
+    """docs/model.md, "The formation MPC": robot k's condensed QP over n = Hr+1 controls, in the
+    psi(1) frame.
 
     The region boxes are the state bounds (so A is the plain condensed A,
     shared by every robot of every environment); an absent robot's QP has no
@@ -185,7 +191,8 @@ def solve_robot(params: Params, n: int, x0, f_k, bounds, psi_1, active, warm: QP
 
     Controls are limited per axis of the base's own frame (its yaw is the
     DVB's, psi(1) after this step); the limit is halved while the elbow field
-    is non-zero (§2.8). An infeasible or non-finite solve falls back as the
+    is non-zero (docs/model.md, "The formation MPC"). An infeasible or non-finite solve falls back
+    as the
     DVB's does (``dvb.executed_controls``; docs/model.md, "Infeasible QPs"):
     the clipped least-violation iterate, or no control (the base moves with
     its elbow field alone) where the iterate is not finite.

@@ -1,4 +1,5 @@
-"""Arm kinematics on a holonomic base: inverse, forward, Grübler's count (docs/model.md §1, §2.9).
+"""Arm kinematics on a holonomic base: inverse, forward, Grübler's count (docs/model.md, "The system
+and its geometry", "Inverse kinematics").
 
 Legend. Robot k's base is at ``x_k`` (``base_xy``) with yaw ``psi_k``
 (``psi``); joints 1 and 2 meet at the shoulder ``m1 = m2 = [x_k, h_s]``
@@ -11,7 +12,8 @@ the arm direction is ``a = [cos(psi + theta1), sin(psi + theta1), 0]``;
 ``theta2`` is the upper arm's elevation above the horizontal and ``theta3`` the
 forearm's angle relative to the upper arm, both about the horizontal axis
 ``a × e_z`` (positive raises the link), so the forearm's elevation is
-``theta2 + theta3``. The docs/model.md §2.9 formula for ``theta2`` is used verbatim with
+``theta2 + theta3``. The docs/model.md, "Inverse kinematics" formula for ``theta2`` is used verbatim
+with
 ``theta3 = −acos(c) ∈ [−π, 0]``: with the arm plane facing g that is the
 elbow-up branch (elbow above the shoulder–wrist line; ``theta3 = +acos(c)``
 would put it below). Given the previous ``theta1`` the plane keeps its
@@ -34,18 +36,22 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
 from mmpt_jax.common import safe
 from mmpt_jax.common.folding import folded
 
-RHO_HOLD = 0.01  # m: below this horizontal reach theta1 blends to theta1_prev (§2.9)
+# m: below this horizontal reach theta1 blends to theta1_prev
+# (docs/model.md, "Inverse kinematics")
+RHO_HOLD = 0.01
 THETA5_HOLD = 0.05  # rad: below this |theta5| theta4 blends to its previous value
 REACH_TOL = 1e-5  # m: a returned pose that misses g by more is "not reachable"
 
 # tool axes (x, y, z) -> wrist axes (y, z, x): the tool's z is the approach axis
-_C = jnp.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+# (a NumPy constant: importing the module must not start JAX's backend)
+_C = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
 
 
 class ArmPose(NamedTuple):
@@ -88,7 +94,8 @@ def _smoothstep(t: Array) -> Array:
 
 
 def _theta1(v_xy: Array, psi: ArrayLike, theta1_prev, rho: Array) -> Array:
-    """docs/model.md §2.9 theta1 = wrap(atan2(v_y, v_x) − psi), held at theta1_prev as ρ → 0.
+    """docs/model.md, "Inverse kinematics" theta1 = wrap(atan2(v_y, v_x) − psi), held at theta1_prev
+    as ρ → 0.
 
     With ``theta1_prev`` given, the arm plane keeps its orientation: of the
     two azimuths whose vertical plane contains g (``raw`` and ``raw + π``, the
@@ -108,7 +115,8 @@ def _theta1(v_xy: Array, psi: ArrayLike, theta1_prev, rho: Array) -> Array:
 
 
 def _planar(p: Array, z: Array, l2: ArrayLike, l3: ArrayLike):
-    """Elbow-up two-link solution in the arm plane (docs/model.md §2.9), cosine clamped."""
+    """Elbow-up two-link solution in the arm plane (docs/model.md, "Inverse kinematics"), cosine
+    clamped."""
     c = (p * p + z * z - l2 * l2 - l3 * l3) / (2.0 * l2 * l3)
     c_cl = jnp.clip(c, -1.0, 1.0)
     s = _sqrt0(1.0 - c_cl * c_cl)  # sin|theta3|; exactly 0 when stretched or folded
@@ -187,7 +195,8 @@ def _tool_x(e: Array, payload_R: Array) -> Array:
 
 
 def inverse_kinematics(*args, **kwargs) -> tuple[Array, Array]:
-    """docs/model.md §2.9 joint angles (6,) reaching g, and whether that pose reaches it:
+    """docs/model.md, "Inverse kinematics" joint angles (6,) reaching g, and whether that pose
+    reaches it:
     :func:`inverse_kinematics_wrist` without the wrist's orientation error."""
     theta, reachable, _ = inverse_kinematics_wrist(*args, **kwargs)
     return theta, reachable
@@ -207,7 +216,8 @@ def inverse_kinematics_wrist(
     theta6_prev: ArrayLike | None = None,
     wrist_step: ArrayLike | None = None,
 ) -> tuple[Array, Array, Array]:
-    """docs/model.md §2.9 joint angles (6,) reaching g, whether that pose reaches it, and
+    """docs/model.md, "Inverse kinematics" joint angles (6,) reaching g, whether that pose reaches
+    it, and
     the wrist's orientation error.
 
     Unreachable g (outside ``|l2 − l3| ≤ ‖g − m1‖ ≤ l2 + l3``): the cosine is

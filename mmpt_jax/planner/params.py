@@ -21,6 +21,8 @@ from dataclasses import dataclass, field, fields
 import jax
 import jax.numpy as jnp
 
+from mmpt_jax.common.pytree import pytree, static
+
 
 @dataclass(frozen=True)
 class Dims:
@@ -83,7 +85,7 @@ def _p(default: float, doc: str, lo: float, hi: float, open_lo=False, open_hi=Fa
     return field(default=default, metadata={"doc": doc, "range": rng})
 
 
-@dataclass(frozen=True)
+@pytree
 class Params:
     """Every traced parameter, docs/model.md defaults. All leaves are scalars.
 
@@ -92,9 +94,9 @@ class Params:
     different ``dims`` are different programs.
     """
 
-    dims: Dims = field(default_factory=Dims, metadata={"doc": "static dimensions"})
+    dims: Dims = static(default_factory=Dims, metadata={"doc": "static dimensions"})
     dt: float = _p(0.1, "time step (s)", 1e-3, 1.0, True)
-    # DVB MPC (§2.4)
+    # DVB MPC (docs/model.md, "The DVB MPC")
     dvb_w_u: float = _p(0.5, "DVB MPC control weight Omega_u", 0.0, 1e4)
     dvb_w_x: float = _p(1.0, "DVB MPC state weight Omega_x", 0.0, 1e4, True)
     dvb_u_max: float = _p(2.0, "DVB control limit per axis (m/s)", 0.0, 100.0, True)
@@ -128,7 +130,7 @@ class Params:
         1.0,
     )
     d_des_margin: float = _p(0.5, "d_des = r_max + r_T + delta + margin (m)", 0.0, 100.0)
-    # fields (§2.2)
+    # fields (docs/model.md, "Repulsive fields")
     F_max: float = _p(2.5, "field magnitude limit (m/s)", 0.0, 100.0, True)
     delta: float = _p(1.8, "field range d_max - d_min (m)", 0.0, 100.0, True)
     kappa: float = _p(0.5, "field smoothing factor, in (0, 1)", 0.0, 1.0, True, True)
@@ -153,7 +155,7 @@ class Params:
         0.0,
         100.0,
     )
-    # deformation (§2.3)
+    # deformation (docs/model.md, "DVB deformation")
     k_s: float = _p(0.05, "DVB shrink gain (s)", 0.0, 10.0)
     k_e: float = _p(0.02, "DVB expansion gain (s)", 0.0, 10.0)
     expansion_reach: float = _p(
@@ -168,7 +170,7 @@ class Params:
         0.0,
         1.0,
     )
-    # payload (§1, §2.5)
+    # payload (docs/model.md, "The system and its geometry", "Payload roll")
     payload_length: float = _p(3.0, "payload length L (m)", 0.0, 100.0, True)
     payload_width: float = _p(3.0, "payload width W (m)", 0.0, 100.0, True)
     payload_thickness: float = _p(0.1, "payload thickness T (m)", 0.0, 10.0, True)
@@ -177,7 +179,7 @@ class Params:
     omega_max: float = _p(1.0, "roll rate limit (rad/s)", 0.0, 100.0, True)
     roll_w1: float = _p(1.0, "roll weight w1", 0.0, 1e4)
     roll_w2: float = _p(0.1, "roll-rate weight w2", 0.0, 1e4)
-    # formation (§2.6-2.8)
+    # formation (docs/model.md, "Regional constraints" to "The formation MPC")
     form_w_u: float = _p(0.1, "formation MPC control weight Omega_u", 0.0, 1e4)
     form_w_x: float = _p(5.0, "formation MPC state weight Omega_x", 0.0, 1e4, True)
     base_u_max: float = _p(4.0, "base control limit per axis (m/s)", 0.0, 100.0, True)
@@ -187,7 +189,7 @@ class Params:
     reach_eps: float = _p(0.1, "reach margin epsilon (m)", 0.0, 10.0)
     outboard_min: float = _p(0.3, "min horizontal base offset from grasp point (m)", 0.0, 10.0)
     clearance_margin: float = _p(0.1, "payload-underside clearance over base tops (m)", 0.0, 10.0)
-    # arm (§1, §2.9)
+    # arm (docs/model.md, "The system and its geometry", "Inverse kinematics")
     shoulder_height: float = _p(0.2, "shoulder height h_s (m)", 0.0, 10.0)
     l2: float = _p(1.316, "upper arm length (m)", 0.0, 100.0, True)
     l3: float = _p(1.484, "forearm length (m)", 0.0, 100.0, True)
@@ -241,6 +243,3 @@ class Params:
     def as_arrays(self, dtype=jnp.float32) -> Params:
         """The same parameters as scalar arrays (what the jitted code sees)."""
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), self)
-
-
-jax.tree_util.register_dataclass(Params, data_fields=Params.names(), meta_fields=["dims"])

@@ -1,4 +1,5 @@
-"""Payload roll planning (paper §IV-B, eq. 9; docs/model.md §1, §2.5, decision D3).
+"""Payload roll planning (docs/model.md, "Payload roll" and "The system and its geometry", decision
+D3).
 
 Legend. The payload P is a convex body given by its hull vertices ``v_i``
 (``vertices``, (V, 3), padded, ``mask``) in the payload frame: x along the
@@ -61,13 +62,13 @@ step forces the roll (the relaxed roll rises early there).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from mmpt_jax.common import safe
+from mmpt_jax.common.pytree import pytree
 
 Array = Any
 
@@ -78,11 +79,9 @@ _AL_BETA = 4.0  # penalty = beta × the objective's curvature in phi
 _AL_INNER = 5  # projected-gradient steps between multiplier updates
 _POLISH = 3  # active-set rounds of the polish (each an O(H) equality-QP solve)
 _CHOICES = ("near", "low", "top")  # interval choices polished where a step has two
-_KKT_EPS = 1e-9  # quasi-definite regularisation: the KKT matrix is never singular
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class RollInfo:
     """What the roll solver reports (OSQP style).
 
@@ -319,11 +318,22 @@ def _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt):
     two pinned nodes. Returns omega and the multipliers ``mu`` (roll rows)
     and ``nu`` (rate rows) of ``grad f + (dt·cum)ᵀ mu + nu = 0``.
     """
-    h = tgt_phi.shape[0]
     kap = w2 / dt**2
     shift = dt * tgt_om
+    cost = _cost_to_go(phi0, act_phi, tgt_phi, act_om, shift, w1, kap)
+    xs = _minimisers(phi0, act_om, shift, kap, cost)
+    grad = _stationarity(phi0, xs, w1, kap)
+    mu, nu_s = _multipliers(phi0, act_phi, act_om, grad)
+    x = jnp.stack(xs)
+    omega = jnp.where(act_om, tgt_om, jnp.diff(x, prepend=phi0[None]) / dt)
+    return omega, jnp.stack(mu), dt * jnp.stack(nu_s)
+
+
+def _cost_to_go(phi0, act_phi, tgt_phi, act_om, shift, w1, kap):
+    """The backward pass of :func:`_kkt`: per node ``V_n(x) = A_n x² + B_n x``,
+    or pinned at ``F_n``; lists ``(A, B, pinned, F)`` over the nodes."""
+    h = tgt_phi.shape[0]
     zero = jnp.zeros_like(phi0)
-    # backward: V_n(x) = A_n x² + B_n x, or pinned at F_n
     quad_a, quad_b, pin, pin_at = [None] * h, [None] * h, [None] * h, [None] * h
     for n in range(h - 1, -1, -1):  # node x(n+1); edge n+1 leads on to x(n+2)
         if n == h - 1:
@@ -342,21 +352,38 @@ def _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt):
         quad_a[n], quad_b[n] = w1 + wa, wb
         pin[n] = act_phi[n] | wpin
         pin_at[n] = jnp.where(act_phi[n], tgt_phi[n], wf)
-    # forward: the minimisers
+    return quad_a, quad_b, pin, pin_at
+
+
+def _minimisers(phi0, act_om, shift, kap, cost):
+    """The forward pass of :func:`_kkt`: each node's minimiser given the last."""
+    quad_a, quad_b, pin, pin_at = cost
     xs, prev = [], phi0
-    for n in range(h):
+    for n in range(len(quad_a)):
         free = (2.0 * kap * prev - quad_b[n]) / (2.0 * (kap + quad_a[n]))
         x = jnp.where(act_om[n], prev + shift[n], jnp.where(pin[n], pin_at[n], free))
         xs.append(x)
         prev = x
-    # multipliers: node n stationarity G_n + mu_n + nu'_{n-1} − nu'_n = 0,
-    # nu' = nu/dt; each fixed-step chain has one free end to start from
+    return xs
+
+
+def _stationarity(phi0, xs, w1, kap):
+    """The objective's gradient ``G_n`` at each node of the plan ``xs``."""
+    h = len(xs)
     ext = [phi0, *xs]
-    grad = [
+    return [
         2.0 * w1 * ext[n] + 2.0 * kap * (ext[n] - ext[n - 1])
         - (2.0 * kap * (ext[n + 1] - ext[n]) if n < h else 0.0)
         for n in range(1, h + 1)
     ]  # fmt: skip
+
+
+def _multipliers(phi0, act_phi, act_om, grad):
+    """The multipliers of :func:`_kkt` from node stationarity
+    ``G_n + mu_n + nu'_{n-1} − nu'_n = 0`` (``nu' = nu/dt``): each chain of
+    fixed steps has one free end to start from. Returns lists ``mu``, ``nu'``."""
+    h = len(grad)
+    zero = jnp.zeros_like(phi0)
     fwd_ok, fwd = [None] * h, [None] * h  # edge k from its left node x(k)
     for k in range(h):
         if k == 0:
@@ -378,9 +405,7 @@ def _kkt(phi0, act_phi, tgt_phi, act_om, tgt_om, w1, w2, dt):
         jnp.where(act_phi[n], (nu_s[n + 1] if n < h - 1 else 0.0) - nu_s[n] - grad[n], 0.0)
         for n in range(h)
     ]
-    x = jnp.stack(xs)
-    omega = jnp.where(act_om, tgt_om, jnp.diff(x, prepend=phi0[None]) / dt)
-    return omega, jnp.stack(mu), dt * jnp.stack(nu_s)
+    return mu, nu_s
 
 
 def _independent(phi0, act_phi, tgt_phi, lower, score_phi, act_om, tgt_om, score_om, dt):
@@ -527,7 +552,8 @@ def plan_roll(
     phi0, widths, l_B, vertices, mask, w1, w2, phi_max, omega_max, dt,
     iters: int, centre_offset=(0.0, 0.0),
 ):  # fmt: skip
-    """Plan the roll over H_p = len(widths) steps (docs/model.md §2.5). Unbatched; vmap outside.
+    """Plan the roll over H_p = len(widths) steps (docs/model.md, "Payload roll"). Unbatched; vmap
+    outside.
 
     Args: phi0 the current roll (clipped into [0, phi_max]); widths (H_p,),
     ``widths[n] = w_B(n+1)``; l_B the DVB length; vertices (V, 3) and mask

@@ -17,13 +17,13 @@ come from ``params.dims``; everything else is traced.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from mmpt_jax.common import safe
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner import dvb, formation, kinematics, payload
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.system import System, grasp_world, make_system, payload_rotation
@@ -33,8 +33,7 @@ from mmpt_jax.solver import qp
 Array = Any
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class Record:
     """Everything one step computed (K robots, horizons H, Hp, Hr).
 
@@ -121,15 +120,15 @@ def _pad_to(x, n: int):
     return jnp.concatenate([x, jnp.repeat(x[-1:], reps, axis=0)])[:n]
 
 
-def plan_roll(params: Params, sys: System, phi0, widths):
-    """§2.5 for the first Hp DVB widths w_B(1..Hp)."""
+def plan_roll(params: Params, system: System, phi0, widths):
+    """docs/model.md, "Payload roll" for the first Hp DVB widths w_B(1..Hp)."""
     d = params.dims
     return payload.plan_roll(
         phi0,
         widths[: d.payload_horizon],
-        sys.l_B,
-        sys.vertices,
-        sys.vertex_mask,
+        system.l_B,
+        system.vertices,
+        system.vertex_mask,
         params.roll_w1,
         params.roll_w2,
         params.phi_max,
@@ -139,8 +138,9 @@ def plan_roll(params: Params, sys: System, phi0, widths):
     )
 
 
-def plan_formation(params: Params, sys: System, env: Env, state: State, plan, phi):
-    """§2.6–2.8 for every robot (vmapped over k)."""
+def plan_formation(params: Params, system: System, env: Env, state: State, plan, phi):
+    """docs/model.md, "Regional constraints" to "The formation MPC" for every robot (vmapped over
+    k)."""
     n = params.dims.formation_horizon + 1
     x_B, psi, w = plan.x[1 : n + 1], plan.psi[1 : n + 1], plan.w[1 : n + 1]
     phi_n = _pad_to(phi[1:], n)
@@ -148,7 +148,7 @@ def plan_formation(params: Params, sys: System, env: Env, state: State, plan, ph
     settings = formation_settings(params)
 
     def robot(k, x0, fk, active, warm):
-        reg = formation.regions(params, sys, k, x_B, psi, w, phi_n)
+        reg = formation.regions(params, system, k, x_B, psi, w, phi_n)
         bounds = formation.body_frame_bounds(x_B, psi, reg, psi[0])
         u, x, sol, u_max, code, next_warm = formation.solve_robot(
             params, n, x0, fk, bounds, psi[0], active, warm, settings
@@ -159,12 +159,12 @@ def plan_formation(params: Params, sys: System, env: Env, state: State, plan, ph
     return f_k, jax.vmap(robot)(k, state.x_k, f_k, env.robot_mask, state.form_warm)
 
 
-def arm_poses(params: Params, sys: System, x_B, psi_B, phi, x_k, theta_prev, mask):
-    """§2.9: grasp points at the executed pose and every arm's IK.
+def arm_poses(params: Params, system: System, x_B, psi_B, phi, x_k, theta_prev, mask):
+    """docs/model.md, "Inverse kinematics": grasp points at the executed pose and every arm's IK.
 
     ``theta_prev`` (K, 6) are the previous joint angles: the arm plane and the
     wrist keep their branches (kinematics._theta1, _wrist_angles)."""
-    g = grasp_world(sys, x_B, psi_B, phi, params.payload_height)
+    g = grasp_world(system, x_B, psi_B, phi, params.payload_height)
     centre = jnp.concatenate([x_B, params.payload_height[None]])
     R = payload_rotation(psi_B, phi)
 
@@ -193,14 +193,14 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
     """One step of the hierarchical planner; returns the new state and its record."""
     # Named scopes label each layer's operations in a profile (jax.profiler).
     with jax.named_scope("system"):
-        sys = make_system(params, env.robot_mask)
+        system = make_system(params, env.robot_mask)
     with jax.named_scope("dvb"):
-        plan, dvb_warm = dvb.plan_dvb(params, params.dims, sys, env, state, dvb_settings(params))
+        plan, dvb_warm = dvb.plan_dvb(params, params.dims, system, env, state, dvb_settings(params))
     with jax.named_scope("roll"):
-        phi, omega, roll_info = plan_roll(params, sys, state.phi, plan.w[1:])
+        phi, omega, roll_info = plan_roll(params, system, state.phi, plan.w[1:])
     with jax.named_scope("formation"):
         f_k, (reg, u_k, x_plan, sol, u_max, form_code, form_warm) = plan_formation(
-            params, sys, env, state, plan, phi
+            params, system, env, state, plan, phi
         )
     # Execute: DVB by its P-controller, payload roll phi*(1), bases u_k*(0).
     x_B, psi_B, w_B = dvb.execute_dvb(params, state, plan)
@@ -209,7 +209,7 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
     psi_k = jnp.where(mask, psi_B, state.psi_k)
     with jax.named_scope("kinematics"):
         g, theta, reachable, elbows, wrist_error = arm_poses(
-            params, sys, x_B, psi_B, phi[1], x_k, state.theta, mask
+            params, system, x_B, psi_B, phi[1], x_k, state.theta, mask
         )
     new = State(
         x_B=x_B,
@@ -243,10 +243,10 @@ def plan_step(params: Params, env: Env, state: State) -> tuple[State, Record]:
         reachable,
         wrist_error,
         mask,
-        sys.w_min,
-        sys.r_min,
-        sys.r_max,
-        sys.d_des,
+        system.w_min,
+        system.r_min,
+        system.r_max,
+        system.d_des,
     )
     return new, record
 
@@ -257,13 +257,13 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
     dtype = params.dt.dtype
     x_B0 = jnp.asarray(x_B0, dtype)
     psi_B0 = jnp.asarray(psi_B0, dtype)
-    sys = make_system(params, env.robot_mask)
+    system = make_system(params, env.robot_mask)
     K = env.robot_mask.shape[0]
     zero = jnp.zeros((), dtype)
 
     def start(k):
         reg = formation.regions(
-            params, sys, k, x_B0[None], psi_B0[None], sys.w_max[None], zero[None]
+            params, system, k, x_B0[None], psi_B0[None], system.w_max[None], zero[None]
         )
         return reg.x_ref[0]
 
@@ -276,12 +276,12 @@ def initial_state(params: Params, env: Env, x_B0, psi_B0) -> State:
     prev = jnp.zeros((K, 6), dtype).at[:, 0].set(inboard)
     # no rate limit at rest: the wrists start at their exact poses
     exact = dataclasses.replace(params, wrist_rate_max=jnp.asarray(1e3, dtype))
-    _, theta, _, elbows, _ = arm_poses(exact, sys, x_B0, psi_B0, zero, x_k, prev, env.robot_mask)
+    _, theta, _, elbows, _ = arm_poses(exact, system, x_B0, psi_B0, zero, x_k, prev, env.robot_mask)
     n_dvb, n_form = d.horizon + 1, d.formation_horizon + 1
     return State(
         x_B=x_B0,
         psi_B=psi_B0,
-        w_B=sys.w_max,
+        w_B=system.w_max,
         phi=zero,
         plan_x_B=jnp.broadcast_to(x_B0, (n_dvb, 2)),
         f_prev=jnp.zeros((n_dvb, 2), dtype),

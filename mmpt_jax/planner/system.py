@@ -1,4 +1,4 @@
-"""The system's derived geometry (paper §III, docs/model.md and decision D3).
+"""The system's derived geometry (docs/model.md, "The system and its geometry" and decision D3).
 
 Everything here follows from the traced parameters and the environment's
 robot count, so it is recomputed (cheaply) inside the jitted step and stays
@@ -7,31 +7,30 @@ differentiable:
 * the payload hull (``vertices`` in the payload frame: x along the length L,
   y along the width W, z up) and the grasp points ``grasp`` (on the
   underside, above the centre of each robot's cell at full width);
-* the cell layout (docs/model.md §2.6): ``n_rows`` across the width (2, or 1 when one
+* the cell layout (docs/model.md, "The system and its geometry"): ``n_rows`` across the width (2, or
+1 when one
   row gives the larger smallest cell side) and ``n_cols`` along the length;
   robot k sits in column ``col[k]``, row ``row[k]``;
 * the DVB limits (D3): ``l_B = L``, ``w_max = W``, ``w_min`` = the larger of
   the projected width at full roll and the narrowest DVB whose cells still
   hold a base with its margin; ``r_min``, ``r_max`` the matching
-  half-diagonals; and ``d_des = r_max + r_T + δ + margin`` (§2.1).
+  half-diagonals; and ``d_des = r_max + r_T + δ + margin`` (docs/model.md, "The DVB target").
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner import payload
 from mmpt_jax.planner.params import Params
 
 Array = Any
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class System:
     """Derived geometry of one environment's team (K = Dims.k_max slots).
 
@@ -45,7 +44,7 @@ class System:
     | vertices     | (8, 3) | payload hull in the payload frame                |
     | vertex_mask  | (8,)   | which vertices are real                          |
     | grasp        | (K, 3) | grasp points in the payload frame                |
-    | l_B, w_max, w_min, r_min, r_max, d_des | () | DVB limits (D3) and §2.1 |
+    | l_B, w_max, w_min, r_min, r_max, d_des | () | DVB limits (D3), d_des: "The DVB target" |
     """
 
     n_robots: Array
@@ -71,7 +70,8 @@ def half_diagonal(l_B, w_B):
 
 
 def cell_layout(n_robots, L, W, k_max: int):
-    """Rows, columns and each slot's (col, row, outboard side), docs/model.md §2.6.
+    """Rows, columns and each slot's (col, row, outboard side), docs/model.md, "The system and its
+    geometry".
 
     Two rows across the width and ⌈K/2⌉ columns, unless one row of K cells
     gives the larger smallest cell side (ties go to two rows). Slot k of two
@@ -88,7 +88,8 @@ def cell_layout(n_robots, L, W, k_max: int):
     col = jnp.where(one_row, k, jnp.floor(k / 2.0))
     row = jnp.where(one_row, 0.0, k % 2.0)
     # Which side of its grasp point a base keeps to (away from the shoulder
-    # singularity, docs/model.md §2.6): outboard for two rows, alternating for one.
+    # singularity, docs/model.md, "The system and its geometry"): outboard for two rows, alternating
+    # for one.
     outboard = jnp.where(one_row, 1.0 - 2.0 * (k % 2.0), 1.0 - 2.0 * row)
     return n_rows, n_cols, col, row, outboard
 
@@ -149,8 +150,8 @@ def payload_rotation(psi, phi):
     return Rz @ Rx
 
 
-def grasp_world(sys: System, x_B, psi, phi, h_P):
+def grasp_world(system: System, x_B, psi, phi, h_P):
     """Grasp points in the world for the payload above x_B at (psi, phi)."""
     R = payload_rotation(psi, phi)
     centre = jnp.concatenate([x_B, jnp.reshape(h_P, (1,))])
-    return centre + sys.grasp @ R.T
+    return centre + system.grasp @ R.T

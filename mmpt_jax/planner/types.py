@@ -1,6 +1,6 @@
 """The planner's data: scenario data, the scan carry and the per-step record.
 
-Legend (paper §III–IV, docs/model.md): ``x_B``, ``psi_B``, ``w_B``, ``r_B`` are the
+Legend (docs/model.md, "The system and its geometry"): ``x_B``, ``psi_B``, ``w_B``, ``r_B`` are the
 DVB centroid, yaw, width and half-diagonal scale; ``phi`` the payload roll;
 ``x_k``, ``psi_k``, ``theta_k`` robot k's base position, yaw and six joint
 angles; ``g_k`` its grasp point; ``m3_k`` its elbow. Robots and obstacles are
@@ -14,20 +14,17 @@ Dims.formation_horizon``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
-import jax
 import jax.numpy as jnp
+
+from mmpt_jax.common.pytree import pytree
 
 Array = Any
 
 
-def _pytree(cls):
-    return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
-
-
-@_pytree
+@pytree
 class Env:
     """What the planner perceives of one environment at one step.
 
@@ -57,7 +54,7 @@ class Env:
     replace = replace
 
 
-@_pytree
+@pytree
 class QPWarm:
     """A warm start for one QP family (the previous step's x, z, y)."""
 
@@ -68,7 +65,7 @@ class QPWarm:
     replace = replace
 
 
-@_pytree
+@pytree
 class State:
     """The scan carry: the executed system and what the planner remembers.
 
@@ -104,10 +101,6 @@ class State:
     step: Array
 
     replace = replace
-
-
-def as_float(x, dtype=jnp.float32):
-    return jnp.asarray(x, dtype)
 
 
 def make_env(

@@ -1,4 +1,4 @@
-"""Ground-truth safety and quality metrics of the closed loop (docs/model.md §3).
+"""Ground-truth safety and quality metrics of the closed loop (docs/model.md, "The closed loop").
 
 Legend. After every step the *executed* geometry is judged, never the
 planner's beliefs: the payload footprint (ground projection of the hull
@@ -14,7 +14,7 @@ padded (robots, obstacles); every reduction masks them and returns ``+inf``
 where nothing real is left. Also: payload containment in the DVB rectangle
 ``l_B × w_B`` (the worst vertex's excess, m), IK reachability (wrist misses the
 grasp point), tracking error ``| ‖x_B − x_T‖ − d_des |`` (= ``‖x_B − x_Bd‖``,
-docs/model.md §2.1), target lost (``‖x_B − x_T‖ > d_des + 1 m``), joint speeds
+docs/model.md, "The DVB target"), target lost (``‖x_B − x_T‖ > d_des + 1 m``), joint speeds
 ``|wrap(Δθ)|/dt`` and each layer's QP status. The geometry is written here
 again on purpose, independently of the planner's own modules.
 
@@ -27,7 +27,6 @@ as ``~(v >= 0)`` rather than ``v < 0`` for that reason.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -35,7 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmpt_jax.common import safe
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner import dvb, kinematics
+from mmpt_jax.solver.status import Status
 
 Array = Any
 
@@ -225,15 +226,18 @@ def _base_clearances(params, env, x_k):
     )
 
 
-def obstacle_clearances(params, sys, env: Any, x_B, psi_B, phi, x_k, links):
+def obstacle_clearances(params, system, env: Any, x_B, psi_B, phi, x_k, links):
     """Every clearance, per entry, with masks: a dict name -> (value, mask)."""
-    pts = payload_world(sys.vertices, x_B, psi_B, phi, params.payload_height)[:, :2]
+    pts = payload_world(system.vertices, x_B, psi_B, phi, params.payload_height)[:, :2]
     disc = jax.vmap(polygon_disc_clearance, (None, None, 0, 0))
     base_static, base_dynamic, base_base = _base_clearances(params, env, x_k)
     arm_obstacle, arm_arm = _arm_clearances(params, env, links)
     return {
-        "payload_static": (disc(pts, sys.vertex_mask, env.static_c, env.static_r), env.static_mask),
-        "payload_dynamic": (disc(pts, sys.vertex_mask, env.dyn_p, env.dyn_r), env.dyn_mask),
+        "payload_static": (
+            disc(pts, system.vertex_mask, env.static_c, env.static_r),
+            env.static_mask,
+        ),
+        "payload_dynamic": (disc(pts, system.vertex_mask, env.dyn_p, env.dyn_r), env.dyn_mask),
         "base_static": base_static,
         "base_dynamic": base_dynamic,
         "base_base": base_base,
@@ -242,8 +246,7 @@ def obstacle_clearances(params, sys, env: Any, x_B, psi_B, phi, x_k, links):
     }
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class Metrics:
     """One step's ground-truth metrics (K = Dims.k_max). Clearances are minima
     over real entries (+inf if none); counts are int32.
@@ -316,12 +319,12 @@ def _info_field(info, name: str, shape=()):
 
 
 def _roll_status(info):
-    """The roll's projected gradient has no OSQP status: 1 (solved) when its plan
-    keeps the payload in the DVB, 3 (primal infeasible) when it cannot."""
+    """The roll's projected gradient has no OSQP status: SOLVED when its plan
+    keeps the payload in the DVB, PRIMAL_INFEASIBLE when it cannot."""
     feasible = getattr(info, "feasible", None)
     if feasible is None:
         return _info_field(info, "status").astype(jnp.int32)
-    return jnp.where(feasible, 1, 3).astype(jnp.int32)
+    return jnp.where(feasible, Status.SOLVED, Status.PRIMAL_INFEASIBLE).astype(jnp.int32)
 
 
 def _fallback_codes(record, rm):
@@ -351,25 +354,25 @@ def _target_clearance(params, pts, vm, x_k, rm, x_T):
     return jnp.minimum(payload, _masked_min(bases, rm))
 
 
-def _grasp_miss(params, sys, state, wrist):
-    g = payload_world(sys.grasp, state.x_B, state.psi_B, state.phi, params.payload_height)
+def _grasp_miss(params, system, state, wrist):
+    g = payload_world(system.grasp, state.x_B, state.psi_B, state.phi, params.payload_height)
     return safe.norm(wrist - g, axis=-1)
 
 
-def step_metrics(params, sys, env, state_prev, state_new, record) -> Metrics:
+def step_metrics(params, system, env, state_prev, state_new, record) -> Metrics:
     """Metrics of the executed ``state_new`` against ``env`` (the ground truth at
     the time of ``state_new``: ``world.perceive(world_new, env)``).
 
-    ``sys`` is :func:`mmpt_jax.planner.system.make_system`'s geometry (``vertices``,
+    ``system`` is :func:`mmpt_jax.planner.system.make_system`'s geometry (``vertices``,
     ``vertex_mask``, ``grasp``, ``l_B``, ``d_des`` are used); ``record`` the
     planner's record of the step (solver infos, controls, IK flags).
     """
     s, rm = state_new, env.robot_mask
     links = arm_links(params, s.x_k, s.psi_k, s.theta)
-    clear = obstacle_clearances(params, sys, env, s.x_B, s.psi_B, s.phi, s.x_k, links)
+    clear = obstacle_clearances(params, system, env, s.x_B, s.psi_B, s.phi, s.x_k, links)
     mins = {k: _masked_min(v, m) for k, (v, m) in clear.items()}
-    pts = payload_world(sys.vertices, s.x_B, s.psi_B, s.phi, params.payload_height)[:, :2]
-    miss = jnp.where(rm, _grasp_miss(params, sys, s, links[2]), 0.0)
+    pts = payload_world(system.vertices, s.x_B, s.psi_B, s.phi, params.payload_height)[:, :2]
+    miss = jnp.where(rm, _grasp_miss(params, system, s, links[2]), 0.0)
     dist = safe.norm(s.x_B - env.target)
     speeds = jnp.max(wrapped_speed(s.theta, state_prev.theta, params.dt), -1)
     u_k = record.u_k[:, 0] + record.f_k
@@ -379,18 +382,18 @@ def step_metrics(params, sys, env, state_prev, state_new, record) -> Metrics:
     dvb_fallback, form_fallback = _fallback_codes(record, rm)
     return Metrics(
         **mins,
-        target_clearance=_target_clearance(params, pts, sys.vertex_mask, s.x_k, rm, env.target),
-        dvb_excess=dvb_excess(pts, sys.vertex_mask, s.x_B, s.psi_B, sys.l_B, s.w_B),
+        target_clearance=_target_clearance(params, pts, system.vertex_mask, s.x_k, rm, env.target),
+        dvb_excess=dvb_excess(pts, system.vertex_mask, s.x_B, s.psi_B, system.l_B, s.w_B),
         ik_unreachable=jnp.sum(rm & ~(miss <= GRASP_TOL)).astype(jnp.int32),
         ik_flagged=jnp.sum(rm & ~record.reachable).astype(jnp.int32),
         grasp_error=jnp.max(miss),
-        tracking_error=jnp.abs(dist - sys.d_des),
+        tracking_error=jnp.abs(dist - system.d_des),
         target_distance=dist,
-        target_lost=~(dist <= sys.d_des + LOST_MARGIN),
+        target_lost=~(dist <= system.d_des + LOST_MARGIN),
         joint_speed=jnp.where(rm, speeds, 0.0),
         dvb_effort=safe.norm(record.dvb.u[0]),
         base_effort=jnp.max(jnp.where(rm, safe.norm(u_k, axis=-1), 0.0)),
-        r_B=0.5 * jnp.sqrt(sys.l_B**2 + s.w_B**2),
+        r_B=0.5 * jnp.sqrt(system.l_B**2 + s.w_B**2),
         w_B=s.w_B,
         phi=s.phi,
         dvb_status=_info_field(record.dvb.info, "status").astype(jnp.int32),

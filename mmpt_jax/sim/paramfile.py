@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from mmpt_jax.planner.params import Params
-from mmpt_jax.sim import scenarios, tomlcheck
+from mmpt_jax.sim import scenario, tomlcheck
 from mmpt_jax.sim.tomlcheck import ScenarioError
 
 
@@ -46,13 +46,13 @@ def load(path: str | Path) -> dict[str, float]:
     return parse(tomlcheck.read_toml(path, "parameter file"), str(path))
 
 
-def apply(sc: scenarios.Scenario, overrides: dict[str, float], source: str | None = None):
+def apply(sc: scenario.Scenario, overrides: dict[str, float], source: str | None = None):
     """``sc`` with ``overrides`` merged into its planner table, validated again."""
     if not overrides:
         return sc
     merged = dict(sc.planner) | {k: float(v) for k, v in overrides.items()}
     try:
-        return scenarios.validate(sc.replace(planner=merged, phi_max_effective=None, notes=()))
+        return scenario.validate(sc.replace(planner=merged, phi_max_effective=None, notes=()))
     except ScenarioError as e:
         raise ScenarioError(e.key, e.problem, source) from None
 

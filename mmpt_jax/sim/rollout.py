@@ -1,4 +1,5 @@
-"""The closed loop (docs/model.md §3): the planner drives the world, the world is judged
+"""The closed loop (docs/model.md, "The closed loop"): the planner drives the world, the world is
+judged
 by its geometry.
 
 One rollout is a ``lax.scan`` of (perceive, plan, world update, metrics) over a
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -24,8 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmpt_jax.common import devices
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
+from mmpt_jax.planner.realtime import RealtimeStep
 from mmpt_jax.planner.system import make_system
 from mmpt_jax.planner.types import Env, State
 from mmpt_jax.sim import metrics, world
@@ -33,8 +35,7 @@ from mmpt_jax.sim import metrics, world
 Array = Any
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class Trace:
     """What one rollout emits per step (leading axis T; B before it in a batch).
 
@@ -59,8 +60,8 @@ def closed_loop_step(params: Params, env0: Env, carry, key, records: bool):
     new, record = planner.plan_step(params, env, state)
     w_new = world.world_step(w, key, new.x_B, params.dt)
     truth = world.perceive(w_new, env0)
-    sys = make_system(params, env0.robot_mask)
-    m = metrics.step_metrics(params, sys, truth, state, new, record)
+    system = make_system(params, env0.robot_mask)
+    m = metrics.step_metrics(params, system, truth, state, new, record)
     out = Trace(new, w_new, m, record if records else None)
     return (new, w_new), out
 
@@ -184,8 +185,6 @@ def plan_latency_ms(params: Params, env0: Env, trace: Trace, samples: int = 200)
     measured on states and worlds taken from an unbatched trace. The step is
     called as a controller calls it (:class:`mmpt_jax.planner.realtime.RealtimeStep`,
     packed buffers), its inputs on the device before the clock starts."""
-    from mmpt_jax.planner.realtime import RealtimeStep
-
     T = np.asarray(trace.state.step).shape[0]
     idx = np.linspace(0, T - 1, min(samples, T)).astype(int)
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: jnp.asarray(x[i]), tree)

@@ -26,6 +26,8 @@ MAX_MAGNITUDE = 1e9
 # Seeds: non-negative and below 2**32, so that a sweep's environment seeds
 # seed * SEED_STRIDE + e stay far inside int64 (and inside NumPy's and JAX's
 # seed types on every version the project allows).
+# Environment e of a run seeded s (a sweep, a tuning split) has seed s * SEED_STRIDE + e.
+SEED_STRIDE = 1_000_000
 SEED_MAX = 2**32 - 1
 # Sizes no run on one machine can hold (docs/model.md, "Valid input").
 MAX_STEPS = 100_000
@@ -94,6 +96,13 @@ def vector(v: Any, key: str, n: int, **kw) -> tuple[float, ...]:
     if not isinstance(v, list) or len(v) != n:
         fail(key, f"must be a list of {n} numbers, got {_show(v)}")
     return tuple(number(x, f"{key}[{i}]", **kw) for i, x in enumerate(v))
+
+
+def boolean(v: Any, key: str) -> bool:
+    """``true`` or ``false`` (an integer is refused, not read as a truth value)."""
+    if not isinstance(v, bool):
+        fail(key, f"must be true or false, got {v!r}")
+    return v
 
 
 def string(v: Any, key: str) -> str:

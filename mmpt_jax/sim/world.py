@@ -1,4 +1,5 @@
-"""The world around the planner: the walking target and the moving obstacles (docs/model.md §3).
+"""The world around the planner: the walking target and the moving obstacles (docs/model.md, "The
+closed loop").
 
 Legend. The target ``x_T`` (a person) walks a polyline of waypoints at a
 constant ``target_speed`` and stops at the last one; ``wp_index`` is the
@@ -18,7 +19,7 @@ all randomness comes from the explicit PRNG key of :func:`world_step`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import jax
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmpt_jax.common import safe
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner.types import Env
 
 Array = Any
@@ -36,8 +38,7 @@ DEFAULT_HEADING_NOISE = 0.3  # rad/√s: heading std after 1 s of random walk
 _FAR = 1e3  # where absent obstacles sit (as in types.make_env)
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class World:
     """Ground truth of one environment (W = max waypoints, N = Dims.n_dynamic).
 

@@ -21,7 +21,10 @@ per axis, so holding still is always possible).
 
 from __future__ import annotations
 
+import jax
 import numpy as np
+
+from mmpt_jax.solver import mpc
 
 DT, U_MAX = 0.1, 2.0
 BOUNDS = ("loose", "state", "halfplanes")
@@ -42,15 +45,11 @@ GRID = tuple(
 def family(count: int, n_steps: int, w_u: float, w_x: float, bounds: str, seed: int = 0):
     """``count`` QPs (a ``qp.QP`` with batched q, l, u; A batched only for
     ``"halfplanes"`` is shared too: the cell's axes are fixed per family)."""
-    import jax
-
-    from mmpt_jax.solver import mpc as M
-
     if bounds not in BOUNDS:
         raise ValueError(f"bounds must be one of {BOUNDS}, not {bounds!r}")
     rng = np.random.default_rng(seed)
     N = n_steps
-    mpc = M.condensed_mpc(N, DT, w_u, w_x)
+    condensed = mpc.condensed_mpc(N, DT, w_u, w_x)
     x0 = rng.uniform(-1.0, 1.0, (count, 2))
     goal = x0 + rng.choice([-1.0, 1.0], (count, 2)) * rng.uniform(0.5, 8.0, (count, 2))
     x_ref = np.repeat(goal[:, None, :], N, axis=1)
@@ -58,13 +57,13 @@ def family(count: int, n_steps: int, w_u: float, w_x: float, bounds: str, seed: 
     f = np.clip(f, -0.75 * U_MAX, 0.75 * U_MAX)
     if bounds == "loose":
         lo, hi = np.full((count, 1, 2), -30.0), np.full((count, 1, 2), 30.0)
-        build = lambda a, r, g, lo_, hi_: M.mpc_qp(mpc, a, r, g, -U_MAX, U_MAX, lo_, hi_)
+        build = lambda a, r, g, lo_, hi_: mpc.mpc_qp(condensed, a, r, g, -U_MAX, U_MAX, lo_, hi_)
         args = (x0, x_ref, f, lo, hi)
     elif bounds == "state":
         half = rng.uniform(0.05, 0.6, (count, 1, 2))
         offset = rng.uniform(-0.8, 0.8, (count, 1, 2)) * half
         lo, hi = x0[:, None] + offset - half, x0[:, None] + offset + half
-        build = lambda a, r, g, lo_, hi_: M.mpc_qp(mpc, a, r, g, -U_MAX, U_MAX, lo_, hi_)
+        build = lambda a, r, g, lo_, hi_: mpc.mpc_qp(condensed, a, r, g, -U_MAX, U_MAX, lo_, hi_)
         args = (x0, x_ref, f, lo, hi)
     else:
         yaw = rng.uniform(-np.pi, np.pi)
@@ -79,7 +78,9 @@ def family(count: int, n_steps: int, w_u: float, w_x: float, bounds: str, seed: 
         norm = np.float32(normals)
 
         def build(a, r, g, lo_, hi_):
-            return M.mpc_qp(mpc, a, r, g, -U_MAX, U_MAX, -30.0, 30.0, halfplanes=(norm, lo_, hi_))
+            return mpc.mpc_qp(
+                condensed, a, r, g, -U_MAX, U_MAX, -30.0, 30.0, halfplanes=(norm, lo_, hi_)
+            )
 
         args = (x0, x_ref, f, lo, hi)
     qps = jax.vmap(build)(*(np.float32(v) for v in args))

@@ -1,4 +1,5 @@
-"""The condensed MPC QP shared by the DVB layer (docs/model.md §2.4) and the formation layer (§2.8).
+"""The condensed MPC QP shared by the DVB layer (docs/model.md, "The DVB MPC") and the formation
+layer (docs/model.md, "The formation MPC").
 
 Legend (docs/model.md → code): the single-integrator model ``x(n+1) = x(n) + dt (u(n) + f(n))``
 (A = I, B = dt I) for ``n = 0..N-1`` in the plane; ``U = [u(0)ₓ, u(0)ᵧ, u(1)ₓ, …]``
@@ -16,17 +17,16 @@ per instance. ``N`` is the number of control steps (the model's ``u(0..H)`` is N
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import jax
 import jax.numpy as jnp
 
+from mmpt_jax.common.pytree import pytree, static
 from mmpt_jax.solver.qp import QP
 
 Array = jax.Array
 
 
-@dataclass(frozen=True)
+@pytree
 class CondensedMPC:
     """Horizon-and-weight data of the condensed QP (built once).
 
@@ -43,12 +43,7 @@ class CondensedMPC:
     A: Array
     S: Array
     w_x: Array
-    n_steps: int
-
-
-jax.tree_util.register_dataclass(
-    CondensedMPC, data_fields=["P", "A", "S", "w_x"], meta_fields=["n_steps"]
-)
+    n_steps: int = static()
 
 
 def condensed_mpc(n_steps: int, dt, w_u, w_x) -> CondensedMPC:

@@ -20,7 +20,7 @@ iteration). See ``docs/solver.md``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import jax
@@ -29,15 +29,9 @@ from jax import lax
 from jax.custom_batching import custom_vmap
 
 from mmpt_jax.common import safe
+from mmpt_jax.common.pytree import pytree, static
+from mmpt_jax.solver.status import Status
 
-# osqp.SolverStatus values.
-SOLVED = 1
-SOLVED_INACCURATE = 2
-PRIMAL_INFEASIBLE = 3
-DUAL_INFEASIBLE = 5
-MAX_ITER_REACHED = 7
-NON_CVX = 9  # P is not positive semidefinite (OSQP refuses it at setup)
-UNSOLVED = 11  # non-finite data or iterates: a numerical failure, never MAX_ITER_REACHED
 NON_CVX_TOL = 1e-6  # λ_min(P) below −this · max(1, max|P|) is non-convex
 
 RHO_LADDER = (0.1, 0.3, 1.0, 3.0, 10.0)  # ρ multipliers, √10 apart: docs/solver.md, "ρ"
@@ -48,7 +42,7 @@ RHO_MIN = 1e-6  # ρ on free rows (OSQP's RHO_MIN)
 RHO_EQ_OVER_RHO_INEQ = 1e3  # ρ multiplier on equality rows (OSQP)
 RHO_TOL = 1e-4  # u − l below this (scaled) makes an equality row (OSQP)
 MIN_SCALING, MAX_SCALING = 1e-4, 1e4  # Ruiz limits (OSQP)
-INACCURATE_FACTOR = 10.0  # tolerances × this give SOLVED_INACCURATE
+INACCURATE_FACTOR = 10.0  # tolerances × this give Status.SOLVED_INACCURATE
 _DIV_TOL = 1e-30  # OSQP_DIVISION_TOL for the certificates
 POLISH_DELTA = 1e-5  # KKT regularisation of the polishing step, relative to max|P̄|
 POLISH_REFINE = 3  # iterative-refinement passes of the polishing step
@@ -63,7 +57,7 @@ Array = jax.Array
 # ----------------------------------------------------------------------------- types
 
 
-@dataclass(frozen=True)
+@pytree
 class QP:
     """One QP ``min ½xᵀPx + qᵀx s.t. l ≤ Ax ≤ u``.
 
@@ -89,10 +83,10 @@ class QP:
     A: Array
     l: Array
     u: Array
-    blocks: int = 1
+    blocks: int = static(1)
 
 
-@dataclass(frozen=True)
+@pytree
 class Settings:
     """Solver settings. ``iters``, ``scaling``, ``implicit_diff``, ``check_every`` are static.
 
@@ -125,20 +119,20 @@ class Settings:
     eps_rel: Any = 1e-4
     eps_prim_inf: Any = 1e-4
     eps_dual_inf: Any = 1e-4
-    iters: int = 200
-    scaling: int = 0
-    implicit_diff: bool = False
-    check_every: int = 5
-    row_rho: bool = True
-    batch_tile: int = 1024
-    warm_starting: bool = True
-    reduced: bool = False
-    polish: bool = False
-    rho_rule: str = "auto"
-    rho_schedule: tuple = RHO_LADDER[1:]
+    iters: int = static(200)
+    scaling: int = static(0)
+    implicit_diff: bool = static(False)
+    check_every: int = static(5)
+    row_rho: bool = static(True)
+    batch_tile: int = static(1024)
+    warm_starting: bool = static(True)
+    reduced: bool = static(False)
+    polish: bool = static(False)
+    rho_rule: str = static("auto")
+    rho_schedule: tuple = static(RHO_LADDER[1:])
 
 
-@dataclass(frozen=True)
+@pytree
 class Info:
     """OSQP-style report: ``status`` (int32, an osqp.SolverStatus value), ``iter``
     (int32, first iteration at which the tolerances held, else ``iters``),
@@ -152,7 +146,7 @@ class Info:
     dual_res: Array
 
 
-@dataclass(frozen=True)
+@pytree
 class Solution:
     """``x`` (n,), ``z`` (m,) clipped to [l, u], ``y`` (m,) duals; usable as a warm start."""
 
@@ -162,39 +156,7 @@ class Solution:
     info: Info
 
 
-jax.tree_util.register_dataclass(QP, data_fields=["P", "q", "A", "l", "u"], meta_fields=["blocks"])
-jax.tree_util.register_dataclass(
-    Settings,
-    data_fields=[
-        "rho",
-        "sigma",
-        "alpha",
-        "eps_abs",
-        "eps_rel",
-        "eps_prim_inf",
-        "eps_dual_inf",
-    ],
-    meta_fields=[
-        "iters",
-        "scaling",
-        "implicit_diff",
-        "check_every",
-        "row_rho",
-        "batch_tile",
-        "warm_starting",
-        "reduced",
-        "polish",
-        "rho_rule",
-        "rho_schedule",
-    ],
-)
-jax.tree_util.register_dataclass(
-    Info, data_fields=["status", "iter", "obj_val", "prim_res", "dual_res"], meta_fields=[]
-)
-jax.tree_util.register_dataclass(Solution, data_fields=["x", "z", "y", "info"], meta_fields=[])
-
-
-@dataclass(frozen=True)
+@pytree
 class _Scaling:
     """Ruiz-equilibrated data: ``P̄ = cDPD``, ``Ā = EAD`` (Algorithm 2)."""
 
@@ -205,7 +167,7 @@ class _Scaling:
     c: Array
 
 
-@dataclass(frozen=True)
+@pytree
 class _Iterate:
     """The ADMM carry, batch on the last axis: ``x`` (n,B), ``z, y`` (m,B) and
     ``Ax`` (computed where the residuals need it); ``hit`` (B,)
@@ -217,12 +179,6 @@ class _Iterate:
     Ax: Array
     hit: Array
     conv: Array
-
-
-for _cls in (_Scaling, _Iterate):
-    jax.tree_util.register_dataclass(
-        _cls, data_fields=list(_cls.__dataclass_fields__), meta_fields=[]
-    )
 
 
 # ----------------------------------------------------------------------------- scaling
@@ -537,7 +493,7 @@ def _core(qp: QP, sc: _Scaling, stages, s: Settings, warm, batch: int, x_box):
         hit = jnp.where((hit == s.iters) & conv, k, hit)
         prim = _primal_infeasible(it.y - mark.y, sc, qp.l, qp.u, s.eps_prim_inf)
         dual = _dual_infeasible(it, mark, q_s, sc, qp.l, qp.u, s.eps_dual_inf)
-        cert = jnp.where(prim, PRIMAL_INFEASIBLE, jnp.where(dual, DUAL_INFEASIBLE, 0))
+        cert = jnp.where(prim, Status.PRIMAL_INFEASIBLE, jnp.where(dual, Status.DUAL_INFEASIBLE, 0))
         fired = jnp.where((fired == 0) & ~conv, cert, fired).astype(jnp.int32)
         return hit, conv, fired, replace(mark, x=it.x, y=it.y, Ax=it.Ax)
 
@@ -768,7 +724,7 @@ def _polish(sc: _Scaling, q_s, l_s, u_s, it: _Iterate, res, s: Settings):
 
 def _non_convex(P: Array) -> Array:
     """Whether the (symmetrised) P has an eigenvalue below ``−NON_CVX_TOL ·
-    max(1, max|P|)``: OSQP's NON_CVX. One small eigenvalue problem per P (per
+    max(1, max|P|)``: OSQP's Status.NON_CVX. One small eigenvalue problem per P (per
     batch where P is shared)."""
     P = 0.5 * (P + P.T)
     lam = _smallest_eigenvalue(lax.stop_gradient(P))
@@ -776,17 +732,17 @@ def _non_convex(P: Array) -> Array:
 
 
 def _with_convexity(sol: Solution, P: Array) -> Solution:
-    """NON_CVX where P is not positive semidefinite (tested once per P, outside
+    """Status.NON_CVX where P is not positive semidefinite (tested once per P, outside
     any loop over tiles)."""
-    non_cvx = _non_convex(P) & jnp.all(jnp.isfinite(P))  # a non-finite P is UNSOLVED
-    status = jnp.where(non_cvx, NON_CVX, sol.info.status).astype(jnp.int32)
+    non_cvx = _non_convex(P) & jnp.all(jnp.isfinite(P))  # a non-finite P is Status.UNSOLVED
+    status = jnp.where(non_cvx, Status.NON_CVX, sol.info.status).astype(jnp.int32)
     return replace(sol, info=replace(sol.info, status=status))
 
 
 def _finite_data(qp: QP) -> Array:
     """Whether the data is a QP at all (per instance, batch last): P, q, A
     finite, no NaN bound, no ``l = +∞`` or ``u = −∞`` (``l = −∞`` and
-    ``u = +∞`` are inactive bounds). Otherwise the status is UNSOLVED
+    ``u = +∞`` are inactive bounds). Otherwise the status is Status.UNSOLVED
     (docs/solver.md, "What it solves")."""
     l, u = qp.l, qp.u
     bounds = ~jnp.any(jnp.isnan(l) | jnp.isnan(u) | (l == jnp.inf) | (u == -jnp.inf), axis=0)
@@ -816,8 +772,8 @@ def _finish(
     prim_inf = _primal_infeasible(last.y - prev.y, sc, l, u, s.eps_prim_inf)
     dual_inf = _dual_infeasible(last, prev, q_s, sc, l, u, s.eps_dual_inf)
     if fired is not None:  # a certificate fired at a check is kept (OSQP stops there)
-        prim_inf = prim_inf | (fired == PRIMAL_INFEASIBLE)
-        dual_inf = (dual_inf & ~prim_inf) | (fired == DUAL_INFEASIBLE)
+        prim_inf = prim_inf | (fired == Status.PRIMAL_INFEASIBLE)
+        dual_inf = (dual_inf & ~prim_inf) | (fired == Status.DUAL_INFEASIBLE)
     res = _residuals(last, q_s, sc)
     if s.polish:
         last, res = _polish(sc, q_s, sc.E * l, sc.E * u, last, res, s)
@@ -828,17 +784,19 @@ def _finish(
     loose = _holds(res, s, INACCURATE_FACTOR)
     status = jnp.where(
         last.conv,
-        SOLVED,
+        Status.SOLVED,
         jnp.where(
             prim_inf,
-            PRIMAL_INFEASIBLE,
+            Status.PRIMAL_INFEASIBLE,
             jnp.where(
-                dual_inf, DUAL_INFEASIBLE, jnp.where(loose, SOLVED_INACCURATE, MAX_ITER_REACHED)
+                dual_inf,
+                Status.DUAL_INFEASIBLE,
+                jnp.where(loose, Status.SOLVED_INACCURATE, Status.MAX_ITER_REACHED),
             ),
         ),
     ).astype(jnp.int32)
     finite = jnp.all(jnp.isfinite(last.x), axis=0) & jnp.all(jnp.isfinite(last.y), axis=0)
-    status = jnp.where(finite & _finite_data(qp), status, UNSOLVED)
+    status = jnp.where(finite & _finite_data(qp), status, Status.UNSOLVED)
     prim, _, dual, _ = res
     x_lo, x_hi = x_box
     x = jnp.clip(sc.D * last.x, x_lo, x_hi)
@@ -988,13 +946,13 @@ _solve_2d = custom_vmap(_solve_one)
 _solve_2d.def_vmap(_batch_rule)
 
 _STATUS_RANK = (
-    SOLVED,
-    SOLVED_INACCURATE,
-    MAX_ITER_REACHED,
-    DUAL_INFEASIBLE,
-    PRIMAL_INFEASIBLE,
-    UNSOLVED,
-    NON_CVX,
+    Status.SOLVED,
+    Status.SOLVED_INACCURATE,
+    Status.MAX_ITER_REACHED,
+    Status.DUAL_INFEASIBLE,
+    Status.PRIMAL_INFEASIBLE,
+    Status.UNSOLVED,
+    Status.NON_CVX,
 )
 
 

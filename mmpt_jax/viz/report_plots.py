@@ -16,9 +16,9 @@ finished cell, ``axis.<name>`` columns, each statistic ``x`` with ``x_lo`` and
 With several axes, every other-axes combination is one line. :func:`worst_case`
 draws one stored worst environment (static obstacles, dynamic-obstacle tracks,
 target path, payload footprint every few steps, base paths, the moment of
-least clearance highlighted) above its clearance over time. Colours and style
-are :mod:`mmpt_jax.viz.plots`'; every PNG is written to a temporary name beside
-its target and moved into place.
+least clearance highlighted) above its clearance over time. Colours, style and
+figures are :mod:`mmpt_jax.viz.style`'s; every PNG is written to a temporary
+name beside its target and moved into place.
 """
 
 from __future__ import annotations
@@ -30,24 +30,23 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 import pandas as pd
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Polygon
 
-from mmpt_jax.common.atomic import atomic_path
 from mmpt_jax.sim.metrics import CLEARANCE_KEYS
-from mmpt_jax.viz.plots import (
+from mmpt_jax.viz.scene import convex_hull_2d
+from mmpt_jax.viz.style import (
     C_DVB,
     C_DYN,
     C_PAYLOAD,
     C_STATIC,
     C_TARGET,
     C_TRACK,
-    DPI,
     STYLE,
-    convex_hull_2d,
+    new_figure,
     robot_colours,
+    save_figure,
 )
 
 C_ZERO = "0.4"  # reference lines (0 m clearance, 95 % success)
@@ -63,18 +62,6 @@ def value_text(v) -> str:
 def file_stem(name: str) -> str:
     """An axis name made safe for a file name."""
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
-
-
-def _new_figure(figsize) -> Figure:
-    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=DPI, metadata=METADATA)
-    return Path(path)
 
 
 # --- against an axis ------------------------------------------------------------------------
@@ -177,7 +164,7 @@ def _legend(fig: Figure, slices, extra: Sequence = ()):
 def _rates(table, axis, slices, path: Path) -> Path:
     panels = [("success", "success"), ("collided", "any collision")]
     panels += [(f"coll.{t}", t) for t in CLEARANCE_KEYS]
-    fig = _new_figure((9.0, 8.0))
+    fig = new_figure((9.0, 8.0))
     axs = fig.subplots(3, 3, sharex=True)
     for ax, (key, title) in zip(axs.flat, panels, strict=True):
         _series(ax, axis, slices, key, scale=100.0)
@@ -196,11 +183,11 @@ def _rates(table, axis, slices, path: Path) -> Path:
         ax.set_ylabel("")
     fig.suptitle(f"Success and collision rates vs {axis.name} (Wilson 95 % intervals)")
     _legend(fig, slices)
-    return _save(fig, path)
+    return save_figure(fig, path, metadata=METADATA)
 
 
 def _clearance(table, axis, slices, path: Path) -> Path:
-    fig = _new_figure((9.0, 3.8))
+    fig = new_figure((9.0, 3.8))
     axs = fig.subplots(1, 2, sharex=True)
     panels = (("clear_med", "median"), ("clear_p5", "5th percentile"))
     for ax, (key, title) in zip(axs, panels, strict=True):
@@ -211,11 +198,11 @@ def _clearance(table, axis, slices, path: Path) -> Path:
         axis.decorate(ax)
     fig.suptitle(f"Minimum clearance per environment vs {axis.name} (bootstrap 95 % intervals)")
     _legend(fig, slices)
-    return _save(fig, path)
+    return save_figure(fig, path, metadata=METADATA)
 
 
 def _tracking(table, axis, slices, path: Path) -> Path:
-    fig = _new_figure((5.0, 3.8))
+    fig = new_figure((5.0, 3.8))
     ax = fig.add_subplot()
     _series(ax, axis, slices, "track")
     ax.set_ylabel("mean tracking error (m)")
@@ -223,7 +210,7 @@ def _tracking(table, axis, slices, path: Path) -> Path:
     axis.decorate(ax)
     ax.set_title(f"Tracking error vs {axis.name}\n(bootstrap 95 % intervals)")
     _legend(fig, slices)
-    return _save(fig, path)
+    return save_figure(fig, path, metadata=METADATA)
 
 
 def _positive_log(ax, values: np.ndarray):
@@ -233,7 +220,7 @@ def _positive_log(ax, values: np.ndarray):
 
 
 def _timing(table, axis, slices, path: Path) -> Path:
-    fig = _new_figure((11.0, 3.8))
+    fig = new_figure((11.0, 3.8))
     axs = fig.subplots(1, 3, sharex=True)
     _series(axs[0], axis, slices, "lat_p50", ci=False)
     _series(axs[0], axis, slices, "lat_p99", ci=False, ls="--", mfc="none")
@@ -252,7 +239,7 @@ def _timing(table, axis, slices, path: Path) -> Path:
         Line2D([], [], color="0.3", marker="o", ls="--", mfc="none", label="p99"),
     ]
     _legend(fig, slices, marks)
-    return _save(fig, path)
+    return save_figure(fig, path, metadata=METADATA)
 
 
 def axis_plots(table: pd.DataFrame, axes: dict, out_dir: Path) -> list[Path]:
@@ -354,7 +341,7 @@ def worst_case(case: dict, title: str, dt: float, path: Path) -> Path:
     T = case["x_B"].shape[0]
     every = snapshot_every(T, dt)
     with matplotlib.rc_context(STYLE):
-        fig = _new_figure((6.4, 8.0))
+        fig = new_figure((6.4, 8.0))
         top, low = fig.subplots(2, 1, height_ratios=(3.2, 1))
         _draw_top(top, case, i_min, every)
         (x0, x1), (y0, y1) = _view(case, pad=float(case["base_radius"]) + 2.5)
@@ -378,4 +365,4 @@ def worst_case(case: dict, title: str, dt: float, path: Path) -> Path:
             Line2D([], [], color="0.5", lw=0.8, label="base paths"),
         ]
         fig.legend(handles=handles, loc="outside lower center", ncols=4, frameon=False)
-        return _save(fig, path)
+        return save_figure(fig, path, metadata=METADATA)

@@ -16,7 +16,7 @@ the timeline ``t``; the entities, in world coordinates (m, z up):
     series/r_B, series/roll_phi, series/joint_speed_max,
     series/target_distance, series/clearance/<kind>    scalar plots
 
-The geometry is :func:`mmpt_jax.viz.plots.scene`'s, the same as the pictures'
+The geometry is :func:`mmpt_jax.viz.scene.scene`'s, the same as the pictures'
 and the MP4's; the clearances are the metrics' (:data:`metrics.CLEARANCE_KEYS`,
 negative: a collision). The file is written to a temporary name and renamed.
 """
@@ -29,7 +29,7 @@ import numpy as np
 
 from mmpt_jax.common.atomic import atomic_path
 from mmpt_jax.sim import metrics
-from mmpt_jax.viz import plots
+from mmpt_jax.viz.scene import convex_hull_2d, rectangle, scene
 
 APPLICATION = "mmpt_jax"
 
@@ -40,11 +40,11 @@ def _closed(points: np.ndarray, z: float) -> np.ndarray:
     return np.column_stack([ring, np.full(len(ring), z)])
 
 
-def write(trace, env0, params, sys, path: str | Path, name: str = "run") -> Path:
-    """Write one environment's trace (as :func:`plots.scene` takes it) to ``path``."""
-    import rerun as rr
+def write(trace, env0, params, system, path: str | Path, name: str = "run") -> Path:
+    """Write one environment's trace (as :func:`scene` takes it) to ``path``."""
+    import rerun as rr  # the optional rerun extra: imported only when a recording is asked for
 
-    sc = plots.scene(trace, env0, params, sys)
+    sc = scene(trace, env0, params, system)
     T, K = sc.T, sc.K
     times = rr.TimeColumn("t", duration=sc.t)
     rec = rr.RecordingStream(
@@ -86,13 +86,10 @@ def write(trace, env0, params, sys, path: str | Path, name: str = "run") -> Path
             points("world/dynamic_obstacles", sc.dyn_p, sc.dyn_r, [230, 140, 0])
         points("world/robots/bases", sc.x_k, np.full(K, sc.const["base_radius"]), [40, 90, 200])
         l_B = sc.const["l_B"]
-        dvb = [
-            [_closed(plots.rectangle(sc.x_B[i], sc.psi_B[i], l_B, sc.w_B[i]), 0.0)]
-            for i in range(T)
-        ]
+        dvb = [[_closed(rectangle(sc.x_B[i], sc.psi_B[i], l_B, sc.w_B[i]), 0.0)] for i in range(T)]
         strips("world/system/dvb", dvb, [30, 160, 60])
         heights = np.mean(sc.payload[:, :, 2], axis=1)
-        hull = [[_closed(plots.convex_hull_2d(sc.payload[i, :, :2]), heights[i])] for i in range(T)]
+        hull = [[_closed(convex_hull_2d(sc.payload[i, :, :2]), heights[i])] for i in range(T)]
         strips("world/system/payload", hull, [150, 80, 200])
         chain = np.stack([sc.shoulder, sc.elbow, sc.wrist], axis=2)  # (T, K, 3 joints, xyz)
         arms = [list(chain[i]) for i in range(T)]

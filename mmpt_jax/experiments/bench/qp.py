@@ -5,7 +5,9 @@ i.e. N = 13 controls; the formation MPC with H_r = 5, N = 6 controls and
 two two-sided regional rows per step), solves them with OSQP in a loop (set up
 once, update q/l/u (and A), warm start) and with ``qp.solve`` jitted and vmapped,
 and writes ``results/bench_qp.json`` and ``results/bench_qp.md``. The family
-builders are public: the tests use the same instances.
+builders and both solvers on them are in :mod:`mmpt_jax.experiments.bench.qp_families`
+(the tests use the same instances), the planner's own QPs in
+:mod:`mmpt_jax.experiments.bench.planner_dump`.
 """
 
 from __future__ import annotations
@@ -15,216 +17,38 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mmpt_jax.common import clitext, outdir
 from mmpt_jax.common.atomic import write_text_atomic
 from mmpt_jax.common.timing import machine
-
-DVB = dict(n_steps=13, dt=0.1, w_u=0.5, w_x=1.0, u_max=2.0, x_max=30.0, f_max=2.5)
-FORMATION = dict(n_steps=6, dt=0.1, w_u=0.1, w_x=5.0, u_max=4.0, x_max=30.0)
-
-
-@dataclass(frozen=True)
-class Family:
-    """A batch of QPs: ``P`` (n,n) shared, ``q`` (B,n), ``A`` (m,n) or (B,m,n), ``l, u`` (B,m)."""
-
-    name: str
-    P: np.ndarray
-    q: np.ndarray
-    A: np.ndarray
-    l: np.ndarray
-    u: np.ndarray
-    blocks: int = 1  # qp.QP.blocks: 2 where the axes are independent (no half-planes)
-
-    @property
-    def size(self) -> int:
-        return self.q.shape[0]
-
-    @property
-    def shared_A(self) -> bool:
-        return self.A.ndim == 2
-
-    def take(self, count: int) -> Family:
-        A = self.A if self.shared_A else self.A[:count]
-        return replace(self, q=self.q[:count], A=A, l=self.l[:count], u=self.u[:count])
-
-    def instance(self, i: int):
-        A = self.A if self.shared_A else self.A[i]
-        return self.P, self.q[i], A, self.l[i], self.u[i]
-
-
-def _to_family(name: str, qps, blocks: int | None = None) -> Family:
-    arr = lambda a: np.asarray(a, np.float32)
-    A = arr(qps.A)
-    if np.all(A == A[:1]):
-        A = A[0]
-    blocks = getattr(qps, "blocks", 1) if blocks is None else blocks
-    return Family(name, arr(qps.P[0]), arr(qps.q), A, arr(qps.l), arr(qps.u), blocks)
-
-
-def dvb_family(count: int, seed: int = 0, w_u: float | None = None, w_x: float | None = None):
-    """DVB MPC instances: start anywhere in the workspace, goal up to 8 m away
-    (controls saturate), field up to F_max (state bounds active near walls;
-    some instances are infeasible: the field beats the controls at a wall)."""
-    import jax
-
-    from mmpt_jax.solver import mpc as M
-
-    c = DVB
-    rng = np.random.default_rng(seed)
-    N = c["n_steps"]
-    mpc = M.condensed_mpc(N, c["dt"], w_u or c["w_u"], w_x or c["w_x"])
-    x0 = rng.uniform(-c["x_max"] + 0.2, c["x_max"] - 0.2, (count, 2))
-    goal = np.clip(x0 + rng.uniform(-8.0, 8.0, (count, 2)), -c["x_max"], c["x_max"])
-    x_ref = np.repeat(goal[:, None, :], N, axis=1)
-    f = rng.normal(size=(count, 1, 2)) + 0.3 * rng.normal(size=(count, N, 2))
-    norm = np.linalg.norm(f, axis=-1, keepdims=True)
-    f = f * np.minimum(1.0, rng.uniform(0, c["f_max"], (count, 1, 1)) / np.maximum(norm, 1e-9))
-    b = c["u_max"], c["x_max"]
-    build = jax.vmap(lambda a, r, g: M.mpc_qp(mpc, a, r, g, -b[0], b[0], -b[1], b[1]))
-    return _to_family("dvb", build(*(np.float32(v) for v in (x0, x_ref, f))))
-
-
-def formation_family(count: int, seed: int = 1):
-    """Formation MPC instances: a rotated rectangular cell per step (four
-    half-planes as two two-sided rows along its axes), reference its centre,
-    start in or just outside the cell; controls halved where the field is nonzero."""
-    import jax
-
-    from mmpt_jax.solver import mpc as M
-
-    c = FORMATION
-    rng = np.random.default_rng(seed)
-    N = c["n_steps"]
-    mpc = M.condensed_mpc(N, c["dt"], c["w_u"], c["w_x"])
-    centre0 = rng.uniform(-25, 25, (count, 1, 2))
-    drift = rng.uniform(-0.4, 0.4, (count, 1, 2)) * np.arange(1, N + 1)[None, :, None] * c["dt"]
-    centre = centre0 + drift
-    yaw = rng.uniform(-np.pi, np.pi, count)
-    axes = np.stack([np.cos(yaw), np.sin(yaw), -np.sin(yaw), np.cos(yaw)], -1).reshape(count, 2, 2)
-    normals = np.repeat(axes[:, None], N, axis=1)  # (B, N, 2 rows, 2)
-    half = rng.uniform(0.2, 0.8, (count, 1, 2))
-    mid = np.einsum("bnra,bna->bnr", normals, centre)
-    lo, hi = mid - half, mid + half
-    # start in the cell or up to 5 cm outside it (one step covers 0.2-0.4 m)
-    local = rng.uniform(-1.0, 1.0, (count, 2)) * (half[:, 0] + 0.05)
-    x0 = centre0[:, 0] + np.einsum("bra,br->ba", axes, local)
-    f = np.where(rng.uniform(size=(count, 1, 1)) < 0.5, 0.0, 1.0) * rng.uniform(
-        -1, 1, (count, 1, 2)
-    )
-    f = np.repeat(f, N, axis=1)
-    u_max = np.where(np.any(f[:, 0] != 0, axis=-1), 0.5, 1.0)[:, None] * c["u_max"]
-    x_max = c["x_max"]
-
-    def one(a, r, g, um, nr, lo_, hi_):
-        return M.mpc_qp(mpc, a, r, g, -um, um, -x_max, x_max, halfplanes=(nr, lo_, hi_))
-
-    args = (x0, centre, f, u_max, normals, lo, hi)
-    return _to_family("formation", jax.vmap(one)(*(np.float32(v) for v in args)))
-
-
-# ----------------------------------------------------------------------------- OSQP
-
-
-def _csc_pattern(A: np.ndarray):
-    """CSC of the union sparsity pattern of A (m,n) or (B,m,n), and its gather index."""
-    from scipy import sparse
-
-    mask = np.any(A != 0, axis=0) if A.ndim == 3 else A != 0
-    pattern = sparse.csc_matrix(mask.astype(float))
-    rows = pattern.indices
-    cols = np.repeat(np.arange(mask.shape[1]), np.diff(pattern.indptr))
-    return pattern, rows, cols
-
-
-def osqp_solve(fam: Family, eps: float, polish: bool = False, max_iter: int = 100_000):
-    """OSQP in a loop (set up once, update, warm start). Returns x, status, seconds."""
-    import osqp
-    from scipy import sparse
-
-    pattern, rows, cols = _csc_pattern(fam.A)
-    A0 = fam.A if fam.shared_A else fam.A[0]
-    A_csc = sparse.csc_matrix((A0[rows, cols].astype(float), pattern.indices, pattern.indptr))
-    solver = osqp.OSQP()
-    solver.setup(
-        P=sparse.csc_matrix(np.triu(fam.P.astype(float))),
-        q=fam.q[0].astype(float),
-        A=A_csc,
-        l=fam.l[0].astype(float),
-        u=fam.u[0].astype(float),
-        eps_abs=eps,
-        eps_rel=eps,
-        polishing=polish,
-        verbose=False,
-        max_iter=max_iter,
-    )
-    xs, status = np.zeros(fam.q.shape), np.zeros(fam.size, np.int32)
-    start = time.perf_counter()
-    for i in range(fam.size):
-        upd = dict(q=fam.q[i].astype(float), l=fam.l[i].astype(float), u=fam.u[i].astype(float))
-        if not fam.shared_A:
-            upd["Ax"] = fam.A[i][rows, cols].astype(float)
-        solver.update(**upd)
-        res = solver.solve(raise_error=False)
-        xs[i], status[i] = res.x, res.info.status_val
-    return xs, status, time.perf_counter() - start
-
-
-def osqp_reference(fam: Family):
-    """High-accuracy reference: eps 1e-9 with polishing (x, status)."""
-    x, status, _ = osqp_solve(fam, 1e-9, polish=True)
-    return x, status
-
-
-# ----------------------------------------------------------------------------- ours
-
-
-def qp_axes(fam: Family):
-    from mmpt_jax.solver.qp import QP
-
-    return QP(P=None, q=0, A=None if fam.shared_A else 0, l=0, u=0, blocks=fam.blocks)
-
-
-def batched_solver(fam: Family, settings):
-    """jit(vmap(solve)) over the family's batched fields."""
-    import jax
-
-    from mmpt_jax.solver import qp as Q
-
-    return jax.jit(jax.vmap(lambda p: Q.solve(p, settings), in_axes=(qp_axes(fam),)))
-
-
-def as_qp(fam: Family):
-    import jax.numpy as jnp
-
-    from mmpt_jax.solver.qp import QP
-
-    return QP(*(jnp.asarray(v) for v in (fam.P, fam.q, fam.A, fam.l, fam.u)), blocks=fam.blocks)
-
-
-def accuracy(fam: Family, x: np.ndarray, x_ref: np.ndarray, ref_status: np.ndarray) -> dict:
-    """max|u − u_ref| over instances OSQP solved, and our constraint violation."""
-    ok = ref_status == 1
-    err = np.max(np.abs(x[ok].astype(float) - x_ref[ok]), axis=1)
-    A = fam.A.astype(float)
-    Ax = x.astype(float) @ A.T if fam.shared_A else np.einsum("bmn,bn->bm", A, x)
-    viol = np.maximum(np.maximum(Ax - fam.u, fam.l - Ax), 0.0)[ok].max(axis=1)
-    return dict(
-        max_err=float(err.max()),
-        p999_err=float(np.quantile(err, 0.999)),
-        frac_err_le_1e3=float(np.mean(err <= 1e-3)),
-        frac_err_le_1e4=float(np.mean(err <= 1e-4)),
-        max_violation=float(viol.max()),
-    )
+from mmpt_jax.experiments.bench.planner_dump import planner_qps
+from mmpt_jax.experiments.bench.qp_families import (
+    DVB,
+    FORMATION,
+    Family,
+    accuracy,
+    as_qp,
+    batched_solver,
+    dvb_family,
+    family_settings,
+    flops_per_solve,
+    formation_family,
+    osqp_reference,
+    osqp_solve,
+    qp_axes,
+)
+from mmpt_jax.planner.params import Params
+from mmpt_jax.solver.mpc import row_rho
+from mmpt_jax.solver.qp import Settings, Solution, solve
 
 
 def _time(fn, *args, repeats: int = 5) -> float:
-    import jax
-
     best = np.inf
     for _ in range(repeats):
         start = time.perf_counter()
@@ -234,8 +58,6 @@ def _time(fn, *args, repeats: int = 5) -> float:
 
 
 def _compile_and_time(fam: Family, settings, batch: int):
-    import jax
-
     sub = as_qp(fam.take(batch))
     fn = batched_solver(fam, settings)
     start = time.perf_counter()
@@ -245,51 +67,8 @@ def _compile_and_time(fam: Family, settings, batch: int):
     return compile_s, run_s, fn(sub)
 
 
-def flops_per_solve(fam: Family, settings) -> float:
-    """Dense flops of one solve: per iteration one (n+m)² product (qp._admm_step)
-    or, reduced, one m² product (qp._reduced_step); per check A·, P·, Aᵀ· (and,
-    reduced, the x recovery K⁻¹Aᵀ·); per sub-problem when the family has blocks."""
-    b = fam.blocks
-    n, m = fam.P.shape[0] // b, fam.l.shape[1] // b
-    checks = max(settings.iters // settings.check_every, 1) + 1
-    per_iter = 2 * m * m if settings.reduced else 2 * (n + m) ** 2
-    per_check = 2 * n * n + 4 * m * n + (2 * n * m if settings.reduced else 0)
-    return b * (settings.iters * per_iter + checks * per_check)
-
-
-def family_settings(name: str):
-    """The benchmark's hand-tuned settings for each family, chosen from its
-    sweep (docs/solver.md, "Hand-tuned settings"): a fixed ρ per row type
-    (``mpc.row_rho``, ``rho_rule="fixed"``, one stage, no polishing), the
-    reduced iteration, 40 iterations, tolerances tested once at the end,
-    tiles of 512 sub-problems. ``Settings()`` needs none of this."""
-    from mmpt_jax.solver import mpc as M
-    from mmpt_jax.solver.qp import Settings
-
-    N = DVB["n_steps"] if name == "dvb" else FORMATION["n_steps"]
-    if name == "dvb":
-        rho = M.row_rho(N, control=2.0, state=10.0)
-    else:  # state rows inactive (the ±30 m box), the cell's rows tight
-        rho = M.row_rho(N, control=1.0, state=1.0, halfplane=10.0, halfplanes_per_step=2)
-    it = 40
-    return Settings(
-        rho=rho,
-        rho_rule="fixed",
-        rho_schedule=(1.0,),
-        polish=False,
-        iters=it,
-        row_rho=False,
-        check_every=it,
-        reduced=True,
-        batch_tile=512,
-    )
-
-
 def matmul_peak() -> float:
     """GFLOP/s of a 1024² float32 matmul in this process."""
-    import jax
-    import jax.numpy as jnp
-
     a = jnp.asarray(np.random.default_rng(0).normal(size=(1024, 1024)), jnp.float32)
     mm = jax.jit(lambda a: a @ a)
     return 2 * 1024**3 / _time(mm, a, repeats=10) / 1e9
@@ -297,13 +76,9 @@ def matmul_peak() -> float:
 
 def _sharded_solver(fam: Family, settings):
     """The batch split over all host devices (pmap), one vmap per device."""
-    import jax
-
-    from mmpt_jax.solver import qp as Q
-
     ndev = jax.device_count()
     axes = qp_axes(fam)
-    inner = jax.vmap(lambda p: Q.solve(p, settings), in_axes=(axes,))
+    inner = jax.vmap(lambda p: solve(p, settings), in_axes=(axes,))
     fn = jax.pmap(inner, in_axes=(axes,))
 
     def put(qp):
@@ -311,125 +86,6 @@ def _sharded_solver(fam: Family, settings):
         return jax.tree_util.tree_map(split, qp, axes, is_leaf=lambda v: v is None)
 
     return fn, put
-
-
-# ----------------------------------------------------------------------------- planner QPs
-
-
-@dataclass(frozen=True)
-class PlannerQPs:
-    """QPs dumped from real planning steps, with the planner's warm starts and answers.
-
-    ``family`` holds the instances (shared P and A); ``warm`` the warm start
-    ``(x, z, y)`` the planner passed, each (B, ·); ``u`` (B, n) the planner's own
-    answer (the clipped solution, in the QP's variables); ``step`` (B,) the
-    planning step each came from.
-    """
-
-    family: Family
-    warm: tuple
-    u: np.ndarray
-    step: np.ndarray
-
-
-def _planner_qp_builders():
-    """jit(vmap) builders of the DVB and formation QPs exactly as plan_step makes them."""
-    import jax
-
-    from mmpt_jax.planner import dvb, formation
-    from mmpt_jax.planner.system import make_system, rot2
-
-    def dvb_one(p, env, st, rec):
-        sys = make_system(p, env.robot_mask)
-        box = (rec.dvb.box_lo, rec.dvb.box_hi)
-        problem = dvb.dvb_qp(p, p.dims.horizon, st.x_B, rec.dvb.x_ref, rec.dvb.f, sys.r_max, box)
-        return problem, (st.dvb_warm.x, st.dvb_warm.z, st.dvb_warm.y), rec.dvb.u.reshape(-1)
-
-    def form_one(p, env, st, rec):
-        n = p.dims.formation_horizon + 1
-        x_B, psi = rec.dvb.x[1 : n + 1], rec.dvb.psi[1 : n + 1]
-        R1 = rot2(psi[0])
-
-        def robot(x0, fk, active, reg, u_max, u_world):
-            ref, lo, hi = formation.body_frame_bounds(x_B, psi, reg, psi[0])
-            problem = formation.formation_qp(p, n, R1.T @ x0, R1.T @ fk, ref, lo, hi, u_max, active)
-            return problem, (u_world @ R1).reshape(-1)
-
-        problems, u = jax.vmap(robot)(
-            st.x_k, rec.f_k, env.robot_mask, rec.regions, rec.u_max_k, rec.u_k
-        )
-        w = st.form_warm
-        return problems, (w.x, w.z, w.y), u
-
-    axes = (None, 0, 0, 0)
-    return jax.jit(jax.vmap(dvb_one, in_axes=axes)), jax.jit(jax.vmap(form_one, in_axes=axes))
-
-
-def planner_qps(count: int = 64, steps: int = 20, seed: int = 0, params=None, k_range=(2, None)):
-    """Run ``planner.plan_step`` on ``count`` random environments for ``steps``
-    steps and dump every DVB QP and every present robot's formation QP as the
-    planner built them, with its warm starts and answers: ``(dvb, formation)``
-    as :class:`PlannerQPs`."""
-    import jax
-    import jax.numpy as jnp
-
-    from mmpt_jax.planner import step as planner
-    from mmpt_jax.planner.params import Params
-    from mmpt_jax.solver.qp import QP
-
-    p = params if params is not None else Params().as_arrays()
-    from mmpt_jax.experiments.bench.workload import random_envs
-
-    envs, starts = random_envs(count, p.dims, seed, k_range)
-    env = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *envs)
-    init = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
-    state = init(p, env, jnp.zeros(2), jnp.asarray(starts))
-    step = jax.jit(jax.vmap(planner.plan_step, in_axes=(None, 0, 0)))
-    build_dvb, build_form = _planner_qp_builders()
-    dumps = {"dvb": [], "formation": []}
-    mask = np.asarray(env.robot_mask)
-    for k in range(steps):
-        new, rec = step(p, env, state)
-        for name, build in (("dvb", build_dvb), ("formation", build_form)):
-            problem, warm, u = jax.tree_util.tree_map(np.asarray, build(p, env, state, rec))
-            if name == "formation":  # present robots only: (B, K, ...) -> (b, ...)
-                problem, warm, u = jax.tree_util.tree_map(lambda a: a[mask], (problem, warm, u))
-            dumps[name].append((problem, warm, u, np.full(u.shape[0], k)))
-        state = new
-
-    def gather(parts):
-        cat = lambda *a: np.concatenate(a)
-        problem, warm, u, k = jax.tree_util.tree_map(cat, *parts)
-        fam = _to_family("planner", QP(*(problem.P, problem.q, problem.A, problem.l, problem.u)))
-        return PlannerQPs(fam, tuple(np.float32(w) for w in warm), np.float32(u), k)
-
-    return gather(dumps["dvb"]), gather(dumps["formation"])
-
-
-def solve_dumped(dump: PlannerQPs, settings, warm: bool = True, blocks: int = 2):
-    """Re-solve dumped instances with ``settings`` (vmapped, shared P and A;
-    ``blocks`` as ``mpc.mpc_qp`` sets it: 2, one 1-D problem per axis)."""
-    import jax
-    import jax.numpy as jnp
-
-    from mmpt_jax.solver import qp as Q
-
-    fam = dump.family
-
-    def one(problem, w):
-        start = Q.Solution(*w, None) if warm else None
-        return Q.solve(replace(problem, blocks=blocks), settings, warm_start=start)
-
-    fn = jax.jit(jax.vmap(one, in_axes=(qp_axes(fam), 0)))
-    return fn(as_qp(fam), tuple(jnp.asarray(w) for w in dump.warm))
-
-
-def violation(fam: Family, x: np.ndarray) -> np.ndarray:
-    """Per-instance max constraint violation of x."""
-    A = fam.A.astype(float)
-    Ax = x.astype(float) @ A.T if fam.shared_A else np.einsum("bmn,bn->bm", A, x)
-    finite = lambda b: np.where(np.abs(b) >= 1e19, np.sign(b) * np.inf, b)
-    return np.maximum(np.maximum(Ax - finite(fam.u), finite(fam.l) - Ax), 0.0).max(axis=1)
 
 
 # ----------------------------------------------------------------------------- report
@@ -449,12 +105,10 @@ def _peers() -> list[str]:
 def _sweep_rho(fam: Family, rho_a: float, rho_b: float):
     """ρ of a sweep point: (control, state) rows for the DVB family, (control
     and state, half-plane) rows for the formation family."""
-    from mmpt_jax.solver import mpc as M
-
     if fam.name == "dvb":
-        return M.row_rho(DVB["n_steps"], control=rho_a, state=rho_b)
+        return row_rho(DVB["n_steps"], control=rho_a, state=rho_b)
     N = FORMATION["n_steps"]
-    return M.row_rho(N, control=rho_a, state=rho_a, halfplane=rho_b, halfplanes_per_step=2)
+    return row_rho(N, control=rho_a, state=rho_a, halfplane=rho_b, halfplanes_per_step=2)
 
 
 def _sweep(fam: Family, ref, settings, grid) -> list[dict]:
@@ -507,8 +161,6 @@ def _osqp_rows(fam: Family, ref) -> tuple[list[dict], float]:
 
 def _quiet(fn, *args, **kw):
     """Call fn with the C-level stdout (OSQP's polishing chatter) silenced."""
-    import sys
-
     sys.stdout.flush()
     saved, null = os.dup(1), os.open(os.devnull, os.O_WRONLY)
     os.dup2(null, 1)
@@ -523,12 +175,9 @@ def _quiet(fn, *args, **kw):
 def _planner_rows(quick: bool) -> list[dict]:
     """The planner's own QPs (dumped from real steps, its settings and warm
     starts): OSQP's loop against ours batched over the whole dump and at batch 1."""
-    import jax
-    import jax.numpy as jnp
-
+    # Imported here, not at the top: importing the planning step starts JAX's
+    # backend, and main() sets the host devices before that.
     from mmpt_jax.planner import step as planner
-    from mmpt_jax.planner.params import Params
-    from mmpt_jax.solver import qp as Q
 
     p = Params().as_arrays()
     count, steps = (16, 8) if quick else (128, 32)
@@ -556,8 +205,8 @@ def _planner_rows(quick: bool) -> list[dict]:
         )
 
         def one(problem, w, settings=settings):
-            start = Q.Solution(*w, None)
-            return Q.solve(replace(problem, blocks=2), settings, warm_start=start)
+            start = Solution(*w, None)
+            return solve(replace(problem, blocks=2), settings, warm_start=start)
 
         for batch in (1, fam.size):
             sub = fam.take(batch)
@@ -660,10 +309,6 @@ def _markdown(report: dict) -> str:
 
 def run(quick: bool = False) -> dict:
     """The whole benchmark; returns the report dictionary."""
-    import jax
-
-    from mmpt_jax.solver.qp import Settings
-
     count = 256 if quick else 4096
     batches = [1, 64, count] if quick else [1, 64, 1024, 4096]
     report = dict(machine=machine())
@@ -728,8 +373,9 @@ def _settings_text(s) -> str:
 
 
 def _planner_settings() -> dict:
+    # Imported here, not at the top: importing the planning step starts JAX's
+    # backend, and main() sets the host devices before that.
     from mmpt_jax.planner import step as planner
-    from mmpt_jax.planner.params import Params
 
     p = Params().as_arrays()
     return dict(dvb=planner.dvb_settings(p), formation=planner.formation_settings(p))

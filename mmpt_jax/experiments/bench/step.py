@@ -22,25 +22,32 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax.common import clitext, outdir
+from mmpt_jax.common import clitext, devices, outdir
 from mmpt_jax.common.atomic import write_text_atomic
 from mmpt_jax.common.devices import default_devices, use_host_devices
 from mmpt_jax.common.tables import markdown_table
-from mmpt_jax.common.timing import machine
+from mmpt_jax.common.timing import machine, time_call
+from mmpt_jax.experiments.bench.workload import random_envs, stack
+from mmpt_jax.planner import dvb
+from mmpt_jax.planner.params import Params
+from mmpt_jax.planner.system import make_system
+from mmpt_jax.reference.step import reference_step
 from mmpt_jax.sim.tomlcheck import int_argument
 
 
 def _inputs(params, batch: int, seed: int = 0, k: int | None = None):
-    import jax
-    import jax.numpy as jnp
-
-    from mmpt_jax.experiments.bench.workload import random_envs, stack
+    # Imported here, not at the top: importing the planning step starts JAX's
+    # backend, and main() sets the host devices before that.
     from mmpt_jax.planner import step as planner
 
     envs, yaws = random_envs(batch, params.dims, seed, k_range=(k or 2, k))
@@ -54,8 +61,6 @@ def _inputs(params, batch: int, seed: int = 0, k: int | None = None):
 
 
 def _latency_inputs(params):
-    import jax
-
     env, state, _ = _inputs(params, 8, seed=1)
     take = lambda t, i: jax.tree_util.tree_map(lambda x: x[i], t)
     return take(env, 0), take(state, 0)
@@ -71,8 +76,8 @@ def _latency(params, calls: int, rounds: int = 5) -> dict:
     the device and the clock stops when its new state is ready. The two are
     timed in alternating rounds (the VM's speed drifts within minutes),
     ``calls`` samples each."""
-    import jax
-
+    # Imported here, not at the top: importing the planning step starts JAX's
+    # backend, and main() sets the host devices before that.
     from mmpt_jax.planner import step as planner
     from mmpt_jax.planner.realtime import RealtimeStep
 
@@ -112,7 +117,7 @@ def _latency(params, calls: int, rounds: int = 5) -> dict:
     return out
 
 
-def _latency_pinned(calls: int, timeout_s: float = 900.0) -> dict | None:
+def latency_pinned(calls: int, timeout_s: float = 900.0) -> dict | None:
     """``_latency`` in a fresh process pinned to one CPU core (the last one
     this process may use), as a real-time controller is deployed.
 
@@ -120,10 +125,6 @@ def _latency_pinned(calls: int, timeout_s: float = 900.0) -> dict | None:
     the one core and every thread shares it (on this 2-core VM that removes
     the cross-core hand-offs of XLA's concurrent kernel scheduling). None
     where CPU affinity is not available (not Linux) or the worker failed."""
-    import os
-    import subprocess
-    import sys
-
     if not hasattr(os, "sched_getaffinity"):
         return None
     cpu = max(os.sched_getaffinity(0))
@@ -144,17 +145,14 @@ def _latency_pinned(calls: int, timeout_s: float = 900.0) -> dict | None:
     return out
 
 
-def _latency_worker(cpu: int, calls: int) -> int:
-    import os
-    import sys
-
+def latency_worker(cpu: int, calls: int) -> int:
+    """The pinned run of :func:`latency_pinned` (``--latency-worker CPU``):
+    pinned to ``cpu``, it prints the latencies as one JSON line."""
     try:
         os.sched_setaffinity(0, {cpu})  # before JAX starts: its threads inherit it
     except (OSError, ValueError) as e:
         print(f"mmpt bench step: error: cannot pin to CPU {cpu}: {e}", file=sys.stderr)
         return 2
-    from mmpt_jax.planner.params import Params
-
     print(json.dumps(_latency(Params().as_arrays(), calls)))
     return 0
 
@@ -163,10 +161,8 @@ def _throughput(params, batch: int, shard: bool, repeats: int):
     """Environment-steps per second of the vmapped step at ``batch``; with
     ``shard`` split over the local devices, one program each on its slice
     (:mod:`mmpt_jax.common.devices`)."""
-    import jax
-
-    from mmpt_jax.common import devices
-    from mmpt_jax.common.timing import time_call
+    # Imported here, not at the top: importing the planning step starts JAX's
+    # backend, and main() sets the host devices before that.
     from mmpt_jax.planner import step as planner
 
     env, state, step = _inputs(params, batch, seed=2, k=6)
@@ -189,23 +185,17 @@ def _throughput(params, batch: int, shard: bool, repeats: int):
 
 
 def _reference_rate(params, steps: int):
-    import jax
-
-    from mmpt_jax.reference import step as reference
-
     env, state, _ = _inputs(params, 1, seed=3, k=6)
     take = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x[0]), t)
     e, s = take(env), take(state)
-    reference.reference_step(params, e, s)
+    reference_step(params, e, s)
     t0 = time.perf_counter()
     for _ in range(steps):
-        reference.reference_step(params, e, s)
+        reference_step(params, e, s)
     return steps / (time.perf_counter() - t0)
 
 
 def _per_robot(params, ks, batch: int, repeats: int):
-    from mmpt_jax.common.timing import time_call
-
     rows = []
     for k in ks:
         cols = -(-k // 2)
@@ -230,13 +220,9 @@ def _per_robot(params, ks, batch: int, repeats: int):
 
 def _layers(params, batch: int, repeats: int):
     """Each layer alone, jitted and vmapped, on states from real steps."""
-    import jax
-    import jax.numpy as jnp
-
-    from mmpt_jax.common.timing import time_call
-    from mmpt_jax.planner import dvb
+    # Imported here, not at the top: importing the planning step starts JAX's
+    # backend, and main() sets the host devices before that.
     from mmpt_jax.planner import step as planner
-    from mmpt_jax.planner.system import make_system
 
     env, state, _ = _inputs(params, batch, seed=5, k=6)
     V = lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0, 0)))
@@ -273,10 +259,6 @@ def _layers(params, batch: int, repeats: int):
 
 
 def run(quick: bool = False, calls: int = 1000) -> dict:
-    import jax
-
-    from mmpt_jax.planner.params import Params
-
     params = Params().as_arrays()
     repeats = 2 if quick else 5
     batches = (64, 256) if quick else (256, 1024, 4096)
@@ -289,7 +271,7 @@ def run(quick: bool = False, calls: int = 1000) -> dict:
     }
     n_calls = 50 if quick else calls
     lat = _latency(params, n_calls)
-    lat_pinned = _latency_pinned(n_calls)
+    lat_pinned = latency_pinned(n_calls)
     rows = [dict(call=k, where="this process", **v) for k, v in lat.items()]
     if lat_pinned is not None:
         where = f"pinned to CPU {lat_pinned.pop('cpu')}"
@@ -399,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.calls < 1 or args.devices < 1:
         ap.error("--calls and --devices must be positive")
     if args.latency_worker is not None:
-        return _latency_worker(args.latency_worker, args.calls)
+        return latency_worker(args.latency_worker, args.calls)
     problem = outdir.not_a_folder(args.out)
     if problem:  # refused before any work
         print(f"mmpt bench step: error: {problem}", file=sys.stderr)

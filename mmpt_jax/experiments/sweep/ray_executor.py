@@ -3,13 +3,14 @@
 Each unfinished cell of the run's share becomes one Ray task
 (:func:`cell_task`) with the resources asked for (``--cpus-per-cell``, default
 the host devices a cell's batch is split over; ``--gpus-per-cell``). A task
-runs the cell exactly as the local executor does (:func:`mmpt_jax.experiments.sweep.run.run_cell`,
-the same padding, seeds, host-device count and compiled programs) into a
-temporary folder of its worker and returns the cell's three files as bytes; the
-driver writes them into the output folder atomically, ``.json`` last, as the
-local executor does. So the workers need no shared filesystem, the per-environment
-results are byte-identical to a local run's, and ``--resume`` and ``--shard``
-mean the same whichever executor finished a cell.
+runs the cell exactly as the local executor does
+(:func:`mmpt_jax.experiments.sweep.execute.run_cell`, the same padding, seeds,
+host-device count and compiled programs) into a temporary folder of its worker
+and returns the cell's three files as bytes; the driver writes them into the
+output folder atomically, ``.json`` last, as the local executor does. So the
+workers need no shared filesystem, the per-environment results are
+byte-identical to a local run's, and ``--resume`` and ``--shard`` mean the same
+whichever executor finished a cell.
 
 A task whose worker dies (killed, out of memory, node lost) is retried by Ray
 (``--retries``, default 3); an exception raised by the cell itself is
@@ -34,6 +35,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
+from mmpt_jax.common.atomic import write_bytes_atomic
+from mmpt_jax.common.devices import use_host_devices
+from mmpt_jax.experiments.sweep import execute
+from mmpt_jax.experiments.sweep.cells import cell_files, cell_line
+from mmpt_jax.experiments.sweep.spec import cell_scenarios
+from mmpt_jax.sim import rollout
+
 CELL_FILES = ("csv", "worst.npz", "json")  # the order the driver writes them in
 _RUNNERS: dict[int, Any] = {}  # per worker process: its later cells reuse the compiled programs
 
@@ -51,21 +61,16 @@ class RayOptions:
 
 def cell_task(sw, cell: dict, padding: dict, timing: bool, devices: int, cache_dir):
     """One cell, in a Ray worker: ``(metadata, {suffix: file bytes})``."""
-    from mmpt_jax.common.devices import use_host_devices
-
     use_host_devices(devices)  # before this worker's first JAX computation
-    from mmpt_jax.experiments.sweep import run as sweep
-    from mmpt_jax.sim import rollout
-
-    sweep.enable_cache(cache_dir)
-    scs = sweep.cell_scenarios(sw, cell["values"])
+    execute.enable_cache(cache_dir)
+    scs = cell_scenarios(sw, cell["values"])
     chunk = min(50, sw.steps)  # as the local executor's
     if chunk not in _RUNNERS:
         _RUNNERS[chunk] = rollout.Runner(chunk=chunk)
     runner = _RUNNERS[chunk]
     with tempfile.TemporaryDirectory(prefix="mmpt-ray-cell-") as tmp:
-        meta = sweep.run_cell(sw, cell, scs, padding, runner, Path(tmp), timing=timing)
-        files = dict(zip(CELL_FILES, sweep.cell_files(Path(tmp), cell["id"]), strict=True))
+        meta = execute.run_cell(sw, cell, scs, padding, runner, Path(tmp), timing=timing)
+        files = dict(zip(CELL_FILES, cell_files(Path(tmp), cell["id"]), strict=True))
         return meta, {suffix: path.read_bytes() for suffix, path in files.items()}
 
 
@@ -88,11 +93,7 @@ def run_cells(
     ``out``, ``failed(cell, error)`` for one that failed (then, without
     ``keep_going``, the others are cancelled and the error is raised). ``task``
     replaces :func:`cell_task` (the tests' failing and dying workers)."""
-    import ray
-    from tqdm import tqdm
-
-    from mmpt_jax.common.atomic import write_bytes_atomic
-    from mmpt_jax.experiments.sweep.run import cell_files, cell_line
+    import ray  # the optional ray extra: imported only when it runs the cells
 
     started = not ray.is_initialized()
     if started:

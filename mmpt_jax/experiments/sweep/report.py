@@ -1,19 +1,19 @@
 """``mmpt report DIR``: a sweep's statistical report, rebuilt from its stored cells.
 
 Input: a sweep directory written by :mod:`mmpt_jax.experiments.sweep.run` (its format is in
-that module's and :mod:`mmpt_jax.experiments.sweep.report_data`'s docstrings); the report covers
-the finished cells and names the missing ones.
+:mod:`mmpt_jax.experiments.sweep.cells`'s and :mod:`mmpt_jax.experiments.sweep.report_data`'s
+docstrings); the report covers the finished cells and names the missing ones.
 
 Per cell: rates (success, each collision type, IK unreachable, …) with
-Wilson 95 % intervals, clearance median and 5th percentile and mean
-tracking error with percentile-bootstrap 95 % intervals
-(:mod:`mmpt_jax.experiments.stats`), solver health, and timing from the cell's json
-(compile time apart from run time). Out come ``report.md`` (header,
-automatic findings, an overview table, detail tables, plots, the five worst
-environments with their replay commands), ``plots/*.png`` against every
-swept axis and ``gallery/worst_<rank>.png``; every file is written
-atomically and the markdown is a pure function of the stored files (a
-second build is byte-identical).
+Wilson 95 % intervals, clearance median and mean tracking error with
+percentile-bootstrap 95 % intervals, the clearance's 5th percentile with a
+distribution-free 95 % interval (:mod:`mmpt_jax.experiments.stats`), solver
+health, and timing from the cell's json (compile time apart from run time).
+Out come ``report.md`` (header, automatic findings, an overview table, detail
+tables, plots, the five worst environments with their replay commands),
+``plots/*.png`` against every swept axis and ``gallery/worst_<rank>.png``;
+every file is written atomically and the markdown is a pure function of the
+stored files (a second build is byte-identical).
 
 Modules: :mod:`mmpt_jax.experiments.sweep.report_data` reads the directory and computes the
 per-cell table, :mod:`mmpt_jax.experiments.sweep.report_md` writes the text,
@@ -34,7 +34,7 @@ import pandas as pd
 from mmpt_jax.common.atomic import write_text_atomic
 from mmpt_jax.experiments.sweep.report_data import (
     ReportError,
-    Sweep,
+    StoredSweep,
     WorstCase,
     baseline_cell,
     cell_label,
@@ -43,7 +43,6 @@ from mmpt_jax.experiments.sweep.report_data import (
     number,
     overall_worst,
     paired_table,
-    rank_worst,
     read_worst,
     worst_env,
     write_tidy,
@@ -51,10 +50,10 @@ from mmpt_jax.experiments.sweep.report_data import (
 from mmpt_jax.experiments.sweep.report_md import markdown
 from mmpt_jax.viz import report_plots
 
-__all__ = ["ReportError", "build", "load", "main", "rank_worst"]
+__all__ = ["ReportError", "build", "load", "main"]
 
 
-def worst_cases(sweep: Sweep, worst: pd.DataFrame, gallery_dir: Path) -> list[WorstCase]:
+def worst_cases(sweep: StoredSweep, worst: pd.DataFrame, gallery_dir: Path) -> list[WorstCase]:
     """Draw the ``worst`` environments from their cells' worst.npz into
     ``gallery_dir/worst_<rank>.png`` (stale higher ranks are removed; no other file)."""
     labels = {c["id"]: cell_label(c) for c in sweep.cells}

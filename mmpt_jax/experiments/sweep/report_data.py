@@ -11,14 +11,15 @@ environments). A cell counts as finished only when all three exist. A
 folder whose ``sweep.json`` is not a sweep's (``format`` ``mmpt-sweep/1``) is
 refused, so ``mmpt report`` never writes into or removes from another folder.
 
-:func:`load` reads them (and nothing else) into a :class:`Sweep`, refusing a
+:func:`load` reads them (and nothing else) into a :class:`StoredSweep`, refusing a
 missing, foreign or corrupt directory with a one-line :class:`ReportError`;
 :func:`cell_table` turns each finished cell into one row of statistics:
 rates with Wilson 95 % intervals, clearance median and mean tracking error
 with percentile-bootstrap 95 % intervals, the clearance's 5th percentile with
 a distribution-free 95 % interval (order statistics, ``stats.quantile_ci``)
 (:mod:`mmpt_jax.experiments.stats`), limit usage, solver health and the cell's timing;
-:func:`rank_worst` orders environments from worst to best.
+:func:`overall_worst` picks the sweep's worst environments
+(:func:`mmpt_jax.experiments.sweep.cells.rank_worst`'s order).
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ import pandas as pd
 
 from mmpt_jax.common.atomic import atomic_path
 from mmpt_jax.experiments import stats
-from mmpt_jax.experiments.sweep.run import FORMAT, cell_files
+from mmpt_jax.experiments.sweep.cells import WORST, cell_files, rank_worst
+from mmpt_jax.experiments.sweep.spec import FORMAT
 from mmpt_jax.sim.metrics import CLEARANCE_KEYS
 from mmpt_jax.viz.report_plots import value_text
 
@@ -41,7 +43,6 @@ CONFIDENCE = 0.95
 RESAMPLES = 2000  # bootstrap resamples per statistic
 BOOT_SEED = 0
 SUCCESS_FLOOR = 0.95  # the findings say where success first falls below this
-WORST_COUNT = 5
 LAYERS = ("dvb", "formation", "roll")
 RESIDUAL_LAYERS = ("dvb", "formation")
 # Columns every cell CSV must have; the OPTIONAL ones may be absent (their
@@ -81,7 +82,7 @@ class ReportError(Exception):
 
 
 @dataclass(frozen=True)
-class Sweep:
+class StoredSweep:
     """A sweep directory as stored: its grid, and the finished cells' files.
 
     | field    | meaning                                                        |
@@ -174,7 +175,7 @@ def _check_frame(frame: pd.DataFrame, path: Path) -> pd.DataFrame:
     return frame
 
 
-def load(out_dir: Path) -> Sweep:
+def load(out_dir: Path) -> StoredSweep:
     """Read a sweep directory (only its stored files); :class:`ReportError`
     for a missing, foreign or corrupt one."""
     out_dir = Path(out_dir)
@@ -200,12 +201,12 @@ def load(out_dir: Path) -> Sweep:
         if not isinstance(cell_meta, dict):
             raise ReportError(f"{meta_path_c}: expected a JSON object")
         if cell_meta.get("hash") != meta.get("hash"):
-            continue  # left over from another sweep (sweep.is_finished's rule)
+            continue  # left over from another sweep (cells.is_finished's rule)
         timing[c["id"]] = cell_meta
     frames = _tidy_frames(out_dir, list(timing))
     if frames is None:  # no table, or not of exactly these cells: the cells' CSVs
         frames = {cid: _read_csv(cell_files(out_dir, cid)[0]) for cid in timing}
-    return Sweep(out_dir, meta, axes, cells, frames, timing)
+    return StoredSweep(out_dir, meta, axes, cells, frames, timing)
 
 
 # --- results.parquet: one tidy table -------------------------------------------------------
@@ -213,7 +214,7 @@ def load(out_dir: Path) -> Sweep:
 TIDY = "results.parquet"
 
 
-def tidy_table(sweep: Sweep) -> pd.DataFrame:
+def tidy_table(sweep: StoredSweep) -> pd.DataFrame:
     """One row per environment and finished cell: ``cell``, ``label``, every
     axis value (named after its axis; ``axis.<name>`` where the cell's CSV
     already has a column of that name with other values), then the cell's
@@ -364,7 +365,7 @@ def _timing(t: dict, dt: float, out: dict):
     out["margin"] = margin
 
 
-def cell_table(sweep: Sweep) -> pd.DataFrame:
+def cell_table(sweep: StoredSweep) -> pd.DataFrame:
     """One row per finished cell (sweep order): ``cell``, ``label``, one
     ``axis.<name>`` column per axis, ``n`` and the statistics (a rate or
     bootstrap statistic ``x`` comes with ``x_lo`` and ``x_hi``)."""
@@ -385,7 +386,7 @@ def cell_table(sweep: Sweep) -> pd.DataFrame:
 # --- paired comparisons against a baseline cell ----------------------------------
 
 
-def baseline_cell(sweep: Sweep, override: str | None = None) -> str | None:
+def baseline_cell(sweep: StoredSweep, override: str | None = None) -> str | None:
     """The cell the others are compared with: ``override`` (``mmpt report
     --baseline``), else the sweep file's ``[report] baseline``, else the first
     finished cell; None when it has not finished (or nothing has).
@@ -411,7 +412,7 @@ def _paired(frame: pd.DataFrame, base: pd.DataFrame) -> tuple[pd.DataFrame, pd.D
     return pick(frame), pick(base)
 
 
-def paired_table(sweep: Sweep, baseline: str) -> pd.DataFrame:
+def paired_table(sweep: StoredSweep, baseline: str) -> pd.DataFrame:
     """One row per other finished cell: ``pairs`` (environments in both, by
     seed), the success difference (cell − baseline, a share) with its BCa
     interval, McNemar's ``gained``/``lost``/``p`` and the Holm-adjusted
@@ -450,20 +451,7 @@ def cell_label(cell: dict) -> str:
 # --- the worst environments ----------------------------------------------------------------
 
 
-def rank_worst(frame: pd.DataFrame, count: int = WORST_COUNT) -> pd.DataFrame:
-    """The ``count`` worst rows of per-environment results: collided first,
-    then the smallest ``min_clearance`` (NaN after every number, as NumPy
-    sorts it), then the lowest ``env``; a ``cell_order`` column, where
-    present, breaks the remaining ties. The same order as
-    ``np.lexsort((env, min_clearance, -collided))``, the one
-    :func:`mmpt_jax.experiments.sweep.run.worst_envs` picks each cell's worst.npz by."""
-    by = ["_collided", "min_clearance", "env"] + (["cell_order"] if "cell_order" in frame else [])
-    key = frame.assign(_collided=-frame["collided"].astype(float))
-    ranked = key.sort_values(by, kind="mergesort", na_position="last").head(count)
-    return ranked.drop(columns=["_collided"])
-
-
-def overall_worst(sweep: Sweep, count: int = WORST_COUNT) -> pd.DataFrame:
+def overall_worst(sweep: StoredSweep, count: int = WORST) -> pd.DataFrame:
     """The sweep's ``count`` worst environments over all finished cells, with
     ``cell`` and ``cell_order`` columns."""
     frames = [

@@ -27,7 +27,7 @@ from mmpt_jax.experiments.sweep.report_data import (
     RESAMPLES,
     RESIDUAL_LAYERS,
     SUCCESS_FLOOR,
-    Sweep,
+    StoredSweep,
     WorstCase,
     cell_label,
     column,
@@ -105,7 +105,7 @@ def _settings_text(d) -> str:
     return ", ".join(f"{k} = {value_text(v)}" for k, v in d.items())
 
 
-def _header(sweep: Sweep, dir_text: str) -> list[str]:
+def _header(sweep: StoredSweep, dir_text: str) -> list[str]:
     m = sweep.meta
     digest = str(m.get("hash", ""))[:12]
     n_fin, n_all = len(sweep.finished), len(sweep.cells)
@@ -184,7 +184,7 @@ def _axis_summary(axis: str, values: list, slices) -> str:
     )
 
 
-def _axis_findings(sweep: Sweep, table: pd.DataFrame, most: int = 3) -> list[str]:
+def _axis_findings(sweep: StoredSweep, table: pd.DataFrame, most: int = 3) -> list[str]:
     """Per axis, one sentence per combination of the other axes' values (a
     summary count beyond ``most`` combinations)."""
     out = []
@@ -199,7 +199,7 @@ def _axis_findings(sweep: Sweep, table: pd.DataFrame, most: int = 3) -> list[str
     return out
 
 
-def _collision_finding(sweep: Sweep) -> str:
+def _collision_finding(sweep: StoredSweep) -> str:
     frames = [sweep.frames[c["id"]] for c in sweep.finished]
     total = sum(len(f) for f in frames)
     counts = {
@@ -213,7 +213,7 @@ def _collision_finding(sweep: Sweep) -> str:
     return f"Environments with collisions, of {total}: " + ", ".join(parts) + "."
 
 
-def _failure_finding(sweep: Sweep) -> str | None:
+def _failure_finding(sweep: StoredSweep) -> str | None:
     """What the failed environments (success = 0) failed on, pooled over cells."""
     frames = [sweep.frames[c["id"]] for c in sweep.finished]
     failed = [f[column(f, "success") <= 0] for f in frames]
@@ -270,7 +270,7 @@ def _span(values: pd.Series) -> str:
     return lo if lo == hi else f"{lo}–{hi}"
 
 
-def findings(sweep: Sweep, table: pd.DataFrame) -> list[str]:
+def findings(sweep: StoredSweep, table: pd.DataFrame) -> list[str]:
     """The report's automatic findings, one sentence per bullet."""
     if not len(table):
         return ["No cell has finished yet."]
@@ -284,7 +284,7 @@ def findings(sweep: Sweep, table: pd.DataFrame) -> list[str]:
     return out
 
 
-def _rows(sweep: Sweep, table: pd.DataFrame, cols: dict) -> str:
+def _rows(sweep: StoredSweep, table: pd.DataFrame, cols: dict) -> str:
     """A markdown table: ``cell`` and ``values`` columns, then ``cols`` (header -> r -> text)."""
     rows = []
     for r in table.to_dict("records"):
@@ -370,7 +370,7 @@ NOTES = {
 }
 
 
-def _plots_section(sweep: Sweep, figures: list[Path]) -> list[str]:
+def _plots_section(sweep: StoredSweep, figures: list[Path]) -> list[str]:
     out = ["## Plots", ""]
     for axis in sweep.axes:
         stem = report_plots.file_stem(axis)
@@ -491,7 +491,7 @@ def paired_sentences(paired: pd.DataFrame, base_label: str) -> list[str]:
 
 
 def _paired_section(
-    sweep: Sweep, paired: pd.DataFrame, baseline: str, base_label: str
+    sweep: StoredSweep, paired: pd.DataFrame, baseline: str, base_label: str
 ) -> list[str]:
     table = _rows(sweep, paired, {
         "pairs": lambda r: str(r["pairs"]),
@@ -522,7 +522,7 @@ def _paired_section(
 
 
 def markdown(
-    sweep: Sweep,
+    sweep: StoredSweep,
     table: pd.DataFrame,
     cases: list[WorstCase],
     figures: list[Path],

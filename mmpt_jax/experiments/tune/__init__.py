@@ -1,1 +1,2 @@
-"""``mmpt tune``: the run, the loss and the held-out report."""
+"""``mmpt tune``: the command (run), its config, the training loop, the loss and
+the held-out report."""

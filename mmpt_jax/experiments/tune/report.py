@@ -1,5 +1,6 @@
 """Held-out evaluation of ``mmpt tune``: per-environment results, paired
-differences with bootstrap intervals, the report and the loss curve.
+differences with bootstrap intervals, and the outputs of a run (the parameter
+file, the loss curve, the report; docs/tuning.md, "Outputs").
 
 Legend. A *before/after* comparison runs the same held-out scenarios (same
 obstacles, same world PRNG keys) with the default parameters and with the tuned
@@ -17,17 +18,21 @@ loss of :mod:`mmpt_jax.experiments.tune.loss` on the same run.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax.common.atomic import atomic_path
+from mmpt_jax.common.atomic import write_text_atomic
 from mmpt_jax.common.tables import markdown_table
+from mmpt_jax.experiments.tune.config import Config
 from mmpt_jax.experiments.tune.loss import TERMS, LossWeights, step_terms
 from mmpt_jax.planner.system import make_system
-from mmpt_jax.sim import metrics, scenarios
+from mmpt_jax.sim import metrics, paramfile
+from mmpt_jax.sim.scenario_arrays import batch_arrays
+from mmpt_jax.viz.tune_plots import loss_curve
 
 BOOTSTRAP = 10_000
 QUANTITIES = (
@@ -51,7 +56,7 @@ def run_batch(runner, scs, params, steps: int, w: LossWeights, chunk_envs: int) 
     parts, d_des = [], []
     for g in groups:
         padded = list(g) + [g[-1]] * (chunk_envs - len(g))
-        init = scenarios.batch_arrays(padded, params.dims)._replace(params=params)
+        init = batch_arrays(padded, params.dims)._replace(params=params)
         keys = jnp.stack([jax.random.key(sc.seed) for sc in padded])
         trace = runner.run(init, keys, steps)
         n = len(g)
@@ -125,34 +130,83 @@ def table(cmp: dict) -> str:
     return markdown_table(rows, cols)
 
 
-def plot_curve(history: list[dict], path: Path) -> None:
-    """Training loss per iteration and validation loss where evaluated (left);
-    the validation loss's weighted terms (right)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+# --- the outputs of a run ---------------------------------------------------------
 
-    fig = Figure(figsize=(10.0, 3.6))
-    FigureCanvasAgg(fig)
-    ax, ax2 = fig.subplots(1, 2)
-    it = [h["iteration"] for h in history if h["train_loss"] is not None]
-    ax.plot(
-        it,
-        [h["train_loss"] for h in history if h["train_loss"] is not None],
-        label="training batch",
-    )
-    val = [h for h in history if h["val_loss"] is not None]
-    ax.plot([h["iteration"] for h in val], [h["val_loss"] for h in val], "o-", label="validation")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("loss")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    for k in TERMS:
-        if val and val[0].get(f"val.{k}") is not None:
-            ax2.plot([h["iteration"] for h in val], [h[f"val.{k}"] for h in val], "o-", label=k)
-    ax2.set_xlabel("iteration")
-    ax2.set_ylabel("weighted term (validation)")
-    ax2.grid(alpha=0.3)
-    ax2.legend(fontsize="small")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
+
+def _csv(history: list[dict]) -> str:
+    cols = list(history[0])
+    fmt = lambda v: "" if v is None else repr(v)
+    return "\n".join([",".join(cols)] + [",".join(fmt(h[c]) for c in cols) for h in history]) + "\n"
+
+
+def _markdown(cfg: Config, result: dict, defaults: dict, tuned: dict, cmp: dict) -> str:
+    best, t = result["best"], result["timing"]
+    rows = "\n".join(f"| {k} | {defaults[k]:.4g} | {tuned[k]:.4g} |" for k in cfg.parameters)
+    n, T = cfg.counts["test"], cfg.test_steps
+    return f"""# mmpt tune {cfg.name}
+
+Base scenario `{cfg.base.name}`, random variants (static density
+{cfg.static_density:g} / 100 m², {cfg.dynamic_count} {cfg.dynamic_motion} obstacles at
+{cfg.dynamic_speed:g} m/s); {cfg.counts["train"]} training, {cfg.counts["validation"]}
+validation and {n} held-out test environments; loss rollouts of {cfg.steps} steps.
+Best validation loss at iteration {best["iteration"]} of {len(result["history"]) - 1}
+(early stop: {result["stopped_early"]}); non-finite gradients skipped:
+{result["nonfinite_steps"]}; compile {t["compile_s"]:.0f} s, one gradient
+{np.median(t["grad_s"]) if t["grad_s"] else float("nan"):.1f} s (median).
+
+| parameter | SPEC default | tuned |
+|---|---|---|
+{rows}
+
+Held out: {n} environments × {T} steps, the same scenarios and world keys for
+both; paired differences tuned − defaults, 95 % bootstrap intervals.
+
+{table(cmp)}
+
+![loss curve](loss_curve.png)
+"""
+
+
+def write_outputs(
+    out: Path,
+    cfg: Config,
+    result: dict,
+    defaults: dict,
+    tuned: dict,
+    before: dict,
+    after: dict,
+    extra: dict,
+) -> list[Path]:
+    """Write a finished run's outputs into ``out``, each atomically; returns their paths."""
+    cmp = compare(before, after)
+    meta = {
+        "written_by": f"mmpt tune {cfg.name}",
+        "best_iteration": result["best"]["iteration"],
+        "validation_loss": result["best"]["val_loss"],
+    }
+    write_text_atomic(out / "params.toml", paramfile.dumps(tuned, meta))
+    write_text_atomic(out / "loss_curve.csv", _csv(result["history"]))
+    loss_curve(result["history"], TERMS, out / "loss_curve.png")
+    per_env = {
+        "before": {k: v.tolist() for k, v in before.items()},
+        "after": {k: v.tolist() for k, v in after.items()},
+    }
+    report = {
+        "name": cfg.name,
+        "parameters": list(cfg.parameters),
+        "defaults": defaults,
+        "tuned": tuned,
+        "comparison": cmp,
+        "best": {k: v for k, v in result["best"].items() if k != "theta"},
+        "stopped_early": result["stopped_early"],
+        "nonfinite_steps": result["nonfinite_steps"],
+        "history": result["history"],
+        "test_per_environment": per_env,
+        **extra,
+    }
+    write_text_atomic(out / "report.json", json.dumps(report, indent=2))
+    write_text_atomic(out / "report.md", _markdown(cfg, result, defaults, tuned, cmp))
+    return [
+        out / f
+        for f in ("params.toml", "loss_curve.csv", "loss_curve.png", "report.json", "report.md")
+    ]
