@@ -1,4 +1,4 @@
-"""The closed loop on the shipped scenarios (issue 4): safe, finite, reproducible.
+"""The closed loop on the shipped scenarios: safe, finite, reproducible.
 
 All scenarios run padded to one set of static sizes, so the rollout compiles
 once; a padded team plans exactly as the unpadded one (tests/test_planner.py).

@@ -112,7 +112,8 @@ def test_fk_of_ik_reproduces_grasp_point_and_frame():
 def test_elbow_up_branch():
     rng = np.random.default_rng(1)
     cases = _cases(rng, N_SMALL, abs(L2 - L3) + 0.05, L2 + L3 - 0.05)
-    # Without a previous theta1 the arm plane faces g (SPEC formula): elbow up.
+    # Without a previous theta1 the arm plane faces g (the formula of docs/model.md,
+    # "Inverse kinematics"): elbow up.
     theta, ok, pose = jax.vmap(lambda *a: _round_trip(*a[:5], None))(*cases[:5])
     s = np.asarray(pose.shoulder, np.float64)
     w = np.asarray(pose.wrist, np.float64) - s
@@ -220,7 +221,7 @@ def test_theta1_held_near_shoulder_singularity():
         g = above + jnp.array([offset, 0.0, 0.0])
         theta, _ = ik_one(base, psi, g, centre, R, prev)
         assert abs(float(theta[0]) - prev) < 1e-2
-    # far from the axis theta1 is the SPEC formula, whatever theta1_prev is
+    # far from the axis theta1 is the closed-form formula, whatever theta1_prev is
     g = jnp.array([2.0, -1.0, 1.5])
     theta, _ = ik_one(base, psi, g, centre, R, prev)
     want = np.angle(np.exp(1j * (np.arctan2(1.0, 1.0) - psi)))

@@ -131,7 +131,7 @@ def test_min_width_and_dvb_scale_range_of_the_paper_payload():
     assert w_min == pytest.approx(1.0222, abs=1e-4)
     assert w_min == pytest.approx(W_MIN, rel=1e-6)
     r_min, r_max = 0.5 * math.hypot(L, w_min), 0.5 * math.hypot(L, W)
-    assert r_min == pytest.approx(1.585, abs=1e-3)  # SPEC D3
+    assert r_min == pytest.approx(1.585, abs=1e-3)  # docs/model.md, D3
     assert r_max == pytest.approx(2.12, abs=2e-3)
 
 

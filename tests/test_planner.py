@@ -1,4 +1,4 @@
-"""The whole planning step: finite, batched, padded, compiled once (issue 3)."""
+"""The whole planning step: finite, batched, padded, compiled once."""
 
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ def params():
 def test_derived_limits_for_the_papers_payload(params):
     env = make_env(params.dims, (5.0, 0.0), 6)
     system = make_system(params, env.robot_mask)
-    assert float(system.r_max) == pytest.approx(2.1213, abs=1e-3)  # SPEC D3: 2.12 m
-    assert float(system.r_min) == pytest.approx(1.585, abs=2e-3)  # SPEC D3: ≈ 1.585 m
+    assert float(system.r_max) == pytest.approx(2.1213, abs=1e-3)  # docs/model.md, D3: 2.12 m
+    assert float(system.r_min) == pytest.approx(1.585, abs=2e-3)  # docs/model.md, D3: ≈ 1.585 m
     assert float(system.d_des) == pytest.approx(4.72, abs=1e-2)  # docs/model.md, "The DVB target"
     assert float(system.n_rows) == 2 and float(system.n_cols) == 3
 

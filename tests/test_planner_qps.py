@@ -19,6 +19,7 @@ import pytest
 from mmpt_jax.experiments.bench import planner_dump, qp_families
 from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
+from mmpt_jax.solver.status import Status
 
 ENVS, STEPS = 64, 20  # 1280 DVB and ~5000 formation instances
 # The iteration counts docs/solver.md recommends (Dims defaults once adopted).
@@ -71,9 +72,9 @@ def _solved_answers_are_accurate(dump, x_ref, status, ours_status, tol):
     """Where our status is SOLVED, OSQP solves the instance too and our answer
     is within ``tol`` of OSQP's and inside the bounds (1e-4): the status is
     not a label on whatever the iterations reached."""
-    solved = ours_status == 1
+    solved = ours_status == Status.SOLVED
     assert solved.sum() >= 1000
-    assert np.all(status[solved] == 1), "SOLVED where OSQP does not solve"
+    assert np.all(status[solved] == Status.SOLVED), "SOLVED where OSQP does not solve"
     err = np.abs(dump.u.astype(float) - x_ref).max(axis=1)[solved]
     viol = qp_families.violation(dump.family, dump.u)[solved]
     print(dict(solved=int(solved.sum()), max_err=float(err.max()), max_viol=float(viol.max())))
@@ -82,13 +83,13 @@ def _solved_answers_are_accurate(dump, x_ref, status, ours_status, tol):
 
 
 def _compare(dump, x_ref, status):
-    ok = status == 1
+    ok = status == Status.SOLVED
     err = np.abs(dump.u.astype(float) - x_ref).max(axis=1)[ok]
     viol = qp_families.violation(dump.family, dump.u)[ok]
     summary = dict(
         instances=dump.family.size,
         solved_by_osqp=int(ok.sum()),
-        infeasible=int(np.sum(status == 3)),
+        infeasible=int(np.sum(status == Status.PRIMAL_INFEASIBLE)),
         max_err=float(err.max()),
         p999_err=float(np.quantile(err, 0.999)),
         frac_err_le_1e3=float(np.mean(err <= 1e-3)),

@@ -7,13 +7,15 @@ outputs are compared layer by layer, and the run advances with the JAX state.
 Each layer is compared on the same upstream data, so that a difference points
 at the layer that made it:
 
-* DVB (§2.1–2.4): target point, field parts, widths, predicted yaw, the
+* DVB (docs/model.md, "The DVB target" to "The DVB MPC"): target point, field parts, widths,
+predicted yaw, the
   QP's state bounds (the safe boxes, ``safe_box``), the MPC's controls and
   states: both planners from the same state, the reference's QP within the
   JAX planner's bounds. Where the JAX DVB ADMM stops at MAX_ITER (active
   state bounds), the JAX planner's QP is solved by OSQP and compared
   instead, and the later layers run on the JAX plan (``dvb_x=``);
-* roll (§2.5): the reference's SLSQP on the *JAX planner's* widths. The roll
+* roll (docs/model.md, "Payload roll"): the reference's SLSQP on the *JAX planner's* widths. The
+roll
   is discontinuous in the widths near full width (a level payload fits a
   full-width DVB, a slightly rolled one does not: the cuboid's half width
   ``(W/2)cos phi + (T/2)sin phi`` first grows), so float32 width noise of
@@ -26,9 +28,11 @@ at the layer that made it:
   JAX roll polishes three choices of intervals, not all: where it misses
   the optimum's, it is compared with the optimum on its own choice
   (``plan_roll(..., sides=)``), its loss bounded and counted;
-* formation (§2.6–2.8): regions, elbow field, control limit and base controls
+* formation (docs/model.md, "Regional constraints" to "The formation MPC"): regions, elbow field,
+control limit and base controls
   with the JAX roll passed to the reference (``reference_step(..., roll=)``);
-* kinematics (§2.9): the reference's IK at the JAX planner's executed pose
+* kinematics (docs/model.md, "Inverse kinematics"): the reference's IK at the JAX planner's executed
+pose
   (the wrist rate limited, its orientation error), tightly, and the whole
   step's joint angles loosely.
 
@@ -164,7 +168,7 @@ TOL_WRIST = 1e-4
 # (dt × control error ≤ 1e-3 m) amplified near the wrist singularity
 # (theta5 → 0 or π) and below the grasp point (theta1 ∝ 1/rho).  [3.7e-3]
 TOL_THETA_STEP = 5e-2
-# The control range is halved (§2.8) for an elbow field above
+# The control range is halved (docs/model.md, "The formation MPC") for an elbow field above
 # ELBOW_FIELD_ACTIVE (1e-3 m/s; fields below it are rounding noise of nearly
 # cancelling pushes). Within TOL_FIELD of the threshold whether it is
 # exceeded is a coin toss between float32 and float64, so such robots'

@@ -1,4 +1,5 @@
-"""Scenario files, validation, the paper's scenario and random scenarios (docs/model.md §3)."""
+"""Scenario files, validation, the paper's scenario and random scenarios (docs/model.md, "Scenarios
+and the world")."""
 
 from __future__ import annotations
 

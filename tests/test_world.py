@@ -1,4 +1,4 @@
-"""World update (issue 4): the target's walk and the three obstacle motion models."""
+"""World update: the target's walk and the three obstacle motion models."""
 
 from __future__ import annotations
 

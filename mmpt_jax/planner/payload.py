@@ -45,7 +45,7 @@ flagged ``feasible = False``.
 Edge tolerance. A vertex at most ``EDGE_TOL`` = 1e-6 m outside the DVB edge
 counts as inside; in particular *the level payload fits* step n iff
 ``max_v |o_y + v_y| ≤ w_B(n)/2 + EDGE_TOL``. The reference
-(``reference.ROLL_TOL``) uses the same value. It is 8 float32 ulps of a 3 m
+(``reference.payload.ROLL_TOL``) uses the same value. It is 8 float32 ulps of a 3 m
 width, so a DVB at full width, or a float32 rounding below it, fits on both
 sides; the decision is a rounding tie only for widths within float32
 rounding of ``2 (max_v |o_y + v_y| − EDGE_TOL)`` (there the feasible set

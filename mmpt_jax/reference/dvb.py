@@ -1,11 +1,11 @@
-"""The DVB layer (docs/model.md §2.1–2.4), plainly: the target point, the
+"""The DVB layer (docs/model.md, "The DVB target" to "The DVB MPC"), plainly: the target point, the
 fields and the deformation over the horizon (:mod:`mmpt_jax.reference.fields`),
 the DVB MPC (:mod:`mmpt_jax.reference.mpc`), the predicted yaw and the
 executed motion.
 
 The planner's choices followed here: the DVB centroid keeps ``r_max`` from
 the workspace edge (the planner's ``dvb.dvb_qp``); the DVB's controls are
-limited per axis by the box of docs/model.md §2.4 and by the executed
+limited per axis by the box of docs/model.md, "The DVB MPC" and by the executed
 velocity ``|u_B(n) + f(n)| ≤ dvb_v_max`` (``dvb.control_bounds``; where the
 two cross, the control saturates at ±dvb_u_max against the field).
 
@@ -37,7 +37,7 @@ from mmpt_jax.reference.system import Geometry
 class DVBPlan:
     """One step's DVB plan (the record keys of ``reference_step`` in brackets).
 
-    ``x_Bd`` (2,), ``psi_TB`` the target point and its bearing (§2.1);
+    ``x_Bd`` (2,), ``psi_TB`` the target point and its bearing (docs/model.md, "The DVB target");
     ``fields`` the dict of :func:`horizon_fields` (``f``, ``f_dyn``,
     ``f_tan``, ``f_sta``, ``f_ang``, ``f_e``, ``w``); ``r_arm`` the arms'
     reach; ``u`` (H+1, 2) the QP's controls u_B(0..H) [``dvb_u``], ``x_qp``
@@ -68,7 +68,7 @@ class DVBPlan:
 def dvb_control_bounds(p: dict, f):
     """Per-step, per-axis bounds (lo, hi) on the DVB's controls u_B(n).
 
-    |u_B| ≤ dvb_u_max (docs/model.md §2.4) and |u_B + f| ≤ dvb_v_max (the executed
+    |u_B| ≤ dvb_u_max (docs/model.md, "The DVB MPC") and |u_B + f| ≤ dvb_v_max (the executed
     velocity). Where the field alone is too strong for both, the two
     intervals are disjoint, and the control saturates at the end of the box
     that opposes the field (lo = hi = ±dvb_u_max).
@@ -170,7 +170,8 @@ def safe_region(p: dict, env: dict, centres, rho, goal, lim, n_dirs: int = 2):
 
 
 def target_point(geo: Geometry, x_B, x_T):
-    """§2.1: the bearing psi_TB of the target from the DVB and the point x_Bd
+    """docs/model.md, "The DVB target": the bearing psi_TB of the target from the DVB and the point
+    x_Bd
     at d_des from the target on it."""
     psi_TB = bearing(x_T - x_B)
     x_Bd = x_T - geo.d_des * np.array([math.cos(psi_TB), math.sin(psi_TB)])
@@ -225,7 +226,8 @@ def state_bounds(p: dict, geo: Geometry, env: dict, x_plan, w, r_arm, x_T, H: in
 
 
 def solve_dvb(p: dict, x_B, ref, f, states, D: int):
-    """§2.4: the DVB MPC within the state bounds ``states`` (lo, hi) (H+1, D),
+    """docs/model.md, "The DVB MPC": the DVB MPC within the state bounds ``states`` (lo, hi) (H+1,
+    D),
     the controls |u_B| ≤ dvb_u_max and |u_B + f| ≤ dvb_v_max. Returns the
     clipped controls u_B(0..H), the states x_B(0..H+1) and OSQP's status."""
     H = ref.shape[0] - 1
@@ -269,19 +271,21 @@ def predict_yaw(p: dict, psi_B, x, x_T, H: int):
 
 
 def plan_dvb(p: dict, dims: Dims, geo: Geometry, env: dict, state: State, box=None, dvb_x=None):
-    """§2.1–2.4 and the predicted yaw for one step (``reference_step``'s
+    """docs/model.md, "The DVB target" to "The DVB MPC" and the predicted yaw for one step
+    (``reference_step``'s
     ``box`` and ``dvb_x``: state bounds and states used instead of its own)."""
     H = dims.horizon
     mask = env["robot_mask"].astype(bool)
     x_B, psi_B, w_B = as_float64(state.x_B), float(state.psi_B), float(state.w_B)
     x_T = env["target"]
     psi_TB, x_Bd = target_point(geo, x_B, x_T)
-    # §2.2–2.3 fields and deformation at the shifted previous plan
+    # docs/model.md, "Repulsive fields" to "DVB deformation" fields and deformation at the shifted
+    # previous plan
     x_plan = as_float64(state.plan_x_B).copy()
     x_plan[0] = x_B
     r_arm = arm_reach(p, x_B, as_float64(state.elbows), mask)
     fl = horizon_fields(p, geo, env, x_plan, as_float64(state.f_prev), w_B, H, r_arm)
-    # §2.4 DVB MPC
+    # docs/model.md, "The DVB MPC" DVB MPC
     ref = references(p, geo, x_Bd, x_T, x_plan, H)
     D = dims.safe_directions
     own, centre_cut = state_bounds(p, geo, env, x_plan, fl["w"], r_arm, x_T, H, D)

@@ -1,5 +1,6 @@
 """The repulsive fields and the deformation over the DVB's horizon
-(docs/model.md §2.2–2.3) and the elbows' repulsion (§2.7), plainly.
+(docs/model.md, "Repulsive fields" to "DVB deformation") and the elbows' repulsion (docs/model.md,
+"Inter-manipulator repulsion"), plainly.
 
 The planner's departures from the paper's literal formulas (docs/model.md,
 "Where we depart from the paper's literal formulas"; each a ``Params``
@@ -32,7 +33,8 @@ from mmpt_jax.reference.system import Geometry
 
 
 def field_magnitude(d, d_min, d_max, F_max):
-    """docs/model.md §2.2 F(d): F_max below d_min, hyperbolic between, 0 above, clamped."""
+    """docs/model.md, "Repulsive fields" F(d): F_max below d_min, hyperbolic between, 0 above,
+    clamped."""
     if d < d_min:
         return F_max
     if d > d_max:
@@ -140,7 +142,8 @@ def horizon_fields(p: dict, geo: Geometry, env: dict, x_plan, f_prev, w0, H, r_a
 
 
 def elbow_field(p: dict, elbows, mask):
-    """docs/model.md §2.7: Σ_{j≠k} F(‖m3_k − m3_j‖) β_kj, clamped to 0.5‖(u_max, u_max)‖."""
+    """docs/model.md, "Inter-manipulator repulsion": Σ_{j≠k} F(‖m3_k − m3_j‖) β_kj, clamped to
+    0.5‖(u_max, u_max)‖."""
     K = len(mask)
     f = np.zeros((K, 2))
     d_min, d_max = 2.0 * p["link_radius"], max(p["l2"], p["l3"])

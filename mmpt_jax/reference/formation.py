@@ -1,4 +1,5 @@
-"""The formation layer (docs/model.md §2.6–2.8), plainly: each robot's
+"""The formation layer (docs/model.md, "Regional constraints" to "The formation MPC"), plainly: each
+robot's
 regions over the formation horizon, the elbows' repulsion
 (:func:`mmpt_jax.reference.fields.elbow_field`) and every robot's formation
 MPC (:mod:`mmpt_jax.reference.mpc`).
@@ -7,7 +8,7 @@ The planner's choices followed here: a base's controls are boxed per axis
 of the frame of the DVB's next yaw psi(1), and the region of a later step
 n, rotated by psi(n) − psi(1) in that frame, is replaced by the largest box
 of the same centre and aspect inside it (the planner's ``formation``
-legend, ``body_frame_bounds``); the workspace bound (docs/model.md §2.4) on
+legend, ``body_frame_bounds``); the workspace bound (docs/model.md, "The DVB MPC") on
 the bases is kept (it is redundant when the DVB's holds); a base's control
 range is halved when its elbow field exceeds ``ELBOW_FIELD_ACTIVE``.
 """
@@ -110,7 +111,8 @@ def body_frame_bounds(psi, lo, hi, x_ref):
 
 
 def solve_robot(p: dict, x0, f_k, x_ref, bounds, u_max, psi_1):
-    """§2.8: one robot's formation MPC in the frame of psi(1), its controls
+    """docs/model.md, "The formation MPC": one robot's formation MPC in the frame of psi(1), its
+    controls
     boxed per axis of that frame (and clipped there), its states in the
     boxes ``bounds`` (lo, hi) of that frame and the workspace. Returns the
     controls (n, 2) world frame, the plan x_k(1..n) and OSQP's status."""
@@ -135,7 +137,8 @@ def solve_robot(p: dict, x0, f_k, x_ref, bounds, u_max, psi_1):
 
 
 def plan_formation(p: dict, geo: Geometry, state: State, mask, x, psi, w, phi, Hp: int, Hr: int):
-    """§2.6–2.8 for every robot, on the DVB's states ``x``, yaw ``psi`` and
+    """docs/model.md, "Regional constraints" to "The formation MPC" for every robot, on the DVB's
+    states ``x``, yaw ``psi`` and
     widths ``w`` (steps 0..H+1) and the roll ``phi`` (0..Hp), held after Hp."""
     n_f = Hr + 1
     phi_f = np.array([phi[min(j, Hp)] for j in range(1, n_f + 1)])
@@ -150,7 +153,7 @@ def plan_formation(p: dict, geo: Geometry, state: State, mask, x, psi, w, phi, H
     u_max_k = np.zeros(K)
     form_status = np.zeros(K, int)
     for k in range(K):
-        # "halved when ‖f_k‖ > 0" (§2.8), "non-zero" meaning above
+        # "halved when ‖f_k‖ > 0" (docs/model.md, "The formation MPC"), "non-zero" meaning above
         # ELBOW_FIELD_ACTIVE (symmetric pushes cancel to rounding noise).
         u_max_k[k] = p["base_u_max"] * (0.5 if np.linalg.norm(f_k[k]) > ELBOW_FIELD_ACTIVE else 1.0)
         reg_lo[k], reg_hi[k], reg_ok[k], x_ref[k] = regions(p, geo, k, x, psi, w, phi_f)

@@ -1,4 +1,4 @@
-"""The inverse kinematics (docs/model.md §2.9), plainly.
+"""The inverse kinematics (docs/model.md, "Inverse kinematics"), plainly.
 
 The closed form with the conventions of the legend of
 ``mmpt_jax/planner/kinematics.py`` (θ3 = −acos(c), wrist roll–yaw–roll about
@@ -60,7 +60,7 @@ def _nearer(a, alt, prev):
 
 
 def inverse_kinematics(*args, **kwargs):
-    """docs/model.md §2.9 closed form; returns (theta (6,), reachable):
+    """docs/model.md, "Inverse kinematics" closed form; returns (theta (6,), reachable):
     :func:`inverse_kinematics_wrist` without the wrist's orientation error."""
     theta, reachable, _ = inverse_kinematics_wrist(*args, **kwargs)
     return theta, reachable
@@ -106,9 +106,11 @@ def inverse_kinematics_wrist(
     theta6_prev=None,
     wrist_step=None,
 ):
-    """docs/model.md §2.9 closed form; returns (theta (6,), reachable, wrist_error).
+    """docs/model.md, "Inverse kinematics" closed form; returns (theta (6,), reachable,
+    wrist_error).
 
-    Without previous angles: θ1 faces g (the formula of docs/model.md §2.9) and θ4 is the
+    Without previous angles: θ1 faces g (the formula of docs/model.md, "Inverse kinematics") and θ4
+    is the
     spherical angle of the approach in the forearm frame (θ5 ∈ [0, π]). With
     ``theta1_prev`` the arm plane keeps its orientation: θ1 is whichever of
     the azimuth of g and its opposite (then the reach in the plane is
@@ -181,7 +183,8 @@ def inverse_kinematics_wrist(
 
 
 def arm_poses(p: dict, geo: Geometry, x_B, psi, phi, x_k, theta_prev, mask, wrist_step=None):
-    """§2.9 at a DVB pose: (grasp (K,3), theta (K,6), reachable (K,), elbows
+    """docs/model.md, "Inverse kinematics" at a DVB pose: (grasp (K,3), theta (K,6), reachable (K,),
+    elbows
     (K,3), wrist_error (K,)); ``wrist_step`` the wrist's rate limit per step
     (None: none).
 

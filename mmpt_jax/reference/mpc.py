@@ -1,5 +1,5 @@
-"""The sparse single-integrator MPC of the DVB (docs/model.md §2.4) and of
-every robot's formation (§2.8), solved by OSQP.
+"""The sparse single-integrator MPC of the DVB (docs/model.md, "The DVB MPC") and of
+every robot's formation (docs/model.md, "The formation MPC"), solved by OSQP.
 
 Built in *sparse* (non-condensed) form, in world coordinates, states and
 controls both decision variables and the dynamics as equality rows, and

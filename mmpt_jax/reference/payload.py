@@ -1,4 +1,4 @@
-"""The payload roll (docs/model.md §2.5), plainly.
+"""The payload roll (docs/model.md, "Payload roll"), plainly.
 
 ``scipy.optimize.minimize(method="SLSQP")`` on the exact vertex-containment
 constraints, from several starts, keeping the best feasible plan; if no plan
@@ -24,7 +24,7 @@ ROLL_TOL = 1e-6
 
 
 class RollProblem:
-    """docs/model.md §2.5 as an NLP in omega(0..Hp-1); widths[n] = w_B(n+1)."""
+    """docs/model.md, "Payload roll" as an NLP in omega(0..Hp-1); widths[n] = w_B(n+1)."""
 
     def __init__(self, geo: Geometry, p: dict, phi0, widths):
         self.geo, self.phi0, self.w = geo, phi0, np.asarray(widths, float)
@@ -104,7 +104,8 @@ def _track(phi0, targets, dt, om_max):
 
 
 def plan_roll(geo: Geometry, p: dict, phi0, widths, grid: int = 4001, fits=None, sides=None):
-    """docs/model.md §2.5 by SLSQP from several starts. Returns phi (Hp+1,), omega (Hp,), info.
+    """docs/model.md, "Payload roll" by SLSQP from several starts. Returns phi (Hp+1,), omega (Hp,),
+    info.
 
     A vertex within ROLL_TOL of the DVB edge counts as inside (as in the
     planner: a level payload on a full-width DVB fits). ``fits`` (Hp,) of

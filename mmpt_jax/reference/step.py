@@ -105,7 +105,7 @@ def _env_arrays(env: Env) -> dict:
 
 
 def _roll(p: dict, geo: Geometry, state: State, widths, roll=None):
-    """§2.5 for the widths w_B(1..Hp), or the given ``roll`` (phi, omega)
+    """docs/model.md, "Payload roll" for the widths w_B(1..Hp), or the given ``roll`` (phi, omega)
     with its objective (no violation, feasibility unknown)."""
     if roll is None:
         return plan_roll(geo, p, float(state.phi), widths)
@@ -171,7 +171,8 @@ def reference_step(params: Params, env: Env, state: State, roll=None, box=None, 
     # the payload roll phi(1), the bases u_k(0)
     x_B, psi_B = execute_dvb(p, state, plan)
     x_k, psi_k = _execute_bases(p, state, mask, form.u_k, form.f_k, psi_B)
-    # §2.9 IK at the executed pose, the arms keeping their branches, the
+    # docs/model.md, "Inverse kinematics" IK at the executed pose, the arms keeping their branches,
+    # the
     # wrists rate limited
     grasp, theta, reachable, elbows, wrist_error = arm_poses(
         p,

@@ -1,4 +1,4 @@
-"""The team's derived geometry (docs/model.md D3, §2.6), as
+"""The team's derived geometry (docs/model.md D3, docs/model.md, "Regional constraints"), as
 :mod:`mmpt_jax.planner.system` derives it, and the DVB's and the payload's
 rotations."""
 
@@ -23,7 +23,7 @@ def payload_R(psi, phi):
 
 
 class Geometry:
-    """The team's derived geometry (docs/model.md D3, §2.6)."""
+    """The team's derived geometry (docs/model.md D3, docs/model.md, "Regional constraints")."""
 
     def __init__(self, p: dict, K_env: int, K_slots: int):
         L, W, T = p["payload_length"], p["payload_width"], p["payload_thickness"]

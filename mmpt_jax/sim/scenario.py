@@ -1,15 +1,16 @@
 """A scenario of the closed loop: the records, the file format, its
-validation and the paper's run (docs/model.md §3).
+validation and the paper's run (docs/model.md, "The closed loop").
 
 Legend. A :class:`Scenario` is a plain description (Python / NumPy, never
 traced): K robots under an ``L × W × T`` payload at height ``h_P``, the DVB's
 start centroid ``x_B0`` (default: ``d_des`` behind the first waypoint along the
-first path segment, docs/model.md §2.1) and yaw ``psi_B0`` (towards the first
+first path segment, docs/model.md, "The DVB target") and yaw ``psi_B0`` (towards the first
 waypoint), the target's waypoints and speed, static obstacles (centre,
 radius), dynamic obstacles (position, velocity, radius, motion model), planner
 overrides by their documented names (``Params.names()`` and the horizons /
 iteration counts of ``Dims``), and steps, ``dt`` and seed. :func:`validate`
-applies the docs/model.md §1 geometry check (:mod:`mmpt_jax.sim.scenario_geometry`:
+applies the docs/model.md, "The system and its geometry" geometry check
+(:mod:`mmpt_jax.sim.scenario_geometry`:
 every grasp point reachable from its cell and the payload's underside above
 the base tops over the whole roll range, ``phi_max`` reduced where needed) and
 refuses anything else wrong with one line naming the key
@@ -70,7 +71,8 @@ class DynamicObstacle:
 
 @dataclass(frozen=True)
 class Scenario:
-    """One closed-loop run, as written in a scenario file (docs/model.md §3).
+    """One closed-loop run, as written in a scenario file (docs/model.md, "Scenarios and the
+    world").
 
     ``phi_max_effective`` and ``notes`` are filled in by :func:`validate`.
     """
@@ -115,7 +117,8 @@ def scenario_params(sc: Scenario, dims: Dims | None = None) -> Params:
 
 
 def geometry(sc: Scenario) -> Geometry:
-    """The docs/model.md §1 check: the largest roll limit the arms can hold, or a refusal."""
+    """The docs/model.md, "The system and its geometry" check: the largest roll limit the arms can
+    hold, or a refusal."""
     planner = tuple(sorted(sc.planner.items()))
     return _geometry(sc.robots, tuple(sc.payload_size), sc.payload_height, planner)
 
@@ -143,7 +146,7 @@ def start_pose(sc: Scenario, d_des: float | None = None) -> tuple[np.ndarray, fl
     return x0, float(math.atan2(d[1], d[0])) if np.hypot(*d) > 1e-9 else 0.0
 
 
-# --- parsing (TOML, the format of docs/model.md §3) -------------------------------------------
+# --- parsing (the TOML format: docs/model.md, "Scenarios and the world") ----------
 
 
 def _waypoints(v: Any) -> tuple[tuple[float, float], ...]:

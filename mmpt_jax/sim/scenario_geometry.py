@@ -1,4 +1,5 @@
-"""The geometry check of a scenario (docs/model.md §1), in NumPy, independent
+"""The geometry check of a scenario (docs/model.md, "The system and its geometry"), in NumPy,
+independent
 of the traced :mod:`mmpt_jax.planner.system`.
 
 Legend. For K robots under an ``L × W × T`` payload at height ``h_P``
@@ -24,7 +25,8 @@ from mmpt_jax.sim.tomlcheck import ScenarioError
 
 @dataclass(frozen=True)
 class Geometry:
-    """The scenario's derived limits (docs/model.md §1, §2.1, D3)."""
+    """The scenario's derived limits (docs/model.md, "The system and its geometry", "The DVB
+    target", D3)."""
 
     phi_max: float  # effective roll limit (rad)
     phi_max_requested: float
@@ -37,7 +39,8 @@ class Geometry:
 
 
 def cell_layout(K: int, L: float, W: float):
-    """docs/model.md §2.6 / system.cell_layout: (rows, cols, col[k], row[k])."""
+    """docs/model.md, "The system and its geometry" / system.cell_layout: (rows, cols, col[k],
+    row[k])."""
     cols2 = math.ceil(K / 2)
     one_row = min(L / K, W) > min(L / cols2, W / 2)
     k = np.arange(K)
@@ -80,7 +83,8 @@ def _hold_problem(p: Params, K: int, phi: float) -> str | None:
 
 
 def derived_geometry(p: Params, robots: int) -> Geometry:
-    """The docs/model.md §1 check of ``robots`` robots under the payload of ``p``:
+    """The docs/model.md, "The system and its geometry" check of ``robots`` robots under the payload
+    of ``p``:
     the largest roll limit the arms can hold, or a refusal."""
     L, W, T = p.payload_length, p.payload_width, p.payload_thickness
     rows, cols, _, _ = cell_layout(robots, L, W)

@@ -15,6 +15,7 @@ import numpy as np
 from mmpt_jax.experiments.bench.qp_families import Family, as_qp, qp_axes, to_family
 from mmpt_jax.experiments.bench.workload import random_envs
 from mmpt_jax.planner import dvb, formation
+from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.system import make_system, rot2
 from mmpt_jax.solver.qp import QP, Solution, solve
@@ -70,10 +71,6 @@ def planner_qps(count: int = 64, steps: int = 20, seed: int = 0, params=None, k_
     steps and dump every DVB QP and every present robot's formation QP as the
     planner built them, with its warm starts and answers: ``(dvb, formation)``
     as :class:`PlannerQPs`."""
-    # Imported here, not at the top: importing the planning step starts JAX's
-    # backend, and ``mmpt bench qp`` sets the host devices before that.
-    from mmpt_jax.planner import step as planner
-
     p = params if params is not None else Params().as_arrays()
     envs, starts = random_envs(count, p.dims, seed, k_range)
     env = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *envs)

@@ -43,9 +43,11 @@ from mmpt_jax.experiments.bench.qp_families import (
     osqp_solve,
     qp_axes,
 )
+from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
 from mmpt_jax.solver.mpc import row_rho
 from mmpt_jax.solver.qp import Settings, Solution, solve
+from mmpt_jax.solver.status import Status
 
 
 def _time(fn, *args, repeats: int = 5) -> float:
@@ -135,9 +137,15 @@ def _bench_family(fam: Family, ref, settings, batches, osqp_rate) -> list[dict]:
             row.update(accuracy(fam, np.asarray(sol.x), *ref))
             status = np.asarray(sol.info.status)
             row.update(
-                infeasible_ref=int(np.sum(ref[1] == 3)),
-                infeasible_found=int(np.sum((status == 3) & (ref[1] == 3))),
-                false_infeasible=int(np.sum((status == 3) & (ref[1] == 1))),
+                infeasible_ref=int(np.sum(ref[1] == Status.PRIMAL_INFEASIBLE)),
+                infeasible_found=int(
+                    np.sum(
+                        (status == Status.PRIMAL_INFEASIBLE) & (ref[1] == Status.PRIMAL_INFEASIBLE)
+                    )
+                ),
+                false_infeasible=int(
+                    np.sum((status == Status.PRIMAL_INFEASIBLE) & (ref[1] == Status.SOLVED))
+                ),
             )
         rows.append(row)
     return rows
@@ -175,10 +183,6 @@ def _quiet(fn, *args, **kw):
 def _planner_rows(quick: bool) -> list[dict]:
     """The planner's own QPs (dumped from real steps, its settings and warm
     starts): OSQP's loop against ours batched over the whole dump and at batch 1."""
-    # Imported here, not at the top: importing the planning step starts JAX's
-    # backend, and main() sets the host devices before that.
-    from mmpt_jax.planner import step as planner
-
     p = Params().as_arrays()
     count, steps = (16, 8) if quick else (128, 32)
     dumps = planner_qps(count=count, steps=steps, seed=0, params=p)
@@ -227,7 +231,10 @@ def _planner_rows(quick: bool) -> list[dict]:
             )
             if batch == fam.size:  # the planner's own answers against OSQP
                 row.update(accuracy(fam, dump.u, x_ref, status))
-                row.update(infeasible_ref=int(np.sum(status == 3)), instances=fam.size)
+                row.update(
+                    infeasible_ref=int(np.sum(status == Status.PRIMAL_INFEASIBLE)),
+                    instances=fam.size,
+                )
             rows.append(row)
     return rows
 
@@ -373,10 +380,6 @@ def _settings_text(s) -> str:
 
 
 def _planner_settings() -> dict:
-    # Imported here, not at the top: importing the planning step starts JAX's
-    # backend, and main() sets the host devices before that.
-    from mmpt_jax.planner import step as planner
-
     p = Params().as_arrays()
     return dict(dvb=planner.dvb_settings(p), formation=planner.formation_settings(p))
 

@@ -2,7 +2,7 @@
 
 The DVB MPC with H = 12, i.e. N = 13 controls, and the formation MPC with
 H_r = 5, N = 6 controls and two two-sided regional rows per step
-(docs/model.md §2.4, §2.8), as batches of condensed QPs (:class:`Family`);
+(docs/model.md, "The DVB MPC", "The formation MPC"), as batches of condensed QPs (:class:`Family`);
 OSQP in a loop (set up once, update q/l/u (and A), warm start) and
 ``qp.solve`` jitted and vmapped on them, with the accuracy of an answer
 against OSQP's. The tests use the same instances.
@@ -21,6 +21,7 @@ from scipy import sparse
 
 from mmpt_jax.solver.mpc import condensed_mpc, mpc_qp, row_rho
 from mmpt_jax.solver.qp import QP, Settings, solve
+from mmpt_jax.solver.status import Status
 
 DVB = dict(n_steps=13, dt=0.1, w_u=0.5, w_x=1.0, u_max=2.0, x_max=30.0, f_max=2.5)
 FORMATION = dict(n_steps=6, dt=0.1, w_u=0.1, w_x=5.0, u_max=4.0, x_max=30.0)
@@ -187,7 +188,7 @@ def as_qp(fam: Family):
 
 def accuracy(fam: Family, x: np.ndarray, x_ref: np.ndarray, ref_status: np.ndarray) -> dict:
     """max|u − u_ref| over instances OSQP solved, and our constraint violation."""
-    ok = ref_status == 1
+    ok = ref_status == Status.SOLVED
     err = np.max(np.abs(x[ok].astype(float) - x_ref[ok]), axis=1)
     A = fam.A.astype(float)
     Ax = x.astype(float) @ A.T if fam.shared_A else np.einsum("bmn,bn->bm", A, x)

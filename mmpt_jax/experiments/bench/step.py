@@ -39,17 +39,15 @@ from mmpt_jax.common.tables import markdown_table
 from mmpt_jax.common.timing import machine, time_call
 from mmpt_jax.experiments.bench.workload import random_envs, stack
 from mmpt_jax.planner import dvb
+from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
+from mmpt_jax.planner.realtime import RealtimeStep
 from mmpt_jax.planner.system import make_system
 from mmpt_jax.reference.step import reference_step
 from mmpt_jax.sim.tomlcheck import int_argument
 
 
 def _inputs(params, batch: int, seed: int = 0, k: int | None = None):
-    # Imported here, not at the top: importing the planning step starts JAX's
-    # backend, and main() sets the host devices before that.
-    from mmpt_jax.planner import step as planner
-
     envs, yaws = random_envs(batch, params.dims, seed, k_range=(k or 2, k))
     env = stack(envs)
     init = jax.jit(jax.vmap(planner.initial_state, in_axes=(None, 0, None, 0)))
@@ -76,11 +74,6 @@ def _latency(params, calls: int, rounds: int = 5) -> dict:
     the device and the clock stops when its new state is ready. The two are
     timed in alternating rounds (the VM's speed drifts within minutes),
     ``calls`` samples each."""
-    # Imported here, not at the top: importing the planning step starts JAX's
-    # backend, and main() sets the host devices before that.
-    from mmpt_jax.planner import step as planner
-    from mmpt_jax.planner.realtime import RealtimeStep
-
     e, s = _latency_inputs(params)
     t0 = time.perf_counter()
     step = jax.jit(planner.plan_step)
@@ -161,10 +154,6 @@ def _throughput(params, batch: int, shard: bool, repeats: int):
     """Environment-steps per second of the vmapped step at ``batch``; with
     ``shard`` split over the local devices, one program each on its slice
     (:mod:`mmpt_jax.common.devices`)."""
-    # Imported here, not at the top: importing the planning step starts JAX's
-    # backend, and main() sets the host devices before that.
-    from mmpt_jax.planner import step as planner
-
     env, state, step = _inputs(params, batch, seed=2, k=6)
     n_dev = devices.splits(batch) if shard else 1
     if n_dev > 1:
@@ -220,10 +209,6 @@ def _per_robot(params, ks, batch: int, repeats: int):
 
 def _layers(params, batch: int, repeats: int):
     """Each layer alone, jitted and vmapped, on states from real steps."""
-    # Imported here, not at the top: importing the planning step starts JAX's
-    # backend, and main() sets the host devices before that.
-    from mmpt_jax.planner import step as planner
-
     env, state, _ = _inputs(params, batch, seed=5, k=6)
     V = lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0, 0)))
     sysf = lambda p, e: make_system(p, e.robot_mask)

@@ -3,8 +3,10 @@
 Legend. ``theta`` (``raw``) is the unconstrained vector the optimiser moves;
 :class:`Space` maps it to planner parameters so that every constraint of
 docs/model.md holds by construction: a weight, gain or range ``p = exp(theta)``
-(positive); ``kappa = sigmoid(theta)`` (in (0, 1), §2.2); the deformation
-gains ``k_s = exp(a)``, ``k_e = k_s · sigmoid(b)`` (``k_s > k_e > 0``, §2.3;
+(positive); ``kappa = sigmoid(theta)`` (in (0, 1), docs/model.md, "Repulsive fields"); the
+deformation
+gains ``k_s = exp(a)``, ``k_e = k_s · sigmoid(b)`` (``k_s > k_e > 0``, docs/model.md, "DVB
+deformation";
 with only one of them tuned, ``k_s = k_e + exp(a)`` or ``k_e = k_s ·
 sigmoid(b)`` against the fixed other). The loss of one environment is the
 mean over T closed-loop steps (:func:`mmpt_jax.sim.rollout.closed_loop_step`) of
@@ -15,7 +17,7 @@ a weighted sum of ground-truth metrics (:mod:`mmpt_jax.sim.metrics`):
       + w_joint mean_k max_j |θ̇_kj|
       + w_lost s · softplus((‖x_B − x_T‖ − (d_des + LOST_MARGIN − slack)) / s)
 
-with ``c`` every minimum clearance (the seven of docs/model.md §3 and the target's;
+with ``c`` every minimum clearance (the seven of docs/model.md, "The closed loop" and the target's;
 ``+inf`` where nothing real is near is replaced by a large finite value
 before the softplus, so its gradient is exactly 0; a NaN clearance is kept,
 so the loss is NaN and ``mmpt tune`` stops: docs/tuning.md, "Non-finite
@@ -134,7 +136,7 @@ def lost_term(target_distance: Array, d_des: Array, w: LossWeights) -> Array:
 
 def step_terms(m: metrics.Metrics, w: LossWeights, d_des: Array) -> dict[str, Array]:
     """The unweighted loss terms of one step's metrics (also batched: any
-    leading axes; joint speeds on the last); ``d_des`` (m, docs/model.md §2.1, from
+    leading axes; joint speeds on the last); ``d_des`` (m, docs/model.md, "The DVB target", from
     :func:`mmpt_jax.planner.system.make_system`) broadcasts against the leading axes."""
     clear = jnp.stack([getattr(m, k) for k in metrics.CLEARANCE_KEYS] + [m.target_clearance])
     # only +inf (nothing real near) is replaced: a NaN surfaces in the loss

@@ -7,7 +7,7 @@ obstacles, same world PRNG keys) with the default parameters and with the tuned
 parameters; every quantity is a per-environment value, and its change is the
 mean of the paired differences ``after − before`` with a 95 % percentile
 bootstrap interval over environments (``BOOTSTRAP`` resamples, fixed seed).
-*success*: no collision of any type (docs/model.md §3), the target never lost and
+*success*: no collision of any type (docs/model.md, "The closed loop"), the target never lost and
 every step finite (``metrics.success``: a NaN counts as a failure);
 *collisions*: collision steps summed over the types; *clearance*: the
 smallest clearance of the run (m); *tracking*: mean ``‖x_B − x_Bd‖`` (m);
@@ -154,7 +154,7 @@ Best validation loss at iteration {best["iteration"]} of {len(result["history"])
 {result["nonfinite_steps"]}; compile {t["compile_s"]:.0f} s, one gradient
 {np.median(t["grad_s"]) if t["grad_s"] else float("nan"):.1f} s (median).
 
-| parameter | SPEC default | tuned |
+| parameter | default | tuned |
 |---|---|---|
 {rows}
 
