@@ -29,6 +29,10 @@ def _bench_help() -> str:
     )
 
 
+# Each subcommand's module is imported when it runs, not at the top: importing
+# them all would load JAX, matplotlib and pandas for every `mmpt --help`.
+
+
 def _bench(args: argparse.Namespace, rest: list[str]) -> int:
     if args.what is None:
         if any(a in ("-h", "--help") for a in rest):

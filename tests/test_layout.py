@@ -252,3 +252,15 @@ def test_the_readme_table_names_every_module_and_nothing_else():
     modules_ = {p.resolve() for p in modules().values() if p.name != "__init__.py"}
     missing = sorted(str(p.relative_to(PACKAGE.parent)) for p in modules_ - named)
     assert not missing, f"modules the README's table does not name: {missing}"
+
+
+def test_records_are_declared_one_way():
+    """Pytrees are declared with ``common.pytree.pytree`` only (static fields by
+    ``common.pytree.static``), never registered by hand."""
+    by_hand = ("register_dataclass", "register_pytree_node", "register_pytree_with_keys")
+    bad = [
+        m
+        for m, p in modules().items()
+        if m != "mmpt_jax.common.pytree" and any(f in p.read_text() for f in by_hand)
+    ]
+    assert not bad, bad

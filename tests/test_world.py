@@ -9,20 +9,20 @@ import pytest
 
 from mmpt_jax.planner.params import Dims
 from mmpt_jax.planner.types import make_env
-from mmpt_jax.sim import world as W
+from mmpt_jax.sim import world
 
 DT = 0.1
 
 
 @jax.jit
-def _rollout(world, key, x_B):
-    """100 steps with a fixed DVB position; returns every world."""
+def _rollout(world_state, key, x_B):
+    """100 steps with a fixed DVB position; returns every world state."""
 
     def body(w, k):
-        w = W.world_step(w, k, x_B, DT)
+        w = world.world_step(w, k, x_B, DT)
         return w, w
 
-    return jax.lax.scan(body, world, jax.random.split(key, 100))[1]
+    return jax.lax.scan(body, world_state, jax.random.split(key, 100))[1]
 
 
 def _path_point(waypoints: np.ndarray, s: float) -> np.ndarray:
@@ -38,8 +38,8 @@ def _path_point(waypoints: np.ndarray, s: float) -> np.ndarray:
 @pytest.mark.parametrize("speed", [0.4, 5.0])  # 5 m/s crosses several waypoints per step
 def test_target_walks_the_path_at_its_speed(speed):
     wp = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.2, 1.0], [1.2, 1.3], [0.0, 1.3]])
-    world = W.make_world(wp, speed, max_waypoints=8)
-    traj = _rollout(world, jax.random.key(0), jnp.zeros(2))
+    world_state = world.make_world(wp, speed, max_waypoints=8)
+    traj = _rollout(world_state, jax.random.key(0), jnp.zeros(2))
     length = np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1))
     for t in range(100):
         s = speed * DT * (t + 1)
@@ -51,8 +51,8 @@ def test_target_walks_the_path_at_its_speed(speed):
 
 
 def test_target_turns_at_the_waypoint():
-    world = W.make_world([[0.0, 0.0], [1.0, 0.0], [1.0, 5.0]], 0.4)
-    traj = _rollout(world, jax.random.key(0), jnp.zeros(2))
+    world_state = world.make_world([[0.0, 0.0], [1.0, 0.0], [1.0, 5.0]], 0.4)
+    traj = _rollout(world_state, jax.random.key(0), jnp.zeros(2))
     # 25 steps of 0.04 m reach the corner; afterwards x stays 1 and y grows
     np.testing.assert_allclose(traj.target[24], [1.0, 0.0], atol=1e-5)
     assert np.all(np.abs(np.asarray(traj.target[25:, 0]) - 1.0) < 1e-5)
@@ -60,7 +60,7 @@ def test_target_turns_at_the_waypoint():
 
 
 def test_standing_target_and_single_waypoint():
-    traj = _rollout(W.make_world([[2.0, 3.0]], 0.4), jax.random.key(0), jnp.zeros(2))
+    traj = _rollout(world.make_world([[2.0, 3.0]], 0.4), jax.random.key(0), jnp.zeros(2))
     np.testing.assert_allclose(traj.target, np.broadcast_to([2.0, 3.0], (100, 2)))
 
 
@@ -69,7 +69,7 @@ def _obstacles(motion, speed=0.5, workspace=30.0, noise=0.3):
         ((0.0, 0.0), (speed, 0.0), 0.4, motion, noise),
         ((2.0, 1.0), (0.0, -speed), 0.3, motion, noise),
     ]
-    return W.make_world([[0.0, 0.0]], 0.0, dyn, n_dynamic=3, workspace=workspace)
+    return world.make_world([[0.0, 0.0]], 0.0, dyn, n_dynamic=3, workspace=workspace)
 
 
 def test_constant_velocity_is_exact():
@@ -83,11 +83,11 @@ def test_constant_velocity_is_exact():
 
 
 def test_random_walk_reflected_inside_workspace_and_reproducible():
-    world = _obstacles("random_walk", speed=2.0, workspace=1.5, noise=1.0)
+    world_state = _obstacles("random_walk", speed=2.0, workspace=1.5, noise=1.0)
     key = jax.random.key(7)
-    a = _rollout(world, key, jnp.zeros(2))
-    b = _rollout(world, key, jnp.zeros(2))
-    c = _rollout(world, jax.random.key(8), jnp.zeros(2))
+    a = _rollout(world_state, key, jnp.zeros(2))
+    b = _rollout(world_state, key, jnp.zeros(2))
+    c = _rollout(world_state, jax.random.key(8), jnp.zeros(2))
     p = np.asarray(a.dyn_p[:, :2])
     assert np.all(np.abs(p) <= 1.5 + 1e-6)
     # 20 m of walking at 2 m/s in a 3 m box: it must have met the walls
@@ -99,8 +99,8 @@ def test_random_walk_reflected_inside_workspace_and_reproducible():
 
 def test_random_walk_heading_noise_statistics():
     noise = 0.3
-    world = _obstacles("random_walk", speed=0.5, workspace=1e4, noise=noise)
-    traj = _rollout(world, jax.random.key(3), jnp.zeros(2))
+    world_state = _obstacles("random_walk", speed=0.5, workspace=1e4, noise=noise)
+    traj = _rollout(world_state, jax.random.key(3), jnp.zeros(2))
     headings = np.arctan2(traj.dyn_v[:, :2, 1], traj.dyn_v[:, :2, 0])  # (T, 2)
     d = np.angle(np.exp(1j * np.diff(headings, axis=0)))
     assert np.std(d) == pytest.approx(noise * np.sqrt(DT), rel=0.2)
@@ -116,21 +116,21 @@ def test_adversarial_heads_for_the_dvb():
 
 
 def test_vmap_over_keys_equals_loop():
-    world = _obstacles("random_walk")
+    world_state = _obstacles("random_walk")
     keys = jax.random.split(jax.random.key(0), 3)
-    step = jax.jit(lambda k: W.world_step(world, k, jnp.zeros(2), DT))
-    batched = jax.jit(jax.vmap(lambda k: W.world_step(world, k, jnp.zeros(2), DT)))(keys)
+    step = jax.jit(lambda k: world.world_step(world_state, k, jnp.zeros(2), DT))
+    batched = jax.jit(jax.vmap(lambda k: world.world_step(world_state, k, jnp.zeros(2), DT)))(keys)
     for i, k in enumerate(keys):
         np.testing.assert_allclose(batched.dyn_p[i], step(k).dyn_p, atol=1e-6)
 
 
 def test_perceive_writes_target_and_obstacles():
     env = make_env(Dims(n_dynamic=3), (0.0, 0.0), 2)
-    world = _obstacles("constant")
-    world = jax.jit(W.world_step)(world, jax.random.key(0), jnp.zeros(2), DT)
-    env2 = W.perceive(world, env)
-    np.testing.assert_array_equal(env2.target, world.target)
-    np.testing.assert_array_equal(env2.dyn_p, world.dyn_p)
-    np.testing.assert_array_equal(env2.dyn_v, world.dyn_v)
+    world_state = _obstacles("constant")
+    world_state = jax.jit(world.world_step)(world_state, jax.random.key(0), jnp.zeros(2), DT)
+    env2 = world.perceive(world_state, env)
+    np.testing.assert_array_equal(env2.target, world_state.target)
+    np.testing.assert_array_equal(env2.dyn_p, world_state.dyn_p)
+    np.testing.assert_array_equal(env2.dyn_v, world_state.dyn_v)
     np.testing.assert_array_equal(env2.dyn_mask, [True, True, False])
     np.testing.assert_array_equal(env2.static_c, env.static_c)

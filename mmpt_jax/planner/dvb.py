@@ -3,10 +3,8 @@
 Legend: ``x_T`` target; ``x_Bd`` the DVB's desired centroid at distance
 ``d_des`` from the target (docs/model.md, "The DVB target", D1); ``f(n)`` the smoothed, clamped
 repulsive field at horizon step n (docs/model.md, "Repulsive fields", a velocity, D5); ``w_B(n)``
-and
-``r_B(n)`` the DVB width and half-diagonal over the horizon (docs/model.md, "DVB deformation"); the
-MPC's
-decision ``u_B(0..H)`` and states ``x_B(1..H+1)`` (docs/model.md, "The DVB MPC").
+and ``r_B(n)`` the DVB width and half-diagonal over the horizon (docs/model.md, "DVB deformation");
+the MPC's decision ``u_B(0..H)`` and states ``x_B(1..H+1)`` (docs/model.md, "The DVB MPC").
 
 Data flow of one step: the previous plan (shifted) gives the positions at
 which the fields are evaluated; a scan over the horizon computes the fields
@@ -386,8 +384,7 @@ def control_bounds(params: Params, f):
     follow (their control range is halved while the elbow field acts), so a
     strong field deflects the DVB rather than flinging it ahead of its team.
     Both ends are clamped into the box of docs/model.md, "The DVB MPC", so the bounds never cross
-    and
-    never leave ±dvb_u_max: where the field alone exceeds the velocity limit
+    and never leave ±dvb_u_max: where the field alone exceeds the velocity limit
     by more than the control can take back (``|f| > dvb_u_max + dvb_v_max``),
     the control saturates at ±dvb_u_max against it (lo = hi) and the
     executed velocity exceeds dvb_v_max by what is left of the field. Where

@@ -10,8 +10,7 @@ force uses the bearings ``psi_TB`` (target→DVB) and ``psi_TS`` (target→obsta
 their angle ``d_ang`` and the limits ``ang_min``, ``ang_max = ang_min + δ_ang``,
 with gain ``k_ang``. ``kappa`` (κ) smooths successive fields. Elbow repulsion
 (docs/model.md, "Inter-manipulator repulsion") acts between the elbows ``m3_j`` of different robots.
-Obstacles and
-robots are padded to a maximum count; boolean ``mask`` arrays say which are
+Obstacles and robots are padded to a maximum count; boolean ``mask`` arrays say which are
 real, and a masked entry contributes exactly zero. Every function here is pure
 and unbatched, and returns finite values and gradients everywhere (singular
 points go through :mod:`mmpt_jax.common.safe`).

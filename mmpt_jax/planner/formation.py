@@ -13,8 +13,7 @@ state bounds (``body_frame_bounds``). ``x_ref,k(n)`` is the region's centre.
 The formation MPC of robot k (docs/model.md, "The formation MPC") tracks it under
 ``x_k(n+1) = x_k(n) + dt (u_k(n) + f_k)`` with the elbow repulsion ``f_k``
 (docs/model.md, "Inter-manipulator repulsion") held constant; its control box is halved while
-``f_k`` is non-zero.
-Everything is written for one robot and vmapped over k.
+``f_k`` is non-zero. Everything is written for one robot and vmapped over k.
 """
 
 from __future__ import annotations
@@ -34,9 +33,9 @@ from mmpt_jax.solver import mpc, qp
 
 Array = Any
 
-# m/s: the elbow field counts as "non-zero" (docs/model.md, "The formation MPC": control range
-# halved) above
-# this, so that rounding noise of nearly cancelling pushes decides nothing.
+# m/s: the elbow field counts as "non-zero" (the control range is halved,
+# docs/model.md, "The formation MPC") above this, so that rounding noise of
+# nearly cancelling pushes decides nothing.
 ELBOW_FIELD_ACTIVE = 1e-3
 
 
@@ -192,8 +191,7 @@ def solve_robot(params: Params, n: int, x0, f_k, bounds, psi_1, active, warm: QP
     Controls are limited per axis of the base's own frame (its yaw is the
     DVB's, psi(1) after this step); the limit is halved while the elbow field
     is non-zero (docs/model.md, "The formation MPC"). An infeasible or non-finite solve falls back
-    as the
-    DVB's does (``dvb.executed_controls``; docs/model.md, "Infeasible QPs"):
+    as the DVB's does (``dvb.executed_controls``; docs/model.md, "Infeasible QPs"):
     the clipped least-violation iterate, or no control (the base moves with
     its elbow field alone) where the iterate is not finite.
     """

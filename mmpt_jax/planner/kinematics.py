@@ -13,8 +13,7 @@ the arm direction is ``a = [cos(psi + theta1), sin(psi + theta1), 0]``;
 forearm's angle relative to the upper arm, both about the horizontal axis
 ``a × e_z`` (positive raises the link), so the forearm's elevation is
 ``theta2 + theta3``. The docs/model.md, "Inverse kinematics" formula for ``theta2`` is used verbatim
-with
-``theta3 = −acos(c) ∈ [−π, 0]``: with the arm plane facing g that is the
+with ``theta3 = −acos(c) ∈ [−π, 0]``: with the arm plane facing g that is the
 elbow-up branch (elbow above the shoulder–wrist line; ``theta3 = +acos(c)``
 would put it below). Given the previous ``theta1`` the plane keeps its
 orientation instead of facing g (``_theta1``): the elbow then stays behind
@@ -217,8 +216,7 @@ def inverse_kinematics_wrist(
     wrist_step: ArrayLike | None = None,
 ) -> tuple[Array, Array, Array]:
     """docs/model.md, "Inverse kinematics" joint angles (6,) reaching g, whether that pose reaches
-    it, and
-    the wrist's orientation error.
+    it, and the wrist's orientation error.
 
     Unreachable g (outside ``|l2 − l3| ≤ ‖g − m1‖ ≤ l2 + l3``): the cosine is
     clamped and the arm points stretched / folded towards g. With

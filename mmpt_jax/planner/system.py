@@ -88,8 +88,8 @@ def cell_layout(n_robots, L, W, k_max: int):
     col = jnp.where(one_row, k, jnp.floor(k / 2.0))
     row = jnp.where(one_row, 0.0, k % 2.0)
     # Which side of its grasp point a base keeps to (away from the shoulder
-    # singularity, docs/model.md, "The system and its geometry"): outboard for two rows, alternating
-    # for one.
+    # singularity, docs/model.md, "The system and its geometry"): outboard for two
+    # rows, alternating for one.
     outboard = jnp.where(one_row, 1.0 - 2.0 * (k % 2.0), 1.0 - 2.0 * row)
     return n_rows, n_cols, col, row, outboard
 

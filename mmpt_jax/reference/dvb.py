@@ -227,8 +227,7 @@ def state_bounds(p: dict, geo: Geometry, env: dict, x_plan, w, r_arm, x_T, H: in
 
 def solve_dvb(p: dict, x_B, ref, f, states, D: int):
     """docs/model.md, "The DVB MPC": the DVB MPC within the state bounds ``states`` (lo, hi) (H+1,
-    D),
-    the controls |u_B| ≤ dvb_u_max and |u_B + f| ≤ dvb_v_max. Returns the
+    D), the controls |u_B| ≤ dvb_u_max and |u_B + f| ≤ dvb_v_max. Returns the
     clipped controls u_B(0..H), the states x_B(0..H+1) and OSQP's status."""
     H = ref.shape[0] - 1
     u_lo, u_hi = dvb_control_bounds(p, f)
@@ -279,8 +278,8 @@ def plan_dvb(p: dict, dims: Dims, geo: Geometry, env: dict, state: State, box=No
     x_B, psi_B, w_B = as_float64(state.x_B), float(state.psi_B), float(state.w_B)
     x_T = env["target"]
     psi_TB, x_Bd = target_point(geo, x_B, x_T)
-    # docs/model.md, "Repulsive fields" to "DVB deformation" fields and deformation at the shifted
-    # previous plan
+    # fields and deformation at the shifted previous plan (docs/model.md,
+    # "Repulsive fields" and "DVB deformation")
     x_plan = as_float64(state.plan_x_B).copy()
     x_plan[0] = x_B
     r_arm = arm_reach(p, x_B, as_float64(state.elbows), mask)

@@ -1,6 +1,5 @@
 """The formation layer (docs/model.md, "Regional constraints" to "The formation MPC"), plainly: each
-robot's
-regions over the formation horizon, the elbows' repulsion
+robot's regions over the formation horizon, the elbows' repulsion
 (:func:`mmpt_jax.reference.fields.elbow_field`) and every robot's formation
 MPC (:mod:`mmpt_jax.reference.mpc`).
 
@@ -112,8 +111,7 @@ def body_frame_bounds(psi, lo, hi, x_ref):
 
 def solve_robot(p: dict, x0, f_k, x_ref, bounds, u_max, psi_1):
     """docs/model.md, "The formation MPC": one robot's formation MPC in the frame of psi(1), its
-    controls
-    boxed per axis of that frame (and clipped there), its states in the
+    controls boxed per axis of that frame (and clipped there), its states in the
     boxes ``bounds`` (lo, hi) of that frame and the workspace. Returns the
     controls (n, 2) world frame, the plan x_k(1..n) and OSQP's status."""
     n = x_ref.shape[0]

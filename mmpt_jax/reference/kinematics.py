@@ -110,8 +110,7 @@ def inverse_kinematics_wrist(
     wrist_error).
 
     Without previous angles: θ1 faces g (the formula of docs/model.md, "Inverse kinematics") and θ4
-    is the
-    spherical angle of the approach in the forearm frame (θ5 ∈ [0, π]). With
+    is the spherical angle of the approach in the forearm frame (θ5 ∈ [0, π]). With
     ``theta1_prev`` the arm plane keeps its orientation: θ1 is whichever of
     the azimuth of g and its opposite (then the reach in the plane is
     negative) lies nearer ``theta1_prev``, and below RHO_HOLD of horizontal
@@ -184,8 +183,7 @@ def inverse_kinematics_wrist(
 
 def arm_poses(p: dict, geo: Geometry, x_B, psi, phi, x_k, theta_prev, mask, wrist_step=None):
     """docs/model.md, "Inverse kinematics" at a DVB pose: (grasp (K,3), theta (K,6), reachable (K,),
-    elbows
-    (K,3), wrist_error (K,)); ``wrist_step`` the wrist's rate limit per step
+    elbows (K,3), wrist_error (K,)); ``wrist_step`` the wrist's rate limit per step
     (None: none).
 
     Absent robots: theta 0, reachable, wrist error 0, elbow of their (unused)

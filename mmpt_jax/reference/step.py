@@ -171,9 +171,8 @@ def reference_step(params: Params, env: Env, state: State, roll=None, box=None, 
     # the payload roll phi(1), the bases u_k(0)
     x_B, psi_B = execute_dvb(p, state, plan)
     x_k, psi_k = _execute_bases(p, state, mask, form.u_k, form.f_k, psi_B)
-    # docs/model.md, "Inverse kinematics" IK at the executed pose, the arms keeping their branches,
-    # the
-    # wrists rate limited
+    # IK at the executed pose (docs/model.md, "Inverse kinematics"), the arms
+    # keeping their branches, the wrists rate limited
     grasp, theta, reachable, elbows, wrist_error = arm_poses(
         p,
         geo,

@@ -1,6 +1,5 @@
 """The closed loop (docs/model.md, "The closed loop"): the planner drives the world, the world is
-judged
-by its geometry.
+judged by its geometry.
 
 One rollout is a ``lax.scan`` of (perceive, plan, world update, metrics) over a
 fixed number of steps; a batch of rollouts is a ``vmap`` of it, split over

@@ -1,6 +1,5 @@
 """The geometry check of a scenario (docs/model.md, "The system and its geometry"), in NumPy,
-independent
-of the traced :mod:`mmpt_jax.planner.system`.
+independent of the traced :mod:`mmpt_jax.planner.system`.
 
 Legend. For K robots under an ``L × W × T`` payload at height ``h_P``
 (:class:`~mmpt_jax.planner.params.Params`), :func:`derived_geometry` checks that

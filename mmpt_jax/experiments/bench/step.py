@@ -211,22 +211,26 @@ def _layers(params, batch: int, repeats: int):
     """Each layer alone, jitted and vmapped, on states from real steps."""
     env, state, _ = _inputs(params, batch, seed=5, k=6)
     V = lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0, 0)))
-    sysf = lambda p, e: make_system(p, e.robot_mask)
-    plan_fn = lambda p, e, s: dvb.plan_dvb(p, p.dims, sysf(p, e), e, s, planner.dvb_settings(p))[0]
+    team_system = lambda p, e: make_system(p, e.robot_mask)
+    plan_fn = lambda p, e, s: dvb.plan_dvb(
+        p, p.dims, team_system(p, e), e, s, planner.dvb_settings(p)
+    )[0]
     plan = V(plan_fn)(params, env, state)
 
     def roll(p, e, s):
-        return planner.plan_roll(p, sysf(p, e), s.phi, jnp.full(p.dims.horizon + 1, s.w_B))
+        return planner.plan_roll(p, team_system(p, e), s.phi, jnp.full(p.dims.horizon + 1, s.w_B))
 
     def form(p, e, s, pl):
         phi = jnp.full(p.dims.payload_horizon + 1, s.phi)
-        return planner.plan_formation(p, sysf(p, e), e, s, pl, phi)
+        return planner.plan_formation(p, team_system(p, e), e, s, pl, phi)
 
     def arms(p, e, s):
-        return planner.arm_poses(p, sysf(p, e), s.x_B, s.psi_B, s.phi, s.x_k, s.theta, e.robot_mask)
+        return planner.arm_poses(
+            p, team_system(p, e), s.x_B, s.psi_B, s.phi, s.x_k, s.theta, e.robot_mask
+        )
 
     fns = {
-        "system geometry": (V(lambda p, e, s: sysf(p, e)), (params, env, state)),
+        "system geometry": (V(lambda p, e, s: team_system(p, e)), (params, env, state)),
         "DVB (fields, deformation, QP)": (V(plan_fn), (params, env, state)),
         "payload roll": (V(roll), (params, env, state)),
         "formation (regions, QPs)": (

@@ -113,10 +113,10 @@ def worst_arrays(out: dict, init, idx: np.ndarray, cols) -> dict[str, np.ndarray
     take = lambda x: np.asarray(x)[idx]
     p = init.params
     p_i = p if np.ndim(p.dt) == 0 else jax.tree_util.tree_map(lambda x: x[idx[0]], p)
-    sys0 = system.make_system(p_i, jnp.asarray(init.env.robot_mask[idx[0]]))
+    system0 = system.make_system(p_i, jnp.asarray(init.env.robot_mask[idx[0]]))
 
     def foot(x_B, psi_B, phi):
-        pts = metrics.payload_world(sys0.vertices, x_B, psi_B, phi, p_i.payload_height)
+        pts = metrics.payload_world(system0.vertices, x_B, psi_B, phi, p_i.payload_height)
         return pts[:, :2]
 
     foot_bt = jax.vmap(jax.vmap(foot))
@@ -130,7 +130,7 @@ def worst_arrays(out: dict, init, idx: np.ndarray, cols) -> dict[str, np.ndarray
         "psi_B": take(out["psi_B"]),
         "footprint": np.asarray(foot_bt(take(out["x_B"]), take(out["psi_B"]), take(out["phi"]))),
         "vertex_mask": np.broadcast_to(
-            np.asarray(sys0.vertex_mask), (len(idx), sys0.vertex_mask.shape[0])
+            np.asarray(system0.vertex_mask), (len(idx), system0.vertex_mask.shape[0])
         ),
         "x_k": take(out["x_k"]),
         "robot_mask": take(env.robot_mask),

@@ -4,10 +4,8 @@ Legend. ``theta`` (``raw``) is the unconstrained vector the optimiser moves;
 :class:`Space` maps it to planner parameters so that every constraint of
 docs/model.md holds by construction: a weight, gain or range ``p = exp(theta)``
 (positive); ``kappa = sigmoid(theta)`` (in (0, 1), docs/model.md, "Repulsive fields"); the
-deformation
-gains ``k_s = exp(a)``, ``k_e = k_s · sigmoid(b)`` (``k_s > k_e > 0``, docs/model.md, "DVB
-deformation";
-with only one of them tuned, ``k_s = k_e + exp(a)`` or ``k_e = k_s ·
+deformation gains ``k_s = exp(a)``, ``k_e = k_s · sigmoid(b)`` (``k_s > k_e > 0``, docs/model.md,
+"DVB deformation"; with only one of them tuned, ``k_s = k_e + exp(a)`` or ``k_e = k_s ·
 sigmoid(b)`` against the fixed other). The loss of one environment is the
 mean over T closed-loop steps (:func:`mmpt_jax.sim.rollout.closed_loop_step`) of
 a weighted sum of ground-truth metrics (:mod:`mmpt_jax.sim.metrics`):
@@ -49,6 +47,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.system import make_system
 from mmpt_jax.sim import metrics, rollout
@@ -107,8 +106,7 @@ class Space:
         return p.with_overrides(**self.values(theta, p))
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
+@pytree
 class LossWeights:
     """Weights of the loss terms and the clearance penalty's shape (traced)."""
 
