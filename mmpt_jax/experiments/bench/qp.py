@@ -26,6 +26,7 @@ import numpy as np
 
 from mmpt_jax.common import clitext, outdir
 from mmpt_jax.common.atomic import write_text_atomic
+from mmpt_jax.common.tables import markdown_lines
 from mmpt_jax.common.timing import machine
 from mmpt_jax.experiments.bench.planner_dump import planner_qps
 from mmpt_jax.experiments.bench.qp_families import (
@@ -241,12 +242,8 @@ def _planner_rows(quick: bool) -> list[dict]:
 
 def _format_rows(rows, cols) -> list[str]:
     """Markdown lines of ``rows`` with ``(key, format)`` columns (blank if missing)."""
-    lines = ["| " + " | ".join(c for c, _ in cols) + " |", "|" + " --- |" * len(cols)]
-    for row in rows:
-        lines.append(
-            "| " + " | ".join(f.format(row[c]) if c in row else "" for c, f in cols) + " |"
-        )
-    return lines
+    cells = [[f.format(row[c]) if c in row else "" for c, f in cols] for row in rows]
+    return markdown_lines([c for c, _ in cols], cells, spaced_rule=True)
 
 
 def _sweep_cell(row: dict, key: str) -> str:
@@ -279,16 +276,15 @@ def _markdown(report: dict) -> str:
     out += ["rows (DVB), the cell's half-plane rows (formation). The family's other settings.", ""]
     keys = ["family", "rho_a", "rho_b", "iters", "max_err", "p999_err", "frac_err_le_1e4"]
     keys.append("max_violation")
-    out += ["| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
-    for row in report["sweep"]:
-        cells = [_sweep_cell(row, k) for k in keys]
-        out.append("| " + " | ".join(cells) + " |")
+    cells = [[_sweep_cell(row, k) for k in keys] for row in report["sweep"]]
+    out += markdown_lines(keys, cells, spaced_rule=True)
     out += ["", "## Ill-conditioned DVB weights (Ω_u = 0.05, Ω_x = 10)", ""]
     keys = ["scaling", "iters", "max_err", "p999_err", "frac_err_le_1e4"]
-    out += ["| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
-    for row in report["ill_conditioned"]:
-        cells = [f"{row[k]:.2e}" if isinstance(row[k], float) else str(row[k]) for k in keys]
-        out.append("| " + " | ".join(cells) + " |")
+    cells = [
+        [f"{row[k]:.2e}" if isinstance(row[k], float) else str(row[k]) for k in keys]
+        for row in report["ill_conditioned"]
+    ]
+    out += markdown_lines(keys, cells, spaced_rule=True)
     out += ["", "## The planner's own QPs (dumped from real planning steps)", ""]
     out += ["Instances from `planner.plan_step` on random environments, the planner's"]
     out += ["settings and warm starts; accuracy of the planner's own answers against"]

@@ -29,6 +29,7 @@ import numpy as np
 
 from mmpt_jax.common import clitext
 from mmpt_jax.common.atomic import write_text_atomic
+from mmpt_jax.common.tables import markdown_lines
 from mmpt_jax.experiments.fidelity.claims import (
     acceptance,
     claims,
@@ -154,11 +155,8 @@ def escaped_markdown_table(rows: list[dict], cols: list[tuple[str, str]]) -> str
     like; :func:`mmpt_jax.common.tables.markdown_table` formats numbers and
     escapes nothing)."""
     esc = lambda v: str(v).replace("|", "\\|")
-    head = "| " + " | ".join(h for _, h in cols) + " |"
-    sep = "|" + "|".join("---" for _ in cols) + "|"
-    return "\n".join(
-        [head, sep] + ["| " + " | ".join(esc(r[k]) for k, _ in cols) + " |" for r in rows]
-    )
+    cells = [[esc(r[k]) for k, _ in cols] for r in rows]
+    return "\n".join(markdown_lines([h for _, h in cols], cells))
 
 
 def regenerate_command(run: Mapping, out: Path) -> str:
