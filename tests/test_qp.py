@@ -13,7 +13,8 @@ from _hlo import lapack_calls
 from scipy import sparse
 
 from mmpt_jax.experiments.bench import qp_families
-from mmpt_jax.solver import qp
+from mmpt_jax.solver import linalg, qp
+from mmpt_jax.solver import problem as problem_constants
 from mmpt_jax.solver.status import Status
 
 FAMILY_SIZE = 4096
@@ -264,8 +265,10 @@ def test_shared_factorisation(dvb):
         n = shared[0][0]
         assert batched == []
         counts[polish] = shapes.count((n, n))
-    big = n > qp.POLISH_UNROLLED_N  # polishing: a library Cholesky per instance and pass, looped
-    assert counts[True] == counts[False] + big * (1 + qp.POLISH_REFINE)
+    big = (
+        n > problem_constants.POLISH_UNROLLED_N
+    )  # polishing: a library Cholesky per instance and pass, looped
+    assert counts[True] == counts[False] + big * (1 + problem_constants.POLISH_REFINE)
     # batched bounds: the shared branch exists (the cond picks it at run time)
     fn = jax.vmap(lambda q, l_, u_: qp.solve(qp.QP(P, q, A, l_, u_), qp.Settings(polish=False)))
     args = (jnp.asarray(small.q), jnp.asarray(small.l), jnp.asarray(small.u))
@@ -283,7 +286,7 @@ def test_no_batched_lapack_call(dvb):
     fam, _ = dvb
     small = fam.take(8)
     n = small.P.shape[-1]
-    assert n > qp.POLISH_UNROLLED_N  # the polishing step's library path
+    assert n > problem_constants.POLISH_UNROLLED_N  # the polishing step's library path
     P = jnp.asarray(small.P) + jnp.linspace(0.0, 0.1, 8)[:, None, None] * jnp.eye(n)
     A, q, l, u = (jnp.asarray(v) for v in (small.A, small.q, small.l, small.u))
     s = qp.Settings(iters=20, polish=True)
@@ -314,7 +317,7 @@ def test_spd_solve_gradient_matches_finite_differences(x64):
         jnp.asarray(rng.standard_normal((3, 5))),
     ):
         W = jnp.asarray(rng.standard_normal(B.shape[1:]))
-        f = lambda K_, B_, W=W: jnp.sum(W * qp._spd_solve(K_, B_))
+        f = lambda K_, B_, W=W: jnp.sum(W * linalg.spd_solve(K_, B_))
         gK, gB = jax.grad(f, argnums=(0, 1))(K[0], B[0])
         E = rng.standard_normal((5, 5))
         E, F = jnp.asarray(E + E.T), jnp.asarray(rng.standard_normal(B.shape[1:]))
@@ -325,7 +328,7 @@ def test_spd_solve_gradient_matches_finite_differences(x64):
         np.testing.assert_allclose(gKv[0], gK, rtol=1e-10)
         np.testing.assert_allclose(gBv[0], gB, rtol=1e-10)
         np.testing.assert_allclose(
-            jax.vmap(qp._spd_solve)(K, B)[1],
+            jax.vmap(linalg.spd_solve)(K, B)[1],
             np.linalg.solve(np.asarray(K[1]), np.asarray(B[1])),
             rtol=1e-10,
         )

@@ -211,8 +211,8 @@ def violation(fam: Family, x: np.ndarray) -> np.ndarray:
 
 
 def flops_per_solve(fam: Family, settings) -> float:
-    """Dense flops of one solve: per iteration one (n+m)² product (qp._admm_step)
-    or, reduced, one m² product (qp._reduced_step); per check A·, P·, Aᵀ· (and,
+    """Dense flops of one solve: per iteration one (n+m)² product (admm._admm_step)
+    or, reduced, one m² product (admm._reduced_step); per check A·, P·, Aᵀ· (and,
     reduced, the x recovery K⁻¹Aᵀ·); per sub-problem when the family has blocks."""
     b = fam.blocks
     n, m = fam.P.shape[0] // b, fam.l.shape[1] // b
