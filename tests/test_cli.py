@@ -26,13 +26,17 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize("path", BAD, ids=[p.stem for p in BAD])
-def test_bad_scenario_files_are_refused_in_one_line(path, capsys):
-    code = cli.main(["simulate", "--scenario", str(path), "--no-pictures"])
+def test_bad_scenario_files_are_refused_in_one_line(path, capsys, tmp_path, monkeypatch):
+    """... and nothing is written: neither the run's folder nor anything in the
+    working directory (where the default ``--out`` would be)."""
+    monkeypatch.chdir(tmp_path)
+    code = cli.main(["simulate", "--scenario", str(path), "--out", "run"])
     err = capsys.readouterr().err.strip()
     assert code == 2
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     expected = path.read_text().splitlines()[0].removeprefix("# expect:").strip()
     assert expected in err
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize(
@@ -43,6 +47,7 @@ def test_bad_scenario_files_are_refused_in_one_line(path, capsys):
         ["simulate", "--batch", "-1"],
         ["simulate", "--scenario", "does-not-exist.toml"],
         ["simulate", "--jitter", "nan"],
+        ["simulate", "--seed", str(2**64)],  # beyond the 32-bit world-key seed
         ["simulate", "--rerun", "run.txt"],  # not .rrd
         ["simulate", "--rerun", "README.md/run.rrd"],  # in a file, not a folder
         ["bench", "nothing"],

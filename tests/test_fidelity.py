@@ -127,6 +127,8 @@ def test_cli_quotes_the_committed_run(tmp_path, monkeypatch, capsys):
     assert acc["joint speed p99.9"][1] == f"{np.percentile(js, 99.9):.2f} rad/s"
     for k, n in summary["collisions"].items():
         assert acc[f"collisions {k}"][1:] == [str(n), "met" if n == 0 else "**not met**"]
+    n = summary["nonfinite_steps"]
+    assert acc["non-finite steps"][1:] == [str(n), "met" if n == 0 else "**not met**"]
     claims = _table_rows(text, "Claims of the paper")
     assert len(claims) >= 30 and all(
         r[4].split(":")[0] in ("reproduced", "differs", "not tested") for r in claims

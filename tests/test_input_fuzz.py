@@ -180,3 +180,34 @@ def test_files_of_random_bytes(tmp_path_factory, load, data):
     path = tmp_path_factory.mktemp("fuzz") / "doc.toml"
     path.write_bytes(data)
     _loads_or_one_line(lambda: load(path))
+
+
+LOADERS = {
+    "scenario": (scenario.load_scenario, "scenario file"),
+    "sweep": (sweep.load, "sweep file"),
+    "tuning": (tune_config.load_config, "config file"),
+    "parameters": (paramfile.load, "parameter file"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(LOADERS))
+def test_a_folder_or_an_unreadable_file_gets_its_own_message(kind, tmp_path, monkeypatch):
+    """Permissions as a non-root user sees them (root reads anything, so the
+    read is what is replaced, not the file's mode)."""
+    load, what = LOADERS[kind]
+    with pytest.raises(ScenarioError, match=f"a folder, not a {what}") as e:
+        load(tmp_path)
+    assert str(tmp_path) in str(e.value)
+    locked = tmp_path / "locked.toml"
+    locked.write_text("")
+    read_text = Path.read_text
+
+    def refuse(self, *args, **kwargs):
+        if self == locked:
+            raise PermissionError(13, "Permission denied", str(self))
+        return read_text(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "read_text", refuse)
+    with pytest.raises(ScenarioError, match="cannot read: Permission denied") as e:
+        load(locked)
+    assert str(locked) in str(e.value) and "\n" not in str(e.value)

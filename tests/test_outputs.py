@@ -86,16 +86,32 @@ def _write(tmp: Path, name: str, text: str) -> Path:
     return tmp / name
 
 
+@pytest.mark.parametrize("below", [False, True], ids=["the_file", "below_the_file"])
 @pytest.mark.parametrize("case", sorted(FILE_CASES))
-def test_out_naming_a_file_is_refused_before_any_work(case, tmp_path, capsys, no_work):
+def test_out_naming_a_file_is_refused_before_any_work(case, below, tmp_path, capsys, no_work):
+    """``--out FILE`` and ``--out FILE/run/1`` (a folder that cannot be made)."""
     target = tmp_path / "earlier_results.txt"
     target.write_text("an earlier result\n")
-    argv = FILE_CASES[case](str(target), tmp_path)
+    out = target / "run" / "1" if below else target
+    argv = FILE_CASES[case](str(out), tmp_path)
     before = _snapshot(tmp_path)
     line = _refused(capsys, argv)
     assert line.startswith(f"mmpt {case.replace('_', ' ')}: error: ")
-    assert "is not a folder" in line and str(target) in line
+    assert str(out) in line
+    assert (f"{target} is a file, not a folder" if below else "is not a folder") in line
     assert _snapshot(tmp_path) == before  # nothing written, the file untouched
+
+
+def test_out_below_a_folder_without_write_permission_is_refused(tmp_path, monkeypatch):
+    """Permissions as a non-root user sees them (root may write anywhere, so
+    ``os.access`` is what is replaced, not the folder's mode)."""
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    monkeypatch.setattr(outdir.os, "access", lambda path, mode: Path(path) != locked)
+    assert outdir.not_a_folder(locked / "run" / "1") == (
+        f"--out {locked / 'run' / '1'}: cannot create it, {locked} is not writable"
+    )
+    assert outdir.not_a_folder(tmp_path / "run") is None
 
 
 # --- 2. sweep and report: only a sweep's own folder --------------------------------------

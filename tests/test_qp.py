@@ -13,7 +13,9 @@ from _hlo import lapack_calls
 from scipy import sparse
 
 from mmpt_jax.experiments.bench import qp_families
-from mmpt_jax.solver import linalg, qp
+from mmpt_jax.planner import step as planner
+from mmpt_jax.planner.params import Params
+from mmpt_jax.solver import linalg, mpc, qp
 from mmpt_jax.solver import problem as problem_constants
 from mmpt_jax.solver.status import Status
 
@@ -138,13 +140,10 @@ def test_formation_family(formation, kind):
     assert active_rows(fam, x_ref[ok], slice(2 * n, None)).sum() >= 2  # regional rows
 
 
-@pytest.mark.parametrize("kind", ["defaults", "bench"])
-def test_infeasible_reported(dvb, kind):
-    """A field pushing out of the workspace faster than u can pull back."""
-    settings = family_settings(kind, "dvb")
-    fam, _ = dvb
-    from mmpt_jax.solver import mpc
-
+def _wall(settings):
+    """16 DVB QPs whose field pushes out of the workspace faster than u can
+    pull back (all primal infeasible), solved at ``settings``: (status, the
+    condensed MPC, the first instance's data)."""
     c = qp_families.DVB
     condensed = mpc.condensed_mpc(c["n_steps"], c["dt"], c["w_u"], c["w_x"])
     N = c["n_steps"]
@@ -158,15 +157,33 @@ def test_infeasible_reported(dvb, kind):
         return qp.solve(mpc.mpc_qp(condensed, a, r, g, -2.0, 2.0, -30.0, 30.0), settings)
 
     sol = jax.jit(jax.vmap(one))(*(jnp.asarray(v, jnp.float32) for v in (x0, x_ref, f)))
-    status = np.asarray(sol.info.status)
+    return np.asarray(sol.info.status), condensed, (x0[0], x_ref[0], f[0])
+
+
+@pytest.mark.parametrize("kind", ["defaults", "bench"])
+def test_infeasible_reported(kind):
+    status, condensed, first = _wall(family_settings(kind, "dvb"))
     if kind == "defaults":
         assert np.all(status == Status.PRIMAL_INFEASIBLE)
     else:  # 40 iterations: the certificate has not formed everywhere yet (~100)
         assert np.all((status == Status.PRIMAL_INFEASIBLE) | (status == Status.MAX_ITER_REACHED))
         assert np.mean(status == Status.PRIMAL_INFEASIBLE) >= 0.5
-    qp0 = mpc.mpc_qp(condensed, x0[0], x_ref[0], f[0], -2.0, 2.0, -30.0, 30.0)
+    qp0 = mpc.mpc_qp(condensed, *first, -2.0, 2.0, -30.0, 30.0)
     ref = osqp_reference(*(np.asarray(v, float) for v in (qp0.P, qp0.q, qp0.A, qp0.l, qp0.u)))
     assert ref.info.status_val == Status.PRIMAL_INFEASIBLE
+
+
+def test_infeasible_at_the_planners_dvb_settings():
+    """At the planner's own DVB settings (30 iterations, one test after the
+    loop) the certificate has formed on a few of the 16 only: measured 4, and
+    5 when testing at every iteration, so the iteration count, not where the
+    tests are, is what is short (docs/solver.md, "The planner's QPs"). What the planner
+    relies on holds: none is called SOLVED or SOLVED_INACCURATE, so each is
+    certified (its warm start reset) or MAX_ITER_REACHED, and both execute the
+    clipped last iterate (docs/model.md, "Infeasible QPs")."""
+    status, _, _ = _wall(planner.dvb_settings(Params()))
+    assert np.all((status == Status.PRIMAL_INFEASIBLE) | (status == Status.MAX_ITER_REACHED))
+    assert np.sum(status == Status.PRIMAL_INFEASIBLE) >= 3
 
 
 def test_reduced_iteration_equals_the_full_one(dvb, formation):

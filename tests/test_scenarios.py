@@ -399,3 +399,18 @@ def test_to_arrays_params_and_world():
     np.testing.assert_allclose(init.world.target, [3.0, 0.0])
     assert float(init.world.target_speed) == pytest.approx(0.4)
     assert float(init.world.workspace) == 30.0
+
+
+def test_the_documented_parameter_ranges_are_the_checked_ones():
+    """docs/model.md, "Valid input": one row per planner parameter, with the
+    range Params checks (so the table cannot drift from the code)."""
+    text = (Path(__file__).parents[1] / "docs" / "model.md").read_text(encoding="utf-8")
+    table = text.split("| parameter | valid range | meaning |\n|---|---|---|\n", 1)[1]
+    rows = {}
+    for line in table.splitlines():
+        if not line.startswith("| `"):
+            break
+        name, valid = (c.strip() for c in line.strip("|").split(" | ")[:2])
+        rows[name.strip("`")] = valid
+    assert list(rows) == list(Params.names())
+    assert rows == {n: Params.range_text(n) for n in Params.names()}

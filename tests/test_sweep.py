@@ -4,6 +4,7 @@ executor equal to the local one, replay."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -92,6 +93,14 @@ BAD = {
         "report.baseline: must name a cell (c000 … c001), got 'c007'",
     ),
     "report_key": ('[report]\nbase = "c000"\n[grid]\nrobots = [2]\n', "report.base: unknown key"),
+    # environment e has the seed seed * 10**6 + e, a 32-bit world-key seed
+    "seed_too_large_for_its_environments": (
+        "seed = 4295\n",
+        "seed: must be at most 4294 here, so that the environment seeds seed * 1000000 + 1 stay",
+    ),
+    "seed_beyond_64_bits": (f"seed = {2**63}\n", "seed: must be at most 4294967295"),
+    "name_dotdot": ('name = ".."\n', "name: must be a plain folder name"),
+    "name_with_separator": ('name = "a/b"\n', "name: must be a plain folder name"),
 }
 HEAD = 'base = "paper"\nenvironments = 2\nsteps = 5\n'
 
@@ -246,6 +255,15 @@ def test_cell_table_counts_by_hand(tmp_path):
     assert cols["r_min"][0] < cols["r_max"][0]
     order = sweep_cells.worst_envs(cols)
     assert list(order) == [1, 0]
+    # a non-finite step fails its environment, whatever else went well
+    clean = dataclasses.replace(
+        m, arm_arm=ones.copy(), target_lost=np.zeros((B, T), bool), finite=np.ones((B, T), bool)
+    )
+    assert list(execute.cell_table({"metrics": clean}, scs, init)["success"]) == [1, 1]
+    finite = np.ones((B, T), bool)
+    finite[0, 2] = False
+    cols = execute.cell_table({"metrics": dataclasses.replace(clean, finite=finite)}, scs, init)
+    assert list(cols["nonfinite_steps"]) == [1, 0] and list(cols["success"]) == [0, 1]
 
 
 # --- resume after SIGKILL, sharding, replay ----------------------------------------------
@@ -600,9 +618,15 @@ def test_replay_reproduces_the_stored_environment(tiny, tmp_path, capsys):
     assert s["tracking_error_mean"] == pytest.approx(row["tracking_error_mean"], rel=1e-4)
     assert s["r_B"]["min"] == pytest.approx(row["r_B.min"], rel=1e-4)
     assert "stored in the sweep" in capsys.readouterr().out
-    assert cli.main(["simulate", "--replay", str(full), "c009", "1"]) == 2
-    assert cli.main(["simulate", "--replay", str(full), "c000", "99"]) == 2
-    assert cli.main(["simulate", "--replay", str(tmp_path), "c000", "0"]) == 2
+    for folder, cell, env, message in (
+        (full, "c009", "1", f"{full}: no cell 'c009' (cells: c000, "),
+        (full, "c000", "99", f"{full}: ENV must be in 0..3 (the sweep's environments), got 99"),
+        (full, "c000", "one", f"{full}: ENV must be an environment index, got 'one'"),
+        (tmp_path, "c000", "0", f"{tmp_path}: not a sweep folder (no sweep.json)"),
+    ):
+        assert cli.main(["simulate", "--replay", str(folder), cell, env]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
 
 
 DAMAGES = {

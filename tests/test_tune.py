@@ -51,6 +51,11 @@ BAD = {
     "lost_slack": (GOOD + "[loss]\nlost_slack = 1.5\n", "loss.lost_slack: must be at most 1"),
     "kappa": (GOOD + "[planner]\nkappa = 1.5\n", "planner.kappa: must be in (0, 1)"),
     "safe": (GOOD + "safe_selection = 1\n", "tune.safe_selection: must be true or false"),
+    "seed": (
+        "seed = 4295\n" + GOOD,
+        "seed: must be at most 4294 here, so that the environment seeds seed * 1000000 + 200063",
+    ),
+    "name": ('name = ".."\n' + GOOD, "name: must be a plain folder name"),
     "zero_start": (
         GOOD.replace('"k_s"', '"k_ang"') + "[planner]\nk_ang = 0.0\n",
         "a tuned value must start positive",

@@ -1,7 +1,9 @@
 """The rules for output folders (``--out``), shared by the commands.
 
-* ``--out`` must name a folder or a path that does not exist yet; an existing
-  file is refused before any work (:func:`not_a_folder`).
+* ``--out`` must name a folder, or a path that does not exist yet below a
+  folder it can be created in; an existing file, a path below a file or
+  below a folder that is not writable is refused before any work
+  (:func:`not_a_folder`).
 * A command that owns its folder (``mmpt simulate``, ``mmpt sweep``) writes
   only into an empty folder or one that holds nothing but its own outputs
   (:func:`foreign`), and removes only files it writes itself
@@ -13,6 +15,7 @@ commands turn the messages into their own error (exit status 2).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -20,10 +23,19 @@ from mmpt_jax.common.atomic import temp_target
 
 
 def not_a_folder(out: Path) -> str | None:
-    """A one-line problem if ``out`` exists and is not a folder, else None."""
+    """A one-line problem if ``out`` is not a folder that exists or can be made,
+    else None: ``out`` exists and is not a folder, or its nearest existing
+    parent is a file or a folder this process cannot write into."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        return f"--out {out}: exists and is not a folder"
+    if out.exists():
+        return None if out.is_dir() else f"--out {out}: exists and is not a folder"
+    parent = out.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"--out {out}: {parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"--out {out}: cannot create it, {parent} is not writable"
     return None
 
 

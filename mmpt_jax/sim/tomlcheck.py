@@ -23,10 +23,10 @@ from mmpt_jax.planner.params import Dims, Params
 # Magnitude beyond which no number in any input file means anything physical
 # (metres, seconds, m/s, weights); refused before it can overflow float32.
 MAX_MAGNITUDE = 1e9
-# Seeds: non-negative and below 2**32, so that a sweep's environment seeds
-# seed * SEED_STRIDE + e stay far inside int64 (and inside NumPy's and JAX's
-# seed types on every version the project allows).
-# Environment e of a run seeded s (a sweep, a tuning split) has seed s * SEED_STRIDE + e.
+# Seeds: integers in [0, 2**32 - 1], the world keys' seed type (jax.random.key
+# without x64 keeps 32 bits). Environment e of a run seeded s (a sweep, a
+# tuning split) has seed s * SEED_STRIDE + e, which must stay in that range
+# too (run_seed; docs/model.md, "Valid input").
 SEED_STRIDE = 1_000_000
 SEED_MAX = 2**32 - 1
 # Sizes no run on one machine can hold (docs/model.md, "Valid input").
@@ -90,6 +90,21 @@ def integer(v: Any, key: str, minimum: int | None = None, maximum: int | None = 
 def seed(v: Any, key: str) -> int:
     """A PRNG seed: an integer in ``[0, SEED_MAX]``."""
     return integer(v, key, minimum=0, maximum=SEED_MAX)
+
+
+def run_seed(v: Any, key: str, last_offset: int) -> int:
+    """The seed ``s`` of a run whose environments have the seeds
+    ``s·SEED_STRIDE + o`` for offsets ``o`` up to ``last_offset``: every one of
+    them must be a seed too (at most ``SEED_MAX``)."""
+    s = seed(v, key)
+    top = (SEED_MAX - last_offset) // SEED_STRIDE
+    if s > top:
+        fail(
+            key,
+            f"must be at most {top} here, so that the environment seeds "
+            f"seed * {SEED_STRIDE} + {last_offset} stay below 2**32, got {_show(s)}",
+        )
+    return s
 
 
 def vector(v: Any, key: str, n: int, **kw) -> tuple[float, ...]:

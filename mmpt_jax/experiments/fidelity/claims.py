@@ -364,6 +364,10 @@ def acceptance(run: Mapping, m: dict | None = None) -> list[dict]:
     for k in COLLISION_KEYS:
         n = int(coll.get(k, 0))
         rows.append(dict(target=f"collisions {k}", required="0 steps", ours=str(n), met=n == 0))
+    nonfinite = int(run["summary"]["nonfinite_steps"])  # a NaN anywhere fails the run
+    rows.append(
+        dict(target="non-finite steps", required="0 steps", ours=str(nonfinite), met=nonfinite == 0)
+    )
     rows += [
         dict(
             target="joint speed p99.9",

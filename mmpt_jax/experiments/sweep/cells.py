@@ -141,9 +141,11 @@ def replay_setup(folder: str | Path, cell: str, env: str):
     try:
         e = int(env)
     except ValueError:
-        raise SweepError(f"ENV must be an environment index, got {env!r}") from None
+        raise SweepError(f"{folder}: ENV must be an environment index, got {env!r}") from None
     if not 0 <= e < sw.environments:
-        raise SweepError(f"ENV must be in 0..{sw.environments - 1}, got {e}")
+        raise SweepError(
+            f"{folder}: ENV must be in 0..{sw.environments - 1} (the sweep's environments), got {e}"
+        )
     try:
         sc = environment(sw, c["values"], e)
     except (ScenarioError, KeyError, TypeError, AttributeError) as err:

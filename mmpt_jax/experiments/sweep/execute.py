@@ -65,7 +65,7 @@ def cell_table(out: dict, scs: list[Scenario], init) -> dict[str, np.ndarray]:
     clear = np.stack([per[f"min_clearance.{k}"] for k in metrics.CLEARANCE_KEYS], 1)
     coll = np.stack([per[f"collisions.{k}"] for k in metrics.CLEARANCE_KEYS], 1)
     collided = coll.sum(1) > 0
-    success = (~collided) & (per["target_lost_fraction"] == 0) & (per["nonfinite_steps"] == 0)
+    success = metrics.success(per)  # and every step finite
     p = init.params
     rm = np.asarray(init.env.robot_mask)
     sys_b = jax.vmap(system.make_system, in_axes=(None if np.ndim(p.dt) == 0 else 0, 0))(

@@ -196,7 +196,7 @@ def _sizes(data: dict) -> dict[str, Any]:
     )
     steps = tomlcheck.integer(data["steps"], "steps", minimum=1, maximum=tomlcheck.MAX_STEPS)
     # environment e of the sweep has seed seed * SEED_STRIDE + e (env_seed)
-    seed = tomlcheck.seed(data.get("seed", 0), "seed")
+    seed = tomlcheck.run_seed(data.get("seed", 0), "seed", envs - 1)
     per_col = data.get("payload_length_per_column")
     if per_col is not None:
         per_col = tomlcheck.number(per_col, "payload_length_per_column", positive=True)

@@ -174,9 +174,15 @@ def parse_config(data: dict, name: str) -> Config:
         sc.get("dynamic_motion", "random_walk"), "scenarios.dynamic_motion", tuple(MOTIONS)
     )
     robots = sc.get("robots")
+    counts = {
+        k: integer(sc.get(k, d), f"scenarios.{k}", 1, tomlcheck.MAX_ENVIRONMENTS)
+        for k, d in zip(SPLITS, (16, 16, 64), strict=True)
+    }
+    # split j's environment i has seed seed * SEED_STRIDE + j * SPLIT_STRIDE + i
+    last = max(j * SPLIT_STRIDE + counts[k] - 1 for j, k in enumerate(SPLITS))
     return Config(
         name=tomlcheck.name(data.get("name", name)),
-        seed=tomlcheck.seed(data.get("seed", 0), "seed"),
+        seed=tomlcheck.run_seed(data.get("seed", 0), "seed", last),
         base=base,
         robots=None
         if robots is None
@@ -189,10 +195,7 @@ def parse_config(data: dict, name: str) -> Config:
         ),
         dynamic_speed=number(sc.get("dynamic_speed", 0.4), "scenarios.dynamic_speed", nonneg=True),
         dynamic_motion=motion,
-        counts={
-            k: integer(sc.get(k, d), f"scenarios.{k}", 1, tomlcheck.MAX_ENVIRONMENTS)
-            for k, d in zip(SPLITS, (16, 16, 64), strict=True)
-        },
+        counts=counts,
         steps=integer(sc.get("steps", 200), "scenarios.steps", 1, tomlcheck.MAX_STEPS),
         test_steps=integer(
             sc.get("test_steps", 300), "scenarios.test_steps", 1, tomlcheck.MAX_STEPS
