@@ -431,6 +431,23 @@ def test_gradients_match_finite_differences(x64, implicit):
     np.testing.assert_allclose(np.asarray(g), fd, atol=2e-5, rtol=1e-4)
 
 
+def test_the_report_has_no_gradient():
+    """Only x, z and y are differentiated; the report (objective, residuals)
+    has gradient 0, so its cotangent never runs back through the residuals.
+    (It did, and where a residual's partial was infinite, 0 · inf made the
+    whole gradient NaN: the closed-loop gradient of tests/tune_small.toml, at
+    LLVM optimisation level 0; docs/solver.md, "Gradients".)"""
+    P, q, A, l, u = (
+        jnp.asarray(v, jnp.float32) for v in random_qp(np.random.default_rng(5), 6, 9, 1, 1)
+    )
+    solve = lambda q: qp.solve(qp.QP(P, q, A, l, u), qp.Settings(iters=100))
+    for field in ("obj_val", "prim_res", "dual_res"):
+        g = jax.grad(lambda q, f=field: getattr(solve(q).info, f))(q)
+        assert np.all(np.asarray(g) == 0.0), field
+    g = jax.grad(lambda q: jnp.sum(solve(q).x))(q)  # the answer's is not
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0.0)
+
+
 def test_gradients_finite_in_float32(dvb):
     """Batched float32 gradient through an MPC solve: finite, both modes."""
     fam, _ = dvb

@@ -251,12 +251,20 @@ def _solve_unrolled(qp: QP, s: Settings, warm) -> Solution:
 
 def _unrolled_fwd(qp, s, warm):
     # custom_vmap has no transpose rule: differentiate the plain path instead.
-    sol, vjp = jax.vjp(_solve_plain, qp, s, warm)
-    return sol, vjp
+    # Only x, z and y are differentiated; the report (residuals, objective,
+    # status) rides along without a gradient, so its zero cotangent is never
+    # pushed back through the residuals (0 · inf there made gradients NaN;
+    # docs/solver.md, "Gradients").
+    def answer(qp, s, warm):
+        sol = _solve_plain(qp, s, warm)
+        return (sol.x, sol.z, sol.y), sol.info
+
+    (x, z, y), vjp, info = jax.vjp(answer, qp, s, warm, has_aux=True)
+    return Solution(x=x, z=z, y=y, info=info), vjp
 
 
 def _unrolled_bwd(vjp, g):
-    return vjp(g)
+    return vjp((g.x, g.z, g.y))
 
 
 _solve_unrolled.defvjp(_unrolled_fwd, _unrolled_bwd)
