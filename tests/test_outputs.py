@@ -62,7 +62,8 @@ def no_work(monkeypatch):
     from mmpt_jax.sim import rollout
 
     monkeypatch.setattr(rollout, "Runner", _no_work)  # simulate's closed loop
-    monkeypatch.setattr(sweep, "common_dims", _no_work)  # sweep's first steps
+    monkeypatch.setattr(sweep, "check_memory", _no_work)  # sweep's first steps
+    monkeypatch.setattr(sweep, "common_dims", _no_work)
     for name in ("enable_cache", "run_cell"):
         monkeypatch.setattr(execute, name, _no_work)
     monkeypatch.setattr(tune_training, "build", _no_work)  # tune's scenarios and compilation

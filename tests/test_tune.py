@@ -245,6 +245,7 @@ def _fake_runs(monkeypatch, train_loss=0.5, val_loss=0.5, grad=0.0):
 
     monkeypatch.setattr(tune_loss, "loss_and_grad", loss_and_grad)
     monkeypatch.setattr(tune_training, "evaluate", evaluate)
+    monkeypatch.setattr(tune_training, "memory_problem", lambda prob: None)  # no arrays
 
 
 def test_training_stops_at_a_non_finite_loss_or_gradient(monkeypatch):

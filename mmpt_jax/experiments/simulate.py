@@ -259,6 +259,12 @@ def run(args: argparse.Namespace) -> dict:
         init = scenario_arrays.to_arrays(sc, dims)
         keys = jax.random.key(seed)
     runner = rollout.Runner(chunk=min(100, steps))
+    # environment 0 of a batch is rerun alone with its record, for the pictures
+    pictured = batched and (not args.no_pictures or args.rerun)
+    single_bytes = runner.host_bytes(init, steps, True, environments=1) if pictured else 0
+    problem = runner.memory_problem(init, steps, records=not batched, extra=single_bytes)
+    if problem:
+        raise SimulateError(f"{sc.name}: {problem}")
     with tqdm(total=steps, desc=f"{sc.name}", unit="step", file=sys.stderr) as bar:
         trace = runner.run(
             init, keys, steps, records=not batched, progress=bar.update, phase=bar.set_postfix_str

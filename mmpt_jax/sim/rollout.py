@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpt_jax.common import devices
+from mmpt_jax.common import devices, memory
 from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
@@ -158,7 +158,8 @@ class Runner:
                 params = devices.place(params, n)
         else:
             state = jax.jit(start)(params, env0, w, x_B0, psi_B0)
-        traces, done = [], 0
+        trace, done = None, 0
+        axis = 1 if batched else 0
         while done < steps:
             n = min(self.chunk, steps - done)
             args = (params, env0, w, state, keys, np.int32(done))
@@ -170,13 +171,79 @@ class Runner:
             program = self._program(key, args, n, records, emit)
             if phase is not None:
                 phase("")
-            (state, w), trace = program(*args)
-            traces.append(jax.device_get(trace))
+            (state, w), part = program(*args)
+            part = jax.device_get(part)
+            if trace is None:  # the whole run's arrays, filled chunk by chunk (held once)
+                trace = jax.tree_util.tree_map(lambda x: _empty_run(x, axis, steps), part)
+            at = (slice(None),) * axis + (slice(done, done + n),)
+            jax.tree_util.tree_map(lambda whole, x, at=at: whole.__setitem__(at, x), trace, part)
             done += n
             if progress is not None:
                 progress(n)
-        axis = 1 if batched else 0
-        return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=axis), *traces)
+        return trace
+
+    def host_bytes(
+        self, init, steps: int, records=False, emit: Callable | None = None, environments=None
+    ) -> int:
+        """About the memory :meth:`run` holds for these arguments: the whole
+        run's trace, one chunk's output besides it and the carry (from the
+        shapes of one environment's step, :func:`step_bytes`, times the
+        batch, or times ``environments`` where ``init`` is one of them)."""
+        per_step, carry = step_bytes(init, records, emit)
+        n = environments or (np.shape(init[4])[0] if np.ndim(init[4]) == 1 else 1)
+        return n * (per_step * (steps + min(self.chunk, steps)) + 2 * carry)
+
+    def memory_problem(
+        self, init, steps: int, records=False, emit=None, environments=None, extra: int = 0
+    ) -> str | None:
+        """A one-line refusal if :meth:`host_bytes` (plus ``extra`` bytes held
+        besides) exceeds the memory available (:mod:`mmpt_jax.common.memory`), else None."""
+        per_step, _ = step_bytes(init, records, emit)
+        n = environments or (np.shape(init[4])[0] if np.ndim(init[4]) == 1 else 1)
+        need = self.host_bytes(init, steps, records, emit, n) + extra
+        what = (
+            f"its trace ({memory.human(per_step)} per environment and step × {steps:,} steps "
+            f"× {n:,} environment{'s' if n > 1 else ''})"
+        )
+        return memory.too_large(need, what)
+
+
+def _empty_run(x: np.ndarray, axis: int, steps: int) -> np.ndarray:
+    shape = list(np.shape(x))
+    shape[axis] = steps
+    return np.empty(shape, np.asarray(x).dtype)
+
+
+_STEP_BYTES: dict = {}
+
+
+def step_bytes(init, records=False, emit: Callable | None = None) -> tuple[int, int]:
+    """(bytes one environment's closed-loop step emits, bytes of its carry)
+    for ``init`` (one environment or a batch, whose first environment's shapes
+    are used), from the shapes JAX infers without running anything; cached
+    per shape signature, so a run pays one trace (about a second) per size."""
+    batched = np.ndim(init[4]) == 1
+
+    def one(x, axis0: bool):
+        return jax.ShapeDtypeStruct(np.shape(x)[1:] if axis0 else np.shape(x), x.dtype)
+
+    params, env0, w, x_B0, psi_B0 = init
+    params_batched = batched and np.ndim(params.dt) == 1
+    params = jax.tree_util.tree_map(lambda x: one(x, params_batched), params)
+    rest = jax.tree_util.tree_map(lambda x: one(x, batched), (env0, w, x_B0, psi_B0))
+    leaves, treedef = jax.tree_util.tree_flatten((params, rest))
+    sig = (records, emit, treedef, tuple((x.shape, str(x.dtype)) for x in leaves))
+    if sig not in _STEP_BYTES:
+
+        def f(params, env0, w, x_B0, psi_B0):
+            state = start(params, env0, w, x_B0, psi_B0)
+            carry, out = closed_loop_step(params, env0, (state, w), jax.random.key(0), records)
+            return carry, (out if emit is None else emit(out))
+
+        carry, out = jax.eval_shape(f, params, *rest)
+        size = lambda t: sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(t))
+        _STEP_BYTES[sig] = (size(out), size(carry))
+    return _STEP_BYTES[sig]
 
 
 def plan_latency_ms(params: Params, env0: Env, trace: Trace, samples: int = 200) -> np.ndarray:

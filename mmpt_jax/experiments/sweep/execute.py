@@ -36,7 +36,7 @@ from mmpt_jax.sim.scenario_arrays import batch_arrays, dims_for, to_arrays
 from mmpt_jax.solver.status import INFEASIBLE, NOT_CONVERGED
 
 
-def _emit(trace):
+def emit(trace):
     """What the sweep's scan keeps per step: metrics and a compact trajectory."""
     s, w = trace.state, trace.world
     return {
@@ -217,7 +217,7 @@ def run_cell(
     keys = jax.vmap(jax.random.key)(np.array([sc.seed for sc in scs], np.uint32))
     before = runner.compile_s
     t0 = time.perf_counter()
-    trace = runner.run(init, keys, sw.steps, progress=progress, emit=_emit, phase=phase)
+    trace = runner.run(init, keys, sw.steps, progress=progress, emit=emit, phase=phase)
     compile_s = runner.compile_s - before
     run_s = time.perf_counter() - t0 - compile_s
     cols = cell_table(trace, scs, init)

@@ -42,12 +42,16 @@ from mmpt_jax.experiments.sweep.cells import cell_line, error_path, is_finished,
 from mmpt_jax.experiments.sweep.spec import (
     Sweep,
     SweepError,
+    cell_base,
+    cell_dims,
     cell_scenarios,
     common_dims,
+    environment,
     load,
     sweep_json,
 )
 from mmpt_jax.sim import rollout, tomlcheck
+from mmpt_jax.sim.scenario_arrays import to_arrays
 from mmpt_jax.sim.tomlcheck import ScenarioError
 
 # --- the output folder ----------------------------------------------------------------
@@ -108,6 +112,43 @@ def remove_leftovers(out: Path, cells: list[str] | None = None) -> list[Path]:
 # --- the run ---------------------------------------------------------------------------
 
 
+def check_memory(
+    sw: Sweep, cells: list[dict], all_scs: list, padding: dict, at_once: int = 1
+) -> None:
+    """Refuse (SweepError) a sweep whose largest cell's trace would not fit in
+    memory (docs/model.md, "Valid input"), before any cell runs. A cell's
+    ``sw.environments`` environments run as one batch padded to ``padding``;
+    ``at_once`` cells run at the same time (a local Ray instance's share of
+    its CPUs each). ``all_scs``: each cell's scenarios, or only its first
+    (with the first environments' padding, a lower bound)."""
+    runner = rollout.Runner(chunk=min(50, sw.steps))
+    for cell, scs in zip(cells, all_scs, strict=True):
+        one = to_arrays(scs[0], cell_dims(scs, padding))
+        n = sw.environments * at_once
+        problem = runner.memory_problem(one, sw.steps, emit=execute.emit, environments=n)
+        if problem:
+            both = f"; {at_once} cells run at once" if at_once > 1 else ""
+            raise SweepError(f"{sw.source}: cell {cell['id']} ({cell['label']}{both}): {problem}")
+
+
+def cells_at_once(executor: str, ray_options, n_cells: int) -> int:
+    """How many cells run at the same time on this machine: one locally, a
+    local Ray instance's CPUs over each cell's (0 for a remote Ray cluster,
+    whose nodes' memory this process cannot see: nothing is checked)."""
+    if executor != "ray":
+        return 1
+    opts = ray_options or ray_executor.RayOptions()
+    if opts.address is not None:
+        return 0
+    cpus = opts.cpus or os.cpu_count() or 1
+    return max(1, min(n_cells, int(cpus // max(opts.cpus_per_cell, 1e-9))))
+
+
+def first_environment(sw: Sweep, values: dict):
+    """Environment 0 of the cell with axis ``values``."""
+    return environment(sw, values, 0, cell_base(sw, values))
+
+
 def shard_cells(n_cells: int, shard: tuple[int, int]) -> list[int]:
     """The cell indices of shard ``(i, n)``: every n-th cell from the i-th (a
     round robin, so that each shard gets cells from the whole grid)."""
@@ -137,12 +178,18 @@ def run(
     ``"ray"`` runs them as Ray tasks (:mod:`mmpt_jax.experiments.sweep.ray_executor`, with
     ``ray_options``, ``devices`` host devices per cell and the compilation
     cache ``cache_dir``); the files are the same."""
-    prepare_out(out, sw, resume)
     cells = sw.cells()
+    mine = shard_cells(len(cells), shard)
+    at_once = cells_at_once(executor, ray_options, len(mine))
+    if at_once:  # this shard's cells; first a lower bound from each one's first environment
+        firsts = [[first_environment(sw, cells[i]["values"])] for i in mine]
+        check_memory(sw, [cells[i] for i in mine], firsts, common_dims(firsts), at_once)
     all_scs = [cell_scenarios(sw, cell["values"]) for cell in cells]
     padding = common_dims(all_scs)
+    if at_once:
+        check_memory(sw, [cells[i] for i in mine], [all_scs[i] for i in mine], padding, at_once)
+    prepare_out(out, sw, resume)
     digest = sw.digest()
-    mine = shard_cells(len(cells), shard)
     remove_leftovers(out, [cells[i]["id"] for i in mine])
     write_text_atomic(out / "sweep.json", json.dumps(sweep_json(sw, padding), indent=2))
     todo = [i for i in mine if not (resume and is_finished(out, cells[i]["id"], digest))]

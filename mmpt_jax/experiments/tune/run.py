@@ -57,6 +57,9 @@ def run(args: argparse.Namespace) -> dict:
         prob = training.build(cfg)
     except ScenarioError as e:
         raise TuneError(str(e)) from None
+    problem = training.memory_problem(prob)
+    if problem:
+        raise TuneError(f"{args.config}: {problem}")
     if args.gradient_only:
         timing = training.gradient_only(prob)
         print(json.dumps(timing, indent=2))

@@ -26,7 +26,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from mmpt_jax.common import devices
+from mmpt_jax.common import devices, memory
 from mmpt_jax.experiments.tune import loss as tune_loss
 from mmpt_jax.experiments.tune import report
 from mmpt_jax.experiments.tune.config import SPLITS, Config, TuneError, make_scenarios
@@ -75,6 +75,36 @@ def build(cfg: Config) -> Problem:
         devices.place(keys, n),
         runner,
     )
+
+
+# Bytes the gradient keeps per step and environment, in carries: 16 environments
+# × 8 000 steps of tests/tune_small.toml's sizes peak 250 MB above 500 steps,
+# 2.7 times their carry (758 B); docs/model.md, "Valid input".
+GRADIENT_CARRIES = 3
+
+
+def memory_problem(prob: Problem) -> str | None:
+    """A one-line refusal if the run would not fit in memory, else None
+    (docs/model.md, "Valid input"). The gradient keeps every step's carry of
+    every training environment (each step rematerialised, docs/tuning.md); a
+    validation or test group holds its whole trace (:meth:`rollout.Runner.host_bytes`).
+    A saved step costs about ``GRADIENT_CARRIES`` carries (measured, docs/model.md)."""
+    cfg = prob.cfg
+    init = prob.batch._replace(params=prob.params)
+    _, carry = rollout.step_bytes(init)
+    n = cfg.counts["train"]
+    per_step = GRADIENT_CARRIES * carry
+    gradient = n * (cfg.steps + 2) * per_step
+    what = (
+        f"the gradient's saved steps ({memory.human(per_step)} per environment and step "
+        f"× {cfg.steps:,} steps × {n:,} training environments)"
+    )
+    problem = memory.too_large(gradient, what)
+    if problem:
+        return problem
+    group = cfg.counts["validation"]
+    steps = max(cfg.steps, cfg.test_steps)
+    return prob.runner.memory_problem(init, steps, environments=group)
 
 
 def values(prob: Problem, theta) -> dict[str, float]:
