@@ -184,6 +184,15 @@ def test_training_loss_is_the_runner_loss(small):
     assert float(loss) == pytest.approx(float(np.mean(ref)), rel=1e-4, abs=1e-6)
 
 
+def test_gradient_only_times_the_forward_pass_beside_the_gradient(small):
+    """``mmpt tune --gradient-only``: the gradient and the forward pass of the same
+    batch, in this process; both programs give the same loss."""
+    out = tune_training.gradient_only(small)
+    assert out["finite"] and out["forward_s"] > 0 and out["gradient_s"] > 0
+    assert out["gradient_over_forward"] == pytest.approx(out["gradient_s"] / out["forward_s"])
+    assert out["forward_loss"] == pytest.approx(out["loss"], rel=1e-6)
+
+
 def test_tiny_end_to_end_run_writes_a_parameter_file(small, tmp_path, capsys):
     out = tmp_path / "tuned"
     assert tune_run.main([str(SMALL), "--out", str(out), "--no-progress"]) == 0

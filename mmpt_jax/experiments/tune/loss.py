@@ -184,6 +184,13 @@ def batch_loss(theta, params: Params, batch, keys, w: LossWeights, space: Space,
 
 
 @functools.partial(jax.jit, static_argnames=("space", "steps"))
+def forward_loss(theta, params, batch, keys, w, space: Space, steps: int):
+    """:func:`batch_loss` alone, jitted: the forward pass the gradient's cost is
+    measured against (``mmpt tune --gradient-only``)."""
+    return batch_loss(theta, params, batch, keys, w, space, steps)
+
+
+@functools.partial(jax.jit, static_argnames=("space", "steps"))
 def loss_and_grad(theta, params, batch, keys, w, space: Space, steps: int):
     """(loss, d loss / d theta) of :func:`batch_loss`, one compiled program per
     (space, steps, shapes)."""

@@ -261,19 +261,32 @@ def peak_rss_gib() -> float:
 
 
 def gradient_only(prob: Problem) -> dict:
-    """One gradient of the training batch: compile and run time, peak RSS."""
+    """One gradient of the training batch beside the forward pass of the same
+    batch in this process: compile and run times, their ratio, peak RSS."""
     args = (prob.space.initial(prob.params), prob.params, prob.batch, prob.keys, prob.weights)
+    static = (prob.space, prob.cfg.steps)
     t0 = time.perf_counter()
-    compiled = tune_loss.loss_and_grad.lower(*args, prob.space, prob.cfg.steps).compile()
+    forward = tune_loss.forward_loss.lower(*args, *static).compile()
+    forward_compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    compiled = tune_loss.loss_and_grad.lower(*args, *static).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     loss, grad = compiled(*args)
     grad = np.asarray(grad)
+    gradient_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    forward_value = float(forward(*args))
+    forward_s = time.perf_counter() - t0
     return {
         "environments": prob.cfg.counts["train"],
         "steps": prob.cfg.steps,
         "compile_s": compile_s,
-        "gradient_s": time.perf_counter() - t0,
+        "forward_compile_s": forward_compile_s,
+        "gradient_s": gradient_s,
+        "forward_s": forward_s,
+        "gradient_over_forward": gradient_s / forward_s,
+        "forward_loss": forward_value,
         "loss": float(loss),
         "finite": bool(np.all(np.isfinite(grad))),
         "grad": dict(zip(prob.cfg.parameters, grad.tolist(), strict=True)),
