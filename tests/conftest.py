@@ -12,7 +12,8 @@ Compiling (XLA on 2 CPU cores) is most of the suite's time, so:
 * **Setups ahead of time.** A test module may list functions in ``AHEAD``:
   pure, deterministic setups (compiling and running fixed programs, reference
   runs in subprocesses), each taking a fresh temporary directory. When the
-  module is collected, each is started in module order, one at a time, in a
+  module is collected, each is started in module order (those a module also
+  lists in ``AHEAD_FIRST``, the longest, before all others), one at a time, in a
   process of its own at a lower CPU priority (``tests/_ahead.py``), so that
   its compilations overlap with the tests of earlier modules (the main
   process seldom keeps both cores busy) and land in the persistent cache.
@@ -97,10 +98,12 @@ def pytest_collection_finish(session):
         module = getattr(item, "module", None)
         if module is not None and module not in modules:
             modules.append(module)
-    for module in modules:
-        for fn in getattr(module, "AHEAD", ()):
-            tmp = Path(tempfile.mkdtemp(prefix=f"{fn.__name__}-", dir=_ROOT))
-            _FUTURES[fn] = _POOL.submit(_run_ahead, module.__file__, fn.__name__, tmp)
+    setups = [(module, fn) for module in modules for fn in getattr(module, "AHEAD", ())]
+    # the longest setups first (``AHEAD_FIRST``), then in module order
+    first = lambda pair: pair[1] not in getattr(pair[0], "AHEAD_FIRST", ())
+    for module, fn in sorted(setups, key=first):
+        tmp = Path(tempfile.mkdtemp(prefix=f"{fn.__name__}-", dir=_ROOT))
+        _FUTURES[fn] = _POOL.submit(_run_ahead, module.__file__, fn.__name__, tmp)
 
 
 @pytest.fixture(scope="session")

@@ -37,23 +37,33 @@ def test_too_large_is_one_line_and_only_above_what_is_available():
         assert 0 < memory.available_bytes() <= total
 
 
-@pytest.mark.parametrize("records", [True, False])
-def test_the_estimate_is_the_size_of_the_trace(records):
-    """host_bytes' per-step size times the steps is what Runner.run returns,
-    unbatched with the record and batched with the sweep's compact emit."""
+def test_the_estimate_is_the_size_of_the_trace_of_one_run():
+    """host_bytes' per-step size times the steps is what Runner.run returns for
+    one environment with its record: test_cli's short simulation
+    (tests/cli_run.toml, chunks of 40; this reuses its compiled program), two
+    chunks filled into one trace."""
     sc = scenario.get_scenario(HERE / "cli_run.toml")
-    steps = 6
-    if records:
-        init, keys, out = scenario_arrays.to_arrays(sc), jax.random.key(0), None
-    else:
-        init = scenario_arrays.batch_arrays([sc, sc.replace(seed=1), sc.replace(seed=2)])
-        keys, out = jax.random.split(jax.random.key(0), 3), emit
-    runner = rollout.Runner(chunk=3)  # two chunks filled into one trace
-    trace = runner.run(init, keys, steps, records=records, emit=out)
-    per_step, carry = rollout.step_bytes(init, records, out)
-    n = 1 if records else 3
-    assert _nbytes(trace) == n * steps * per_step
-    assert runner.host_bytes(init, steps, records, out) == n * (per_step * (steps + 3) + 2 * carry)
+    init, runner = scenario_arrays.to_arrays(sc), rollout.Runner(chunk=40)
+    trace = runner.run(init, jax.random.key(sc.seed), 80, records=True)
+    per_step, carry = rollout.step_bytes(init, records=True)
+    assert _nbytes(trace) == 80 * per_step
+    assert runner.host_bytes(init, 80, records=True) == per_step * (80 + 40) + 2 * carry
+
+
+def test_the_estimate_is_the_size_of_a_batchs_trace_and_of_the_sweeps_emit():
+    """A batch with per-environment parameters (test_closed_loop's crowd batch,
+    chunks of 100; its compiled program again), and the part of it a sweep
+    keeps (execute.emit of the same trace)."""
+    from test_closed_loop import CHUNK, NAMES
+    from test_closed_loop import HERE as TESTS
+
+    sc = scenario.get_scenario(str(TESTS / "scenarios" / "crowd.toml"))
+    dims = scenario_arrays.dims_for([scenario.get_scenario(n) for n in NAMES])
+    batch = scenario_arrays.batch_arrays([sc, sc.replace(seed=1)], dims)
+    keys = jax.random.split(jax.random.key(0), 2)
+    trace = rollout.Runner(chunk=CHUNK).run(batch, keys, 2 * CHUNK)
+    assert _nbytes(trace) == 2 * 2 * CHUNK * rollout.step_bytes(batch)[0]
+    assert _nbytes(emit(trace)) == 2 * 2 * CHUNK * rollout.step_bytes(batch, emit=emit)[0]
 
 
 @pytest.fixture

@@ -135,18 +135,23 @@ def test_target_lost_term_hand_values_and_gradient():
 
 def _small_problem(tmp):
     """training.build of tests/tune_small.toml, with its gradient program (over a
-    minute of XLA compile and tracing) and its Runner programs compiled by one
-    call each. An AHEAD setup: tests/conftest.py runs it in a process of its own while
-    earlier modules' tests run."""
+    minute of XLA compile and tracing), the forward loss of ``--gradient-only``
+    and its Runner programs compiled by one call each. An AHEAD setup:
+    tests/conftest.py runs it in a process of its own while earlier modules'
+    tests run."""
     prob = tune_training.build(tune_config.load_config(SMALL))
     theta = np.asarray(prob.space.initial(prob.params))
     rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
     jax.block_until_ready(tune_loss.loss_and_grad(theta, *rest))
+    jax.block_until_ready(tune_loss.forward_loss(theta, *rest))  # --gradient-only's
     tune_training.evaluate(prob, "train", {}, prob.cfg.steps)
     return prob
 
 
 AHEAD = (_small_problem,)
+# The suite's longest setup (the gradient compiles for minutes) starts first, so
+# that it is done by the time this module, one of the last, runs (tests/conftest.py).
+AHEAD_FIRST = (_small_problem,)
 
 
 @pytest.fixture(scope="module")
