@@ -146,8 +146,7 @@ class Runner:
         phase: Callable[[str], None] | None = None,
     ):
         params, env0, w, x_B0, psi_B0 = init
-        batched = jnp.ndim(psi_B0) == 1
-        params_batched = batched and jnp.ndim(params.dt) == 1
+        batched, params_batched = batching(init)
         if batched:
             p_axis = 0 if params_batched else None
             start_b = jax.vmap(start, in_axes=(p_axis, 0, 0, 0, 0))
@@ -190,7 +189,7 @@ class Runner:
         shapes of one environment's step, :func:`step_bytes`, times the
         batch, or times ``environments`` where ``init`` is one of them)."""
         per_step, carry = step_bytes(init, records, emit)
-        n = environments or (np.shape(init[4])[0] if np.ndim(init[4]) == 1 else 1)
+        n = environments or environment_count(init)
         return n * (per_step * (steps + min(self.chunk, steps)) + 2 * carry)
 
     def memory_problem(
@@ -199,13 +198,24 @@ class Runner:
         """A one-line refusal if :meth:`host_bytes` (plus ``extra`` bytes held
         besides) exceeds the memory available (:mod:`mmpt_jax.common.memory`), else None."""
         per_step, _ = step_bytes(init, records, emit)
-        n = environments or (np.shape(init[4])[0] if np.ndim(init[4]) == 1 else 1)
+        n = environments or environment_count(init)
         need = self.host_bytes(init, steps, records, emit, n) + extra
         what = (
             f"its trace ({memory.human(per_step)} per environment and step × {steps:,} steps "
             f"× {n:,} environment{'s' if n > 1 else ''})"
         )
         return memory.too_large(need, what)
+
+
+def batching(init) -> tuple[bool, bool]:
+    """(a batch of environments, parameters per environment) for ``init``
+    ``(params, env0, world0, x_B0, psi_B0)``: a batch has one heading per environment."""
+    batched = np.ndim(init[4]) == 1
+    return batched, batched and np.ndim(init[0].dt) == 1
+
+
+def environment_count(init) -> int:
+    return np.shape(init[4])[0] if batching(init)[0] else 1
 
 
 def _empty_run(x: np.ndarray, axis: int, steps: int) -> np.ndarray:
@@ -222,13 +232,12 @@ def step_bytes(init, records=False, emit: Callable | None = None) -> tuple[int, 
     for ``init`` (one environment or a batch, whose first environment's shapes
     are used), from the shapes JAX infers without running anything; cached
     per shape signature, so a run pays one trace (about a second) per size."""
-    batched = np.ndim(init[4]) == 1
+    batched, params_batched = batching(init)
 
     def one(x, axis0: bool):
         return jax.ShapeDtypeStruct(np.shape(x)[1:] if axis0 else np.shape(x), x.dtype)
 
     params, env0, w, x_B0, psi_B0 = init
-    params_batched = batched and np.ndim(params.dt) == 1
     params = jax.tree_util.tree_map(lambda x: one(x, params_batched), params)
     rest = jax.tree_util.tree_map(lambda x: one(x, batched), (env0, w, x_B0, psi_B0))
     leaves, treedef = jax.tree_util.tree_flatten((params, rest))
