@@ -22,7 +22,10 @@ Compiling (XLA on 2 CPU cores) is most of the suite's time, so:
   the result does not pickle, runs ``fn`` itself (its programs then load
   from the cache); when the process has not started yet, it is cancelled and
   ``fn`` runs in the tests' process. The tests see the same values; only the
-  wall time differs. No JAX computation ever runs beside the tests in their
+  wall time differs. A pickled ``jax.Array`` comes back on one device, so a
+  setup that placed arrays on the host devices has them placed again by its
+  fixture (tests/test_tune.py): otherwise the tests compile other programs
+  than the ones the setup left in the cache. No JAX computation ever runs beside the tests in their
   own process (one execution at a time, as a user's process has it).
 """
 

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mmpt_jax.common import devices
 from mmpt_jax.experiments.tune import config as tune_config
 from mmpt_jax.experiments.tune import loss as tune_loss
 from mmpt_jax.experiments.tune import report as tune_report
@@ -156,7 +157,14 @@ AHEAD_FIRST = (_small_problem,)
 
 @pytest.fixture(scope="module")
 def small(ahead):
-    return ahead(_small_problem)
+    """The setup's problem, its batch back on the host devices: a pickled
+    ``jax.Array`` comes back on one device, and the gradient of a batch on one
+    device is another program than the one the setup compiled and cached."""
+    prob = ahead(_small_problem)
+    n = prob.cfg.counts["train"]
+    return dataclasses.replace(
+        prob, batch=devices.place(prob.batch, n), keys=devices.place(prob.keys, n)
+    )
 
 
 def test_gradient_matches_central_differences(small):
