@@ -28,6 +28,7 @@ from mmpt_jax.common import clitext, outdir
 from mmpt_jax.common.atomic import write_text_atomic
 from mmpt_jax.common.tables import markdown_lines
 from mmpt_jax.common.timing import machine
+from mmpt_jax.experiments.bench import peers
 from mmpt_jax.experiments.bench.planner_dump import planner_qps
 from mmpt_jax.experiments.bench.qp_families import (
     DVB,
@@ -94,17 +95,6 @@ def _sharded_solver(fam: Family, settings):
 # ----------------------------------------------------------------------------- report
 
 
-def _peers() -> list[str]:
-    found = []
-    for name in ("jaxopt", "qpax"):
-        try:
-            __import__(name)
-            found.append(name)
-        except ImportError:
-            pass
-    return found
-
-
 def _sweep_rho(fam: Family, rho_a: float, rho_b: float):
     """ρ of a sweep point: (control, state) rows for the DVB family, (control
     and state, half-plane) rows for the formation family."""
@@ -137,6 +127,7 @@ def _bench_family(fam: Family, ref, settings, batches, osqp_rate) -> list[dict]:
         if batch == fam.size:
             row.update(accuracy(fam, np.asarray(sol.x), *ref))
             status = np.asarray(sol.info.status)
+            row.update(solved=float(np.mean(status == Status.SOLVED)))
             row.update(
                 infeasible_ref=int(np.sum(ref[1] == Status.PRIMAL_INFEASIBLE)),
                 infeasible_found=int(
@@ -160,12 +151,44 @@ def _osqp_rows(fam: Family, ref) -> tuple[list[dict], float]:
         x, seconds = runs[0][0], min(r[2] for r in runs)
         row = dict(family=fam.name, solver=f"osqp eps={eps:g}", batch=1)
         row.update(solves_per_s=fam.size / seconds, latency_ms=seconds / fam.size * 1e3)
-        row.update(accuracy(fam, x, *ref))
+        row.update(accuracy(fam, x, *ref), solved=float(np.mean(runs[0][1] == Status.SOLVED)))
         rate = rate or row["solves_per_s"]  # the eps = 1e-3 loop is the baseline
         rows.append(row)
     for row in rows:
         row["ratio_to_osqp"] = row["solves_per_s"] / rate
     return rows, rate
+
+
+def _peer_rows(fam: Family, ref, osqp_rate: float, found: dict) -> list[dict]:
+    """The installed peers on the whole family (``peers``): ProxQP's parallel
+    dense solver at eps 1e-3 on every core this process may use, qpax vmapped
+    at its own default tolerance, both compared with OSQP at eps 1e-9."""
+    rows = []
+    if "proxsuite" in found:
+        threads = len(os.sched_getaffinity(0))
+        runs = [peers.proxsuite_solve(fam, 1e-3, threads) for _ in range(3)]
+        x, solved = runs[0][:2]
+        acc = accuracy(fam, x, *ref) | dict(solved=float(np.mean(solved)))
+        name = f"proxsuite eps=0.001, {threads} threads"
+        for what, seconds in (
+            ("", min(r[2] for r in runs)),
+            (", solve only", min(r[3] for r in runs)),
+        ):
+            row = dict(family=fam.name, solver=name + what, batch=fam.size)
+            row.update(solves_per_s=fam.size / seconds, latency_ms=seconds * 1e3)
+            rows.append(row | dict(ratio_to_osqp=fam.size / seconds / osqp_rate) | acc)
+    if "qpax" in found:
+        fn, args = peers.qpax_solver(fam, peers.QPAX_TOL)
+        start = time.perf_counter()
+        x, converged = jax.block_until_ready(fn(*args))
+        compile_s = time.perf_counter() - start
+        seconds = _time(fn, *args, repeats=5)
+        row = dict(family=fam.name, solver="qpax (vmap, float32)", batch=fam.size)
+        row.update(solves_per_s=fam.size / seconds, latency_ms=seconds * 1e3, compile_s=compile_s)
+        row.update(ratio_to_osqp=fam.size / seconds / osqp_rate)
+        row.update(solved=float(np.mean(np.asarray(converged))))
+        rows.append(row | accuracy(fam, np.asarray(x), *ref))
+    return rows
 
 
 def _quiet(fn, *args, **kw):
@@ -264,11 +287,17 @@ def _markdown(report: dict) -> str:
         ("max_err", "{:.1e}"),
         ("p999_err", "{:.1e}"),
         ("max_violation", "{:.1e}"),
+        ("solved", "{:.3f}"),
     ]
     lines = _format_rows(report["speed"], cols)
     out = [f"# QP benchmark ({report['machine']})", "", *lines, ""]
     out.append(f"Dense matmul peak in this run: {report['matmul_gflops']:.0f} GFLOP/s.")
     out.append("Ratios are to the OSQP loop at eps 1e-3 of the same family, in this process.")
+    out.append(
+        "Errors are max |x − x_OSQP| against OSQP at eps 1e-9 (polished) over the instances it"
+    )
+    out.append("solves; `solved` is the share each solver itself reports solved.")
+    out += ["", _peers_line(report["peers"])]
     for name, text in report["settings"].items():
         out += ["", f"Settings ({name}): `{text}`"]
     out += ["", "## ρ / iteration sweep (batch = family size)", ""]
@@ -305,9 +334,22 @@ def _markdown(report: dict) -> str:
     out += _format_rows(report.get("planner", []), keys)
     for name, text in report.get("planner_settings", {}).items():
         out += ["", f"{name}: `{text}`"]
-    if report["peers"]:
-        out += ["", f"Peers importable: {', '.join(report['peers'])} (not benchmarked here)."]
     return "\n".join(out) + "\n"
+
+
+def _peers_line(found: dict) -> str:
+    """What the peers' rows are, or which peers are missing."""
+    what = {
+        "proxsuite": "ProxQP's dense solver over the batch in threads (`solve_in_parallel`, "
+        "float64), timed with each instance's set-up (a Python loop of `init`, which "
+        "factorises) and without it (`solve only`)",
+        "qpax": "qpax's interior point, `jit(vmap(solve_qp))` in float32",
+    }
+    parts = [f"{name} {found[name]}: {what[name]}" for name in peers.PEERS if name in found]
+    missing = [name for name in peers.PEERS if name not in found]
+    if missing:
+        parts.append(f"not installed, so not measured: {', '.join(missing)} (the `peers` extra)")
+    return "Peers: " + "; ".join(parts) + "."
 
 
 def run(quick: bool = False) -> dict:
@@ -315,18 +357,19 @@ def run(quick: bool = False) -> dict:
     count = 256 if quick else 4096
     batches = [1, 64, count] if quick else [1, 64, 1024, 4096]
     report = dict(machine=machine())
-    report.update(devices=jax.device_count(), peers=_peers(), settings={})
+    report.update(devices=jax.device_count(), peers=peers.available(), settings={})
     report["matmul_gflops"] = matmul_peak()
     speed, sweep = [], []
     for fam in (dvb_family(count), formation_family(count)):
         settings = family_settings(fam.name)
         report["settings"][fam.name] = _settings_text(settings)
-        ref = osqp_reference(fam)
+        ref = _quiet(osqp_reference, fam)
         osqp_rows, rate = _osqp_rows(fam, ref)
         speed += osqp_rows + _bench_family(fam, ref, settings, batches, rate)
         # The general-purpose defaults, for comparison (full batch only).
         default = _bench_family(fam, ref, Settings(), [count], rate)[0]
         speed.append(dict(default, solver="ours, Settings() defaults"))
+        speed += _peer_rows(fam, ref, rate, report["peers"])
         # Sharded over the host devices only where P and A are shared (the
         # formation family factorises per instance: looped LAPACK calls,
         # docs/solver.md "LAPACK calls"; not measured sharded).
@@ -382,7 +425,7 @@ def _planner_settings() -> dict:
 
 def _ill_conditioned(count: int, settings, quick: bool) -> list[dict]:
     fam = dvb_family(count, w_u=0.05, w_x=10.0)
-    ref = osqp_reference(fam)
+    ref = _quiet(osqp_reference, fam)
     rows = []
     for scaling in (0, 10):
         for mult in (1, 4):
