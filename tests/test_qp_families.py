@@ -177,7 +177,11 @@ def test_non_finite_data_is_unsolved(case):
     instance of a batch whose others stay solved."""
     from mmpt_jax.planner import step as planner
 
-    settings = [qp.Settings(), qp.Settings(polish=True), planner._planner_settings(30, True, True)]
+    settings = [
+        qp.Settings(),
+        qp.Settings(polish=True),
+        planner._planner_settings(30, True, True, False),
+    ]
     field, value = case
     for s in settings:
         assert int(qp.solve(_basic(field, value), s).info.status) == Status.UNSOLVED, s

@@ -24,6 +24,7 @@ from mmpt_jax.experiments.tune import loss as tune_loss
 from mmpt_jax.experiments.tune import report as tune_report
 from mmpt_jax.experiments.tune import run as tune_run
 from mmpt_jax.experiments.tune import training as tune_training
+from mmpt_jax.planner import step as planner
 from mmpt_jax.planner.params import Params
 from mmpt_jax.sim import metrics, paramfile, scenario
 
@@ -52,6 +53,10 @@ BAD = {
     "lost_slack": (GOOD + "[loss]\nlost_slack = 1.5\n", "loss.lost_slack: must be at most 1"),
     "kappa": (GOOD + "[planner]\nkappa = 1.5\n", "planner.kappa: must be in (0, 1)"),
     "safe": (GOOD + "safe_selection = 1\n", "tune.safe_selection: must be true or false"),
+    "qp_gradient": (
+        GOOD + 'qp_gradient = "sideways"\n',
+        "tune.qp_gradient: must be one of unrolled, implicit, got 'sideways'",
+    ),
     "seed": (
         "seed = 4295\n" + GOOD,
         "seed: must be at most 4294 here, so that the environment seeds seed * 1000000 + 200063",
@@ -73,6 +78,23 @@ def test_bad_configs_are_one_line_and_exit_2(case, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     assert expected in err and str(path) in err
+
+
+def test_qp_gradient_reaches_the_planners_qps(tmp_path):
+    """``tune.qp_gradient`` (default implicit) sets ``Dims.qp_gradient``, which the
+    planner's DVB and formation settings follow; plain ``Dims`` stay unrolled."""
+    path = tmp_path / "good.toml"
+    path.write_text(GOOD)
+    assert tune_config.load_config(path).qp_gradient == "implicit"
+    path.write_text(GOOD + 'qp_gradient = "unrolled"\n')
+    assert tune_config.load_config(path).qp_gradient == "unrolled"
+    for mode, implicit in (("implicit", True), ("unrolled", False)):
+        params = Params().with_dims(qp_gradient=mode)
+        assert planner.dvb_settings(params).implicit_diff is implicit
+        assert planner.formation_settings(params).implicit_diff is implicit
+    assert Params().dims.qp_gradient == "unrolled"
+    with pytest.raises(ValueError, match="qp_gradient must be one of unrolled, implicit"):
+        Params().with_dims(qp_gradient="sideways")
 
 
 def test_missing_config_file(tmp_path, capsys):
@@ -168,7 +190,10 @@ def small(ahead):
 
 
 def test_gradient_matches_central_differences(small):
+    """The closed-loop gradient (the planner's QPs differentiated implicitly,
+    the config's default) against central differences of the loss."""
     prob = small
+    assert prob.params.dims.qp_gradient == "implicit"
     theta = np.asarray(prob.space.initial(prob.params))
     rest = (prob.params, prob.batch, prob.keys, prob.weights, prob.space, prob.cfg.steps)
     f = lambda th: tune_loss.loss_and_grad(th, *rest)

@@ -41,6 +41,11 @@ class Dims:
     # a box along the world axes, 4 = an octagon, ... (docs/model.md, "Static
     # obstacles as constraints"); each pair beyond the axes adds H+1 QP rows
     safe_directions: int = 2
+    # How the planner's QPs are differentiated (a static choice, not a size):
+    # "unrolled" through their fixed ADMM iterations, or "implicit" through the
+    # active-set KKT system at the returned answer (docs/tuning.md, "How the
+    # gradient is taken"). Forward runs are the same program either way.
+    qp_gradient: str = "unrolled"
 
     # The largest value of each: beyond them a program's arrays or loops outgrow
     # one machine (docs/model.md, "Valid input").
@@ -57,8 +62,17 @@ class Dims:
         "safe_directions": 16,
     }
 
+    QP_GRADIENTS = ("unrolled", "implicit")
+
     def __post_init__(self):
+        if self.qp_gradient not in self.QP_GRADIENTS:
+            raise ValueError(
+                f"Dims.qp_gradient must be one of {', '.join(self.QP_GRADIENTS)}, "
+                f"got {self.qp_gradient!r}"
+            )
         for f in fields(self):
+            if f.name == "qp_gradient":
+                continue
             v = getattr(self, f.name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"Dims.{f.name} must be a positive integer, got {v!r}")

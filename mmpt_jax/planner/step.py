@@ -88,11 +88,13 @@ class Record:
 PLANNER_RHO_SCHEDULE = qp.RHO_LADDER[:3]
 
 
-def _planner_settings(iters: int, warm: bool, polish: bool) -> qp.Settings:
+def _planner_settings(iters: int, warm: bool, polish: bool, implicit: bool) -> qp.Settings:
     """The solver's ρ rule on ``PLANNER_RHO_SCHEDULE``, the reduced iteration,
     one test after the loop, no run-time row classes (docs/solver.md, "The
-    planner's QPs")."""
+    planner's QPs"); differentiated through the iterations or, ``implicit``,
+    through the active-set KKT system (``Dims.qp_gradient``)."""
     return qp.Settings(
+        implicit_diff=implicit,
         iters=iters,
         rho_schedule=PLANNER_RHO_SCHEDULE,
         row_rho=False,
@@ -105,13 +107,15 @@ def _planner_settings(iters: int, warm: bool, polish: bool) -> qp.Settings:
 
 def dvb_settings(params: Params) -> qp.Settings:
     """Warm started and polished."""
-    return _planner_settings(params.dims.dvb_iters, warm=True, polish=True)
+    d = params.dims
+    return _planner_settings(d.dvb_iters, True, True, d.qp_gradient == "implicit")
 
 
 def formation_settings(params: Params) -> qp.Settings:
     """Cold started (the previous step's duals, diverged when it was
     infeasible, hurt), not polished."""
-    return _planner_settings(params.dims.formation_iters, warm=False, polish=False)
+    d = params.dims
+    return _planner_settings(d.formation_iters, False, False, d.qp_gradient == "implicit")
 
 
 def _pad_to(x, n: int):

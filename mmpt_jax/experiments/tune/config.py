@@ -29,6 +29,8 @@ to tune, the optimiser and the loss weights::
     patience = 3                    # validations without improvement before stopping
     safe_selection = true           # keep only candidates no worse than the defaults
                                     # on validation collision steps
+    qp_gradient = "implicit"        # or "unrolled": how the planner's QPs are
+                                    # differentiated (docs/tuning.md)
 
     [loss]                          # loss.LossWeights; any subset
     tracking = 1.0
@@ -53,6 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from mmpt_jax.experiments.tune.loss import TUNABLE, LossWeights
+from mmpt_jax.planner.params import Dims
 from mmpt_jax.sim import scenario, tomlcheck
 from mmpt_jax.sim.metrics import LOST_MARGIN
 from mmpt_jax.sim.random_scenarios import random_scenario
@@ -99,6 +102,7 @@ class Config:
     patience: int
     loss: dict[str, float] = field(default_factory=dict)
     safe_selection: bool = True
+    qp_gradient: str = "implicit"
 
 
 def _base(name: Any, planner: dict) -> scenario.Scenario:
@@ -166,6 +170,7 @@ def parse_config(data: dict, name: str) -> Config:
             "validate_every",
             "patience",
             "safe_selection",
+            "qp_gradient",
         ),
         ("parameters",),
     )
@@ -208,6 +213,9 @@ def parse_config(data: dict, name: str) -> Config:
         patience=integer(tu.get("patience", 3), "tune.patience", minimum=1),
         loss=_loss(data.get("loss", {})),
         safe_selection=boolean(tu.get("safe_selection", True), "tune.safe_selection"),
+        qp_gradient=choice(
+            tu.get("qp_gradient", "implicit"), "tune.qp_gradient", Dims.QP_GRADIENTS
+        ),
     )
 
 

@@ -13,6 +13,7 @@ best candidate (:func:`improves`). A non-finite loss or gradient stops the run
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import resource
 import sys
@@ -57,6 +58,7 @@ class Problem:
 def build(cfg: Config) -> Problem:
     scs = make_scenarios(cfg)
     dims = dims_for([s for split in SPLITS for s in scs[split]])
+    dims = dataclasses.replace(dims, qp_gradient=cfg.qp_gradient)
     params = scenario_params(scs["train"][0], dims).as_arrays()
     batch = batch_arrays(scs["train"], dims)._replace(params=None)
     keys = jnp.stack([jax.random.key(sc.seed) for sc in scs["train"]])
