@@ -199,6 +199,9 @@ def test_gradient_matches_central_differences(small):
     f = lambda th: tune_loss.loss_and_grad(th, *rest)
     loss, grad = f(theta)
     grad = np.asarray(grad)
+    # one program per host device (no collectives inside the closed loop)
+    eqns = tune_loss.loss_and_grad.trace(theta, *rest).jaxpr.eqns
+    assert [e.primitive.name for e in eqns].count("shard_map") == 1
     assert np.isfinite(float(loss)) and np.all(np.isfinite(grad)) and np.any(grad != 0)
     # Directional derivatives along random directions (the loop is piecewise
     # smooth: clips and active sets, so the step must stay small; float32).

@@ -47,6 +47,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from mmpt_jax.common import devices
 from mmpt_jax.common.pytree import pytree
 from mmpt_jax.planner.params import Params
 from mmpt_jax.planner.system import make_system
@@ -183,15 +184,45 @@ def batch_loss(theta, params: Params, batch, keys, w: LossWeights, space: Space,
     return jnp.mean(jax.vmap(one)(batch, keys))
 
 
+def _per_device(fn, theta, params, batch, keys, w):
+    """``fn(theta, params, batch, keys, w)`` (a function of a batch whose
+    outputs have a leading axis of one) on each device's slice of the batch,
+    its outputs stacked over the devices (``devices.per_device``): one
+    program per device, with no communication inside the closed loop. A
+    ``jit`` of the whole batch on sharded inputs leaves the split to XLA,
+    which puts collectives inside the loop (docs/tuning.md, "Memory and time")."""
+    n = keys.shape[0]
+    split = devices.per_device(fn, (False, False, True, True, False), n)
+    return split(theta, params, batch, keys, w)
+
+
+def _sum_loss(theta, params, batch, keys, w, space: Space, steps: int):
+    """Sum of the environments' losses (one device's share of the mean)."""
+    return batch_loss(theta, params, batch, keys, w, space, steps) * keys.shape[0]
+
+
 @functools.partial(jax.jit, static_argnames=("space", "steps"))
 def forward_loss(theta, params, batch, keys, w, space: Space, steps: int):
-    """:func:`batch_loss` alone, jitted: the forward pass the gradient's cost is
-    measured against (``mmpt tune --gradient-only``)."""
-    return batch_loss(theta, params, batch, keys, w, space, steps)
+    """:func:`batch_loss` alone, jitted and split over the devices like
+    :func:`loss_and_grad`: the forward pass the gradient's cost is measured
+    against (``mmpt tune --gradient-only``)."""
+
+    def local(theta, params, batch, keys, w):
+        return _sum_loss(theta, params, batch, keys, w, space, steps)[None]
+
+    return jnp.sum(_per_device(local, theta, params, batch, keys, w)) / keys.shape[0]
 
 
 @functools.partial(jax.jit, static_argnames=("space", "steps"))
 def loss_and_grad(theta, params, batch, keys, w, space: Space, steps: int):
     """(loss, d loss / d theta) of :func:`batch_loss`, one compiled program per
-    (space, steps, shapes)."""
-    return jax.value_and_grad(batch_loss)(theta, params, batch, keys, w, space, steps)
+    (space, steps, shapes): each device differentiates the sum of its own
+    environments' losses, and the sums are combined into the mean after."""
+
+    def local(theta, params, batch, keys, w):
+        value, grad = jax.value_and_grad(_sum_loss)(theta, params, batch, keys, w, space, steps)
+        return value[None], grad[None]
+
+    values, grads = _per_device(local, theta, params, batch, keys, w)
+    n = keys.shape[0]
+    return jnp.sum(values) / n, jnp.sum(grads, axis=0) / n
