@@ -26,11 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmpt_jax.experiments.bench.qp_families import Family
+from mmpt_jax.solver.qp import INF
 
 PEERS = ("proxsuite", "qpax")
-# qp.INF is 1e20; both peers get finite bounds no larger than this instead
-# (ProxQP reads 1e20 as infinite itself; an interior point needs finite rows).
-_INF = 1e20
+# Bounds at or beyond the solver's INF (1e20) are infinite: ProxQP reads 1e20
+# as infinite itself; qpax, an interior point, gets finite rows (_QPAX_FAR).
 _QPAX_FAR = 1e6
 QPAX_TOL = 1e-5  # qpax's own default solver_tol
 
@@ -64,8 +64,8 @@ def proxsuite_solve(
 
     n, m = fam.P.shape[0], fam.l.shape[1]
     P = fam.P.astype(float)
-    lo = np.maximum(fam.l.astype(float), -_INF)
-    hi = np.minimum(fam.u.astype(float), _INF)
+    lo = np.maximum(fam.l.astype(float), -INF)
+    hi = np.minimum(fam.u.astype(float), INF)
     start = time.perf_counter()
     batch = dense.BatchQP()
     for i in range(fam.size):
@@ -88,8 +88,8 @@ def qpax_inequalities(fam: Family) -> tuple[np.ndarray, np.ndarray]:
     instance), ``h = [u; −l]``; a side that is infinite in every instance is
     dropped, one infinite in some is put ``_QPAX_FAR`` away."""
     A = fam.A.astype(np.float32)
-    upper = ~np.all(fam.u >= _INF, axis=0)
-    lower = ~np.all(fam.l <= -_INF, axis=0)
+    upper = ~np.all(fam.u >= INF, axis=0)
+    lower = ~np.all(fam.l <= -INF, axis=0)
     G = np.concatenate([A[..., upper, :], -A[..., lower, :]], axis=-2)
     h = np.concatenate([fam.u[:, upper], -fam.l[:, lower]], axis=1)
     return G, np.minimum(h, _QPAX_FAR).astype(np.float32)
