@@ -283,10 +283,37 @@ def gate():
     return _pair(sc, 450)
 
 
+@pytest.fixture(scope="module")
+def wide_gate():
+    """A wider gate (5.2 m between surfaces) 0.3 m off the path: the fields of
+    the two pillars push the DVB to and fro across it."""
+    sc = Scenario(
+        name="wide_gate",
+        steps=300,
+        waypoints=((5.0, 0.0), (25.0, 0.0)),
+        static_obstacles=(StaticObstacle((10.0, 3.5), 0.6), StaticObstacle((10.0, -2.9), 0.6)),
+    )
+    pair = [sc.replace(planner={"dvb_w_a": w}) for w in (Params().dvb_w_a, 0.0)]
+    batch = scenario_arrays.batch_arrays([scenario.validate(s) for s in pair], DIMS)
+    return RUNNER.run(batch, jax.random.split(jax.random.key(0), 2), 300)
+
+
 def _reversals(x_k, dt=0.1):
     v = np.diff(x_k, axis=0) / dt
     a, b = v[:-1], v[1:]
     return int((((a > 0.5) & (b < -0.5)) | ((a < -0.5) & (b > 0.5))).sum())
+
+
+def test_velocity_change_cost_removes_chatter_in_a_gate(wide_gate):
+    """With the paper's MPC (no cost on the change of velocity, dvb_w_a = 0)
+    the DVB, and with it every base, swings across the gate every few steps;
+    the default cost damps it without losing the target or the clearance."""
+    xk = np.asarray(wide_gate.state.x_k)  # (2, T, K, 2)
+    assert _reversals(xk[1]) >= 8
+    assert _reversals(xk[0]) == 0
+    assert np.asarray(wide_gate.metrics.target_lost)[0].mean() == 0.0
+    for name in ("payload_static", "base_static", "arm_obstacle"):
+        assert np.asarray(getattr(wide_gate.metrics, name))[0].min() > 0.0, name
 
 
 def test_crossing_obstacle_dip_and_recovery(crossing):

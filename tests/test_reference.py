@@ -591,6 +591,7 @@ OPTION_CASES = [
     ("expansion_reach", 0.0, "target_behind", 0, "f_e", TOL_FIELD),
     ("k_dyn_tangent", 0.5, "crossing", 2, "f_dyn", TOL_FIELD),
     ("reference_on_plan", 1.0, "crossing", 3, "dvb_x", TOL_DVB_X),
+    ("dvb_w_a", 0.0, "crossing", 3, "dvb_x", TOL_DVB_X),
     ("arm_reach_fields", 0.0, "gap", 12, "f_sta", TOL_FIELD),
     ("safe_box", 1.0, "approach_angle", 0, "dvb_x", TOL_DVB_X),
     ("safe_box", 1.0, "gap", 6, "dvb_x", TOL_DVB_X),

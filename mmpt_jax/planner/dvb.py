@@ -345,7 +345,7 @@ def safe_region(params: Params, env: Env, centres, rho, goal, x_lo, x_hi, n_dirs
     return lo, jnp.maximum(hi, lo)
 
 
-def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
+def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None, v_prev=None) -> qp.QP:
     """docs/model.md, "The DVB MPC": the condensed DVB MPC for controls u_B(0..H).
 
     ``x_Bd`` is the reference of every state (2,), or one per state (H+1, 2)
@@ -356,24 +356,26 @@ def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None) -> qp.QP:
     stays inside the workspace), intersected with ``box`` where given: the
     safe region's per-step lo, hi (H+1, D) along the D fixed normals
     (:func:`safe_region`); the two axes are state bounds, the other normals
-    half-plane rows.
+    half-plane rows. ``v_prev`` is the last executed velocity, the start of
+    the velocity-change cost weighted by ``dvb_w_a`` (0 where not given).
     """
     n = H + 1
+    rate = (params.dvb_w_a, jnp.zeros(2, f.dtype) if v_prev is None else v_prev)
     m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
     ref = jnp.broadcast_to(x_Bd, (n, 2))
     ws = params.workspace - margin
     u_lo, u_hi = control_bounds(params, f)
     if box is None:
-        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, -ws, ws)
+        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, -ws, ws, rate=rate)
     lo, hi = box
     D = lo.shape[-1]
     axes = jnp.asarray([0, D // 2])
     if D == 2:
-        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo, hi)
+        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo, hi, rate=rate)
     others = jnp.asarray([a for a in range(D) if a not in (0, D // 2)])
     normals = jnp.broadcast_to(safe_normals(D, f.dtype)[others], (n, D - 2, 2))
     rows = (normals, lo[:, others], hi[:, others])
-    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo[:, axes], hi[:, axes], rows)
+    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo[:, axes], hi[:, axes], rows, rate)
 
 
 def control_bounds(params: Params, f):
@@ -406,13 +408,14 @@ def solve_dvb(
     settings: qp.Settings,
     margin=0.0,
     box=None,
+    v_prev=None,
 ):
     """Solve the DVB QP; returns u, the states it gives, the solution, the
     fallback code and the next warm start (:func:`executed_controls`: on
     infeasibility the clamped least-violation u, on a non-finite solve the
     control nearest 0)."""
     H = dims.horizon
-    problem = dvb_qp(params, H, x0, x_Bd, f, margin, box)
+    problem = dvb_qp(params, H, x0, x_Bd, f, margin, box, v_prev)
     sol = qp.solve(problem, settings, warm_start=_warm(warm))
     u_lo, u_hi = control_bounds(params, f)
     u, code, next_warm = executed_controls(sol, (H + 1, 2), u_lo, u_hi)
@@ -437,7 +440,7 @@ def plan_dvb(params: Params, dims: Dims, system: System, env: Env, state: State,
     box = plan_boxes(params, system, env, x_plan, w, r_arm)
     x_ref = references(params, system, x_Bd, env.target, x_plan)
     u, x_next, sol, code, next_warm = solve_dvb(
-        params, dims, state.x_B, x_ref, f, state.dvb_warm, settings, system.r_max, box
+        params, dims, state.x_B, x_ref, f, state.dvb_warm, settings, system.r_max, box, state.v_B
     )
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)

@@ -113,6 +113,12 @@ class Params:
     # DVB MPC (docs/model.md, "The DVB MPC")
     dvb_w_u: float = _p(0.5, "DVB MPC control weight Omega_u", 0.0, 1e4)
     dvb_w_x: float = _p(1.0, "DVB MPC state weight Omega_x", 0.0, 1e4, True)
+    dvb_w_a: float = _p(
+        0.2,
+        "DVB MPC weight on the change of executed velocity ||v(n) - v(n-1)||^2; 0 = paper",
+        0.0,
+        1e4,
+    )
     dvb_u_max: float = _p(2.0, "DVB control limit per axis (m/s)", 0.0, 100.0, True)
     dvb_v_max: float = _p(
         1.5, "DVB executed velocity limit |u_B + f| per axis (m/s)", 0.0, 100.0, True

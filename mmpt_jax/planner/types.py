@@ -77,6 +77,7 @@ class State:
     | phi         | ()          | payload roll                                    |
     | plan_x_B    | (H+1, 2)    | previous DVB plan, shifted: x_B(0..H) for fields|
     | f_prev      | (H+1, 2)    | previous clamped field, shifted                 |
+    | v_B         | (2,)        | the DVB's executed velocity of the last step    |
     | x_k         | (K, 2)      | base positions                                  |
     | psi_k       | (K,)        | base yaws                                       |
     | theta       | (K, 6)      | joint angles                                    |
@@ -92,6 +93,7 @@ class State:
     phi: Array
     plan_x_B: Array
     f_prev: Array
+    v_B: Array
     x_k: Array
     psi_k: Array
     theta: Array

@@ -225,9 +225,10 @@ def state_bounds(p: dict, geo: Geometry, env: dict, x_plan, w, r_arm, x_T, H: in
     return (np.tile(-lim, (H + 1, 1)), np.tile(lim, (H + 1, 1))), centre_cut
 
 
-def solve_dvb(p: dict, x_B, ref, f, states, D: int):
+def solve_dvb(p: dict, x_B, ref, f, states, D: int, v_prev=(0.0, 0.0)):
     """docs/model.md, "The DVB MPC": the DVB MPC within the state bounds ``states`` (lo, hi) (H+1,
-    D), the controls |u_B| ≤ dvb_u_max and |u_B + f| ≤ dvb_v_max. Returns the
+    D), the controls |u_B| ≤ dvb_u_max and |u_B + f| ≤ dvb_v_max, and the
+    velocity-change cost from the last executed velocity ``v_prev``. Returns the
     clipped controls u_B(0..H), the states x_B(0..H+1) and OSQP's status."""
     H = ref.shape[0] - 1
     u_lo, u_hi = dvb_control_bounds(p, f)
@@ -247,6 +248,7 @@ def solve_dvb(p: dict, x_B, ref, f, states, D: int):
         (u_lo, u_hi),
         (states[0][:, axes], states[1][:, axes]),
         rows,
+        rate=(p["dvb_w_a"], v_prev),
     )
     u_B = np.clip(u_B, u_lo, u_hi)
     x_qp = np.vstack([x_B, rollout(x_B, u_B, f, p["dt"])])  # x_B(0..H+1)
@@ -289,7 +291,7 @@ def plan_dvb(p: dict, dims: Dims, geo: Geometry, env: dict, state: State, box=No
     D = dims.safe_directions
     own, centre_cut = state_bounds(p, geo, env, x_plan, fl["w"], r_arm, x_T, H, D)
     states = own if box is None else (as_float64(box[0]), as_float64(box[1]))
-    u_B, x_qp, status = solve_dvb(p, x_B, ref, fl["f"], states, D)
+    u_B, x_qp, status = solve_dvb(p, x_B, ref, fl["f"], states, D, as_float64(state.v_B))
     x = x_qp if dvb_x is None else as_float64(dvb_x)
     w = fl["w"]
     return DVBPlan(

@@ -40,7 +40,7 @@ def osqp_solve(P, q, A, l, u):
     return res.x, int(res.info.status_val)
 
 
-def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
+def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None, rate=None):
     """Sparse single-integrator MPC, N steps, solved by OSQP.
 
     Variables [u(0..N-1), x(1..N)] (4N), world frame. x(n+1) = x(n) + dt (u(n)
@@ -49,7 +49,9 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
     with ``u_max = (lo, hi)`` (each (N, 2)), lo(n) ≤ Eᵀu(n) ≤ hi(n).
     |x| ≤ ws, or with ``ws = (lo, hi)`` (each (N, 2), world frame) per-step
     boxes lo(n) ≤ x(n+1) ≤ hi(n); and optional rows ``(a (N,R,2), lo (N,R),
-    hi (N,R))``: lo ≤ a·x(n+1) ≤ hi.
+    hi (N,R))``: lo ≤ a·x(n+1) ≤ hi. ``rate = (w_a, v_prev)`` adds
+    Σ w_a‖v(n) − v(n−1)‖² on the executed velocities v(n) = u(n) + f(n),
+    v(−1) = v_prev.
     Returns (u (N,2), status). An infeasible problem is re-solved with slacks
     on the state and region rows (least violation within the control box).
     """
@@ -63,6 +65,8 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
         u_lo, u_hi = np.full(nu, -float(u_max)), np.full(nu, float(u_max))
     P = np.diag(np.concatenate([np.full(nu, 2 * w_u), np.full(nu, 2 * w_x)]))
     q = np.concatenate([np.zeros(nu), -2 * w_x * x_ref.reshape(-1)])
+    if rate is not None:
+        _add_velocity_change(P, q, float(rate[0]), np.asarray(rate[1], float), f)
     # dynamics: x(n+1) − x(n) − dt u(n) = dt f(n) (+ x0 for n = 0)
     Aeq = np.zeros((2 * N, nv))
     beq = dt * f.reshape(-1).copy()
@@ -121,6 +125,25 @@ def mpc_solve(dt, w_u, w_x, x0, x_ref, f, u_max, ws, rows=None, u_frame=None):
     u2 = np.concatenate([beq, u_hi, np.full(ns, big), us, np.full(ns, big)])
     z2, _ = osqp_solve(P2, q2, A2, l2, u2)
     return z2[:nu].reshape(N, 2), status
+
+
+def _add_velocity_change(P, q, w_a, v_prev, f):
+    """Add w_a‖v(n) − v(n−1)‖² term by term to the cost ½zᵀPz + qᵀz (u first)."""
+    N = f.shape[0]
+    for n in range(N):
+        for i in range(2):
+            r = 2 * n + i
+            if n == 0:  # w_a (u(0) + f(0) − v_prev)²
+                P[r, r] += 2 * w_a
+                q[r] += 2 * w_a * (f[0, i] - v_prev[i])
+                continue
+            s, d = r - 2, f[n, i] - f[n - 1, i]  # w_a (u(n) − u(n−1) + d)²
+            P[r, r] += 2 * w_a
+            P[s, s] += 2 * w_a
+            P[r, s] -= 2 * w_a
+            P[s, r] -= 2 * w_a
+            q[r] += 2 * w_a * d
+            q[s] -= 2 * w_a * d
 
 
 def rollout(x0, u, f, dt):

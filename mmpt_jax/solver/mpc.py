@@ -77,6 +77,18 @@ def _halfplane_rows(mpc: CondensedMPC, free: Array, halfplanes):
     return rows, (lo - offset).reshape(-1), (hi - offset).reshape(-1)
 
 
+def velocity_change(n_steps: int, w_a, v_prev: Array, f: Array, dtype) -> tuple[Array, Array]:
+    """The Hessian and gradient of ``Σ_n w_a ‖v(n) − v(n−1)‖²`` over the executed
+    velocities ``v(n) = u(n) + f(n)``, ``v(−1) = v_prev``, in U: ``(2 w_a DᵀD,
+    2 w_a Dᵀ(D F − c))`` with ``D`` the first difference (``(DV)_0 = V_0``) and
+    ``c = [v_prev, 0, …]`` (docs/model.md, "The DVB MPC")."""
+    N = n_steps
+    diff = jnp.eye(N, dtype=dtype) - jnp.eye(N, k=-1, dtype=dtype)
+    D = jnp.kron(diff, jnp.eye(2, dtype=dtype))
+    c = jnp.zeros(2 * N, dtype).at[:2].set(v_prev)
+    return 2.0 * w_a * (D.T @ D), 2.0 * w_a * (D.T @ (D @ f.reshape(-1) - c))
+
+
 def mpc_qp(
     mpc: CondensedMPC,
     x0: Array,
@@ -87,18 +99,24 @@ def mpc_qp(
     x_lo,
     x_hi,
     halfplanes: tuple[Array, Array, Array] | None = None,
+    rate: tuple[Array, Array] | None = None,
 ) -> QP:
     """The QP of one MPC instance.
 
     ``x0`` (2,); ``x_ref`` (N, 2) with ``x_ref[n]`` the reference for x(n+1);
     ``f`` (N, 2) the field in step n; control and state bounds broadcastable to
     (N, 2), ±inf allowed; ``halfplanes``: None or ``(normals (N, R, 2), lo (N, R),
-    hi (N, R))`` appended after the state rows (±inf disables a row).
+    hi (N, R))`` appended after the state rows (±inf disables a row);
+    ``rate``: None or ``(w_a, v_prev)``, the cost of :func:`velocity_change`.
     """
     N = mpc.n_steps
     x0, x_ref, f = jnp.asarray(x0), jnp.asarray(x_ref), jnp.asarray(f)
     free = _free_states(mpc, x0, f)
     q = 2.0 * mpc.w_x * (mpc.S.T @ (free - x_ref).reshape(-1))
+    P = mpc.P
+    if rate is not None:
+        P_a, q_a = velocity_change(N, rate[0], jnp.asarray(rate[1]), f, free.dtype)
+        P, q = P + P_a, q + q_a
     box = lambda b: jnp.broadcast_to(jnp.asarray(b, free.dtype), (N, 2)).reshape(-1)
     A = mpc.A
     l = jnp.concatenate([box(u_lo), box(x_lo) - free.reshape(-1)])
@@ -107,10 +125,10 @@ def mpc_qp(
         rows, lo, hi = _halfplane_rows(mpc, free, halfplanes)
         A = jnp.concatenate([A, rows], axis=0)
         l, u = jnp.concatenate([l, lo]), jnp.concatenate([u, hi])
-        return QP(P=mpc.P, q=q, A=A, l=l, u=u)
+        return QP(P=P, q=q, A=A, l=l, u=u)
     # Without half-planes the two axes are independent, identical 1-D problems
     # (variables and rows interleaved x, y): the solver halves its work.
-    return QP(P=mpc.P, q=q, A=A, l=l, u=u, blocks=2)
+    return QP(P=P, q=q, A=A, l=l, u=u, blocks=2)
 
 
 def row_rho(n_steps: int, control, state, halfplane=None, halfplanes_per_step: int = 0) -> Array:
