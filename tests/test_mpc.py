@@ -64,6 +64,38 @@ def test_cost_and_rows_match_definition(x64):
     np.testing.assert_allclose(AU[2 * N :] - problem.l[2 * N :], xs.reshape(-1) + 30.0, atol=1e-12)
 
 
+def test_velocity_change_cost_matches_definition(x64):
+    """The rate term (docs/model.md, "The DVB MPC"): ``½UᵀPU + qᵀU`` plus its
+    constant is ``Σ w_u‖u‖² + w_x‖x − x_ref‖² + w_a Σ_n ‖v(n) − v(n−1)‖²``
+    with ``v = u + f`` and ``v(−1)`` given, for random controls; the two axes
+    stay independent (``blocks = 2``)."""
+    rng = np.random.default_rng(4)
+    N, dt, w_u, w_x, w_a = 6, 0.1, 0.3, 2.0, 0.7
+    condensed = mpc.condensed_mpc(N, dt, w_u, w_x)
+    x0, x_ref, f, _ = random_case(rng, N)
+    v_prev = rng.normal(size=2)
+    problem = mpc.mpc_qp(condensed, x0, x_ref, f, -2.0, 2.0, -30.0, 30.0, rate=(w_a, v_prev))
+    assert problem.blocks == 2
+
+    def direct(u):
+        xs = simulate(x0, u, f, dt)
+        v = np.vstack([v_prev, u + f])
+        return (
+            w_u * np.sum(u**2)
+            + w_x * np.sum((xs - x_ref) ** 2)
+            + w_a * np.sum(np.diff(v, axis=0) ** 2)
+        )
+
+    P, q = np.asarray(problem.P), np.asarray(problem.q)
+    constant = direct(np.zeros((N, 2)))
+    for _ in range(3):
+        u = rng.normal(size=(N, 2))
+        U = u.reshape(-1)
+        np.testing.assert_allclose(0.5 * U @ P @ U + q @ U + constant, direct(u), rtol=1e-12)
+    # x and y never mix: P has no entry between an x and a y variable
+    assert np.all(P[0::2, 1::2] == 0.0)
+
+
 def test_halfplane_rows(x64):
     rng = np.random.default_rng(2)
     N, R = 5, 3
