@@ -104,7 +104,7 @@ def test_buffers_are_one_per_dtype(case):
     assert rt.env_layout.dtypes == ("float32", "bool")
     assert rt.record_layout.dtypes == ("float32", "int32", "bool")
     n_out = len(jax.tree_util.tree_leaves(jax.eval_shape(planner.plan_step, params, env, state)))
-    assert n_out == 70 and len(rt.state_layout.dtypes) + len(rt.record_layout.dtypes) == 5
+    assert n_out == 71 and len(rt.state_layout.dtypes) + len(rt.record_layout.dtypes) == 5
     sizes = dict(zip(rt.env_layout.dtypes, rt.env_layout.sizes, strict=True))
     d = params.dims
     assert sizes["bool"] == d.n_static + d.n_dynamic + d.k_max

@@ -494,7 +494,7 @@ def _dvb_problem(params, env, state, x_Bd, f, box_lo, box_hi):
     """The JAX planner's DVB QP (dvb.dvb_qp) at a step, with its state bounds."""
     system = make_system(params, env.robot_mask)
     box = (box_lo, box_hi)
-    return dvb.dvb_qp(params, params.dims.horizon, state.x_B, x_Bd, f, system.r_max, box)
+    return dvb.dvb_qp(params, params.dims.horizon, state.x_B, x_Bd, f, state.v_B, system.r_max, box)
 
 
 def _exact_dvb(params, env, state, rec, box):
@@ -546,8 +546,8 @@ def run_scenario(params, scenario, steps=STEPS, ref_params=None):
 # v_B: the DVB's velocity limit dvb_v_max (1.5 m/s) binds.
 # The options at their defaults: wrist_bind, the arm-steps where the
 # wrist's rate limit holds theta4 or theta6 back (wrist_rate_max); the
-# dynamic obstacles' tangential push (k_dyn_tangent, off by default) is
-# exercised by its OPTION_CASES entry.
+# dynamic obstacles' tangential push (k_dyn_tangent) acts in "crossing" and
+# "gap" at its default, and its OPTION_CASES entry turns it off.
 COVERAGE = {
     "gap": {"f_sta": 0.5, "f_k": 0.01, "phi": 0.5, "shrink": 0.5, "v_B": 1.499, "wrist_bind": 20},
     "crossing": {"f_dyn": 1.0, "phi": 0.3, "v_B": 1.499, "wrist_bind": 5},
@@ -589,7 +589,7 @@ OPTION_CASES = [
     ("field_filter", 0.0, "crossing", 2, "f", TOL_FIELD),
     ("shrink_total", 0.0, "approach_angle", 1, "w", TOL_GEOM),
     ("expansion_reach", 0.0, "target_behind", 0, "f_e", TOL_FIELD),
-    ("k_dyn_tangent", 0.5, "crossing", 2, "f_dyn", TOL_FIELD),
+    ("k_dyn_tangent", 0.0, "crossing", 2, "f_dyn", TOL_FIELD),
     ("reference_on_plan", 1.0, "crossing", 3, "dvb_x", TOL_DVB_X),
     ("dvb_w_a", 0.0, "crossing", 3, "dvb_x", TOL_DVB_X),
     ("arm_reach_fields", 0.0, "gap", 12, "f_sta", TOL_FIELD),

@@ -345,7 +345,7 @@ def safe_region(params: Params, env: Env, centres, rho, goal, x_lo, x_hi, n_dirs
     return lo, jnp.maximum(hi, lo)
 
 
-def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None, v_prev=None) -> qp.QP:
+def dvb_qp(params: Params, H: int, x0, x_Bd, f, v_prev, margin=0.0, box=None) -> qp.QP:
     """docs/model.md, "The DVB MPC": the condensed DVB MPC for controls u_B(0..H).
 
     ``x_Bd`` is the reference of every state (2,), or one per state (H+1, 2)
@@ -356,11 +356,12 @@ def dvb_qp(params: Params, H: int, x0, x_Bd, f, margin=0.0, box=None, v_prev=Non
     stays inside the workspace), intersected with ``box`` where given: the
     safe region's per-step lo, hi (H+1, D) along the D fixed normals
     (:func:`safe_region`); the two axes are state bounds, the other normals
-    half-plane rows. ``v_prev`` is the last executed velocity, the start of
-    the velocity-change cost weighted by ``dvb_w_a`` (0 where not given).
+    half-plane rows. ``v_prev`` (2,) is the last executed velocity
+    (``State.v_B``), where the velocity-change cost weighted by ``dvb_w_a``
+    starts.
     """
     n = H + 1
-    rate = (params.dvb_w_a, jnp.zeros(2, f.dtype) if v_prev is None else v_prev)
+    rate = (params.dvb_w_a, v_prev)
     m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
     ref = jnp.broadcast_to(x_Bd, (n, 2))
     ws = params.workspace - margin
@@ -404,18 +405,18 @@ def solve_dvb(
     x0,
     x_Bd,
     f,
+    v_prev,
     warm: QPWarm,
     settings: qp.Settings,
     margin=0.0,
     box=None,
-    v_prev=None,
 ):
     """Solve the DVB QP; returns u, the states it gives, the solution, the
     fallback code and the next warm start (:func:`executed_controls`: on
     infeasibility the clamped least-violation u, on a non-finite solve the
     control nearest 0)."""
     H = dims.horizon
-    problem = dvb_qp(params, H, x0, x_Bd, f, margin, box, v_prev)
+    problem = dvb_qp(params, H, x0, x_Bd, f, v_prev, margin, box)
     sol = qp.solve(problem, settings, warm_start=_warm(warm))
     u_lo, u_hi = control_bounds(params, f)
     u, code, next_warm = executed_controls(sol, (H + 1, 2), u_lo, u_hi)
@@ -440,7 +441,7 @@ def plan_dvb(params: Params, dims: Dims, system: System, env: Env, state: State,
     box = plan_boxes(params, system, env, x_plan, w, r_arm)
     x_ref = references(params, system, x_Bd, env.target, x_plan)
     u, x_next, sol, code, next_warm = solve_dvb(
-        params, dims, state.x_B, x_ref, f, state.dvb_warm, settings, system.r_max, box, state.v_B
+        params, dims, state.x_B, x_ref, f, state.v_B, state.dvb_warm, settings, system.r_max, box
     )
     x = jnp.concatenate([state.x_B[None], x_next])
     psi = predict_yaw(params, state.psi_B, x, env.target)

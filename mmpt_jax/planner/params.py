@@ -144,7 +144,7 @@ class Params:
     yaw_gain: float = _p(0.5, "executed DVB yaw P-gain (1/step)", 0.0, 1.0, True)
     yaw_rate_max: float = _p(1.0, "DVB yaw rate limit (rad/s)", 0.0, 100.0, True)
     reference_on_plan: float = _p(
-        0.0,
+        0.3,
         "DVB MPC reference per step on the previous plan's bearing (1), one x_Bd (0 = paper)",
         0.0,
         1.0,
@@ -170,7 +170,7 @@ class Params:
         1.0,
     )
     k_dyn_tangent: float = _p(
-        0.0,
+        0.5,
         "tangential gain of the dynamic-obstacle field (pass behind it); 0 = paper",
         0.0,
         100.0,

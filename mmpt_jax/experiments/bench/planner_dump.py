@@ -43,7 +43,9 @@ def _builders():
     def dvb_one(p, env, st, rec):
         system = make_system(p, env.robot_mask)
         box = (rec.dvb.box_lo, rec.dvb.box_hi)
-        problem = dvb.dvb_qp(p, p.dims.horizon, st.x_B, rec.dvb.x_ref, rec.dvb.f, system.r_max, box)
+        problem = dvb.dvb_qp(
+            p, p.dims.horizon, st.x_B, rec.dvb.x_ref, rec.dvb.f, st.v_B, system.r_max, box
+        )
         return problem, (st.dvb_warm.x, st.dvb_warm.z, st.dvb_warm.y), rec.dvb.u.reshape(-1)
 
     def form_one(p, env, st, rec):
