@@ -71,10 +71,10 @@ def test_velocity_change_cost_matches_definition(x64):
     stay independent (``blocks = 2``)."""
     rng = np.random.default_rng(4)
     N, dt, w_u, w_x, w_a = 6, 0.1, 0.3, 2.0, 0.7
-    condensed = mpc.condensed_mpc(N, dt, w_u, w_x)
+    condensed = mpc.condensed_mpc(N, dt, w_u, w_x, w_a)
     x0, x_ref, f, _ = random_case(rng, N)
     v_prev = rng.normal(size=2)
-    problem = mpc.mpc_qp(condensed, x0, x_ref, f, -2.0, 2.0, -30.0, 30.0, rate=(w_a, v_prev))
+    problem = mpc.mpc_qp(condensed, x0, x_ref, f, -2.0, 2.0, -30.0, 30.0, v_prev=v_prev)
     assert problem.blocks == 2
 
     def direct(u):

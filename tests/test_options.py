@@ -246,9 +246,11 @@ DEFAULT = {}
 PAPER = {"field_filter": 0.0, "expansion_reach": 0.0, "wrist_rate_max": 1000.0}
 
 
-def _pair(sc: Scenario, steps: int):
-    """The scenario with the default options and with the paper's, one batch."""
-    pair = [sc.replace(planner=dict(sc.planner) | o) for o in (DEFAULT, PAPER)]
+def _pair(sc: Scenario, steps: int, options=None):
+    """The scenario with the default options and with the paper's (or with
+    the two ``options`` dicts), one batch."""
+    options = (DEFAULT, PAPER) if options is None else options
+    pair = [sc.replace(planner=dict(sc.planner) | o) for o in options]
     batch = scenario_arrays.batch_arrays([scenario.validate(s) for s in pair], DIMS)
     keys = jax.random.split(jax.random.key(0), 2)
     return RUNNER.run(batch, keys, steps)
@@ -293,9 +295,7 @@ def wide_gate():
         waypoints=((5.0, 0.0), (25.0, 0.0)),
         static_obstacles=(StaticObstacle((10.0, 3.5), 0.6), StaticObstacle((10.0, -2.9), 0.6)),
     )
-    pair = [sc.replace(planner={"dvb_w_a": w}) for w in (Params().dvb_w_a, 0.0)]
-    batch = scenario_arrays.batch_arrays([scenario.validate(s) for s in pair], DIMS)
-    return RUNNER.run(batch, jax.random.split(jax.random.key(0), 2), 300)
+    return _pair(sc, 300, (DEFAULT, {"dvb_w_a": 0.0}))
 
 
 def _reversals(x_k, dt=0.1):

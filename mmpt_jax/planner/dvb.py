@@ -361,22 +361,21 @@ def dvb_qp(params: Params, H: int, x0, x_Bd, f, v_prev, margin=0.0, box=None) ->
     starts.
     """
     n = H + 1
-    rate = (params.dvb_w_a, v_prev)
-    m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x)
+    m = mpc.condensed_mpc(n, params.dt, params.dvb_w_u, params.dvb_w_x, params.dvb_w_a)
     ref = jnp.broadcast_to(x_Bd, (n, 2))
     ws = params.workspace - margin
     u_lo, u_hi = control_bounds(params, f)
     if box is None:
-        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, -ws, ws, rate=rate)
+        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, -ws, ws, v_prev=v_prev)
     lo, hi = box
     D = lo.shape[-1]
     axes = jnp.asarray([0, D // 2])
     if D == 2:
-        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo, hi, rate=rate)
+        return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo, hi, v_prev=v_prev)
     others = jnp.asarray([a for a in range(D) if a not in (0, D // 2)])
     normals = jnp.broadcast_to(safe_normals(D, f.dtype)[others], (n, D - 2, 2))
     rows = (normals, lo[:, others], hi[:, others])
-    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo[:, axes], hi[:, axes], rows, rate)
+    return mpc.mpc_qp(m, x0, ref, f, u_lo, u_hi, lo[:, axes], hi[:, axes], rows, v_prev)
 
 
 def control_bounds(params: Params, f):

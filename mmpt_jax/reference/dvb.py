@@ -225,7 +225,7 @@ def state_bounds(p: dict, geo: Geometry, env: dict, x_plan, w, r_arm, x_T, H: in
     return (np.tile(-lim, (H + 1, 1)), np.tile(lim, (H + 1, 1))), centre_cut
 
 
-def solve_dvb(p: dict, x_B, ref, f, states, D: int, v_prev=(0.0, 0.0)):
+def solve_dvb(p: dict, x_B, ref, f, states, D: int, v_prev):
     """docs/model.md, "The DVB MPC": the DVB MPC within the state bounds ``states`` (lo, hi) (H+1,
     D), the controls |u_B| ≤ dvb_u_max and |u_B + f| ≤ dvb_v_max, and the
     velocity-change cost from the last executed velocity ``v_prev``. Returns the

@@ -36,6 +36,7 @@ class CondensedMPC:
     | A       | (4N, 2N)  | rows: control box (identity), then states (S)     |
     | S       | (2N, 2N)  | ``X = x0_tiled + S (U + F)``                     |
     | w_x     | ()        | state weight (needed for q)                       |
+    | w_a     | ()        | velocity-change weight (0: no such term)          |
     | n_steps | static    | N, the number of control steps                    |
     """
 
@@ -43,18 +44,32 @@ class CondensedMPC:
     A: Array
     S: Array
     w_x: Array
+    w_a: Array
     n_steps: int = static()
 
 
-def condensed_mpc(n_steps: int, dt, w_u, w_x) -> CondensedMPC:
-    """P, A and S of the N-step condensed single-integrator MPC."""
+def _difference(n_steps: int, dtype) -> Array:
+    """``D = (I − L₁) ⊗ I₂``: ``(DV)_n = V_n − V_{n−1}``, ``(DV)_0 = V_0``."""
+    diff = jnp.eye(n_steps, dtype=dtype) - jnp.eye(n_steps, k=-1, dtype=dtype)
+    return jnp.kron(diff, jnp.eye(2, dtype=dtype))
+
+
+def condensed_mpc(n_steps: int, dt, w_u, w_x, w_a=None) -> CondensedMPC:
+    """P, A and S of the N-step condensed single-integrator MPC; with ``w_a``
+    the cost ``Σ_n w_a ‖v(n) − v(n−1)‖²`` on the executed velocities ``v = u + f``
+    adds ``2 w_a DᵀD`` to P (its q part is ``mpc_qp``'s, from ``v_prev``;
+    docs/model.md, "The DVB MPC")."""
     dt, w_u, w_x = (jnp.asarray(v, dtype=jnp.result_type(float)) for v in (dt, w_u, w_x))
     lower = jnp.tril(jnp.ones((n_steps, n_steps), dtype=dt.dtype))
     S = dt * jnp.kron(lower, jnp.eye(2, dtype=dt.dtype))
     eye = jnp.eye(2 * n_steps, dtype=dt.dtype)
     P = 2.0 * (w_u * eye + w_x * S.T @ S)
+    if w_a is not None:
+        D = _difference(n_steps, dt.dtype)
+        P = P + 2.0 * w_a * (D.T @ D)
+    w_a = jnp.zeros((), dt.dtype) if w_a is None else jnp.asarray(w_a, dt.dtype)
     A = jnp.concatenate([eye, S], axis=0)
-    return CondensedMPC(P=P, A=A, S=S, w_x=w_x, n_steps=n_steps)
+    return CondensedMPC(P=P, A=A, S=S, w_x=w_x, w_a=w_a, n_steps=n_steps)
 
 
 def _free_states(mpc: CondensedMPC, x0: Array, f: Array) -> Array:
@@ -77,18 +92,6 @@ def _halfplane_rows(mpc: CondensedMPC, free: Array, halfplanes):
     return rows, (lo - offset).reshape(-1), (hi - offset).reshape(-1)
 
 
-def velocity_change(n_steps: int, w_a, v_prev: Array, f: Array, dtype) -> tuple[Array, Array]:
-    """The Hessian and gradient of ``Σ_n w_a ‖v(n) − v(n−1)‖²`` over the executed
-    velocities ``v(n) = u(n) + f(n)``, ``v(−1) = v_prev``, in U: ``(2 w_a DᵀD,
-    2 w_a Dᵀ(D F − c))`` with ``D`` the first difference (``(DV)_0 = V_0``) and
-    ``c = [v_prev, 0, …]`` (docs/model.md, "The DVB MPC")."""
-    N = n_steps
-    diff = jnp.eye(N, dtype=dtype) - jnp.eye(N, k=-1, dtype=dtype)
-    D = jnp.kron(diff, jnp.eye(2, dtype=dtype))
-    c = jnp.zeros(2 * N, dtype).at[:2].set(v_prev)
-    return 2.0 * w_a * (D.T @ D), 2.0 * w_a * (D.T @ (D @ f.reshape(-1) - c))
-
-
 def mpc_qp(
     mpc: CondensedMPC,
     x0: Array,
@@ -99,7 +102,7 @@ def mpc_qp(
     x_lo,
     x_hi,
     halfplanes: tuple[Array, Array, Array] | None = None,
-    rate: tuple[Array, Array] | None = None,
+    v_prev: Array | None = None,
 ) -> QP:
     """The QP of one MPC instance.
 
@@ -107,16 +110,18 @@ def mpc_qp(
     ``f`` (N, 2) the field in step n; control and state bounds broadcastable to
     (N, 2), ±inf allowed; ``halfplanes``: None or ``(normals (N, R, 2), lo (N, R),
     hi (N, R))`` appended after the state rows (±inf disables a row);
-    ``rate``: None or ``(w_a, v_prev)``, the cost of :func:`velocity_change`.
+    ``v_prev`` (2,): the velocity before u(0), where the velocity-change cost
+    of ``condensed_mpc(..., w_a)`` starts: its q part ``2 w_a Dᵀ(D F − c)``,
+    ``c = [v_prev, 0, …]`` (None: no such term).
     """
     N = mpc.n_steps
     x0, x_ref, f = jnp.asarray(x0), jnp.asarray(x_ref), jnp.asarray(f)
     free = _free_states(mpc, x0, f)
     q = 2.0 * mpc.w_x * (mpc.S.T @ (free - x_ref).reshape(-1))
-    P = mpc.P
-    if rate is not None:
-        P_a, q_a = velocity_change(N, rate[0], jnp.asarray(rate[1]), f, free.dtype)
-        P, q = P + P_a, q + q_a
+    if v_prev is not None:
+        D = _difference(N, free.dtype)
+        c = jnp.zeros(2 * N, free.dtype).at[:2].set(jnp.asarray(v_prev))
+        q = q + 2.0 * mpc.w_a * (D.T @ (D @ f.reshape(-1) - c))
     box = lambda b: jnp.broadcast_to(jnp.asarray(b, free.dtype), (N, 2)).reshape(-1)
     A = mpc.A
     l = jnp.concatenate([box(u_lo), box(x_lo) - free.reshape(-1)])
@@ -125,10 +130,10 @@ def mpc_qp(
         rows, lo, hi = _halfplane_rows(mpc, free, halfplanes)
         A = jnp.concatenate([A, rows], axis=0)
         l, u = jnp.concatenate([l, lo]), jnp.concatenate([u, hi])
-        return QP(P=P, q=q, A=A, l=l, u=u)
+        return QP(P=mpc.P, q=q, A=A, l=l, u=u)
     # Without half-planes the two axes are independent, identical 1-D problems
     # (variables and rows interleaved x, y): the solver halves its work.
-    return QP(P=P, q=q, A=A, l=l, u=u, blocks=2)
+    return QP(P=mpc.P, q=q, A=A, l=l, u=u, blocks=2)
 
 
 def row_rho(n_steps: int, control, state, halfplane=None, halfplanes_per_step: int = 0) -> Array:
